@@ -1,0 +1,32 @@
+# srf: two commands on a fresh machine (Python 3.11 and make):
+#   make demo   create the environment, acquire + build the demo doll, write out/demo/
+#   make test   same environment, run the test suite
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export NUMBA_CACHE_DIR := $(CURDIR)/.cache/numba
+
+.PHONY: demo test env clean
+
+env: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $@
+
+demo: $(STAMP)
+	@mkdir -p out/demo
+	@if [ -d out/demo/doll.srf ]; then echo "using cached out/demo/doll.srf"; \
+	 else $(BIN)/srf acquire --scene doll --preset demo -o out/demo/doll.srf; fi
+	$(BIN)/srf build out/demo/doll.srf
+	$(BIN)/srf info out/demo/doll.srf
+	$(BIN)/srf sheet out/demo/doll.srf -o out/demo/contact_sheet.png
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+clean:
+	rm -rf out .cache .pytest_cache

@@ -1,0 +1,3 @@
+"""srf: rendering deformable surface reflectance fields."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,232 @@
+"""Numba kernels of the reflectance codec (``srf.codec``), each with a plain-NumPy twin ``*_ref``.
+
+Code layout of one view (see ``srf.codec`` for the meaning): tile side T, K component slots,
+L lights, nty = ceil(H / T), ntx = ceil(W / T)::
+
+    coef  (H, W, 3, K)       int8     coefficient of pixel (i, j), color component c', slot k
+    basis (nty, ntx, K, L)   int8     quantized basis over lights, shared by the 3 color components
+    scale (nty, ntx, 3, K)   float32  scale of (color component c', slot k), basis scale folded in
+    color (nty, ntx, 3, 3)   float16  color[c', c]: weight of color component c' in RGB channel c
+    rank  (nty, ntx, 3)      uint8    components used by each color component
+
+Pixel (i, j) in tile (ti, tj) = (i // T, j // T), RGB channel c, light weights ``w (L, C)``::
+
+    p[k, c]     = sum_l basis[ti, tj, k, l] * w[l, c]              (per tile, O(K L))
+    value(i,j,c) = sum_c' color[ti, tj, c', c] * sum_{k < rank[ti, tj, c']}
+                          scale[ti, tj, c', k] * coef[i, j, c', k] * p[k, c]   (per pixel, O(K))
+
+Weights have C = 1 (the same weights for R, G and B) or C = 3 (RGB weights).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+# --------------------------------------------------------------------------------------------
+# relight: one weight vector for the whole view -> (H, W, 3)
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, parallel=True)
+def relight(coef, basis, scale, color, rank, tile, w):
+    """Light sum of a whole view in code space, then one decode per pixel.
+
+    coef (H, W, 3, K) int8, basis (nty, ntx, K, L) int8, scale (nty, ntx, 3, K) f4,
+    color (nty, ntx, 3, 3), rank (nty, ntx, 3) uint8, tile T, w (L, C) float32, C in {1, 3}.
+    Returns (H, W, 3) float32.
+    """
+    H, W = coef.shape[0], coef.shape[1]
+    nty, ntx, K, L = basis.shape
+    C = w.shape[1]
+    out = np.zeros((H, W, 3), np.float32)
+    for t in numba.prange(nty * ntx):
+        ty = t // ntx
+        tx = t - ty * ntx
+        R = max(rank[ty, tx, 0], rank[ty, tx, 1], rank[ty, tx, 2])
+        if R == 0:
+            continue
+        # the tile's code-space operator: P[c', k, c] = color[c', c] scale[c', k] (basis[k] . w_c)
+        P = np.zeros((3, K, 3), np.float32)
+        for k in range(R):
+            p0 = np.float32(0.0)
+            p1 = np.float32(0.0)
+            p2 = np.float32(0.0)
+            if C == 3:
+                for l in range(L):
+                    b = np.float32(basis[ty, tx, k, l])
+                    p0 += b * w[l, 0]
+                    p1 += b * w[l, 1]
+                    p2 += b * w[l, 2]
+            else:
+                for l in range(L):
+                    p0 += np.float32(basis[ty, tx, k, l]) * w[l, 0]
+                p1 = p0
+                p2 = p0
+            for cc in range(3):
+                if k < rank[ty, tx, cc]:
+                    sk = scale[ty, tx, cc, k]
+                    P[cc, k, 0] = np.float32(color[ty, tx, cc, 0]) * sk * p0
+                    P[cc, k, 1] = np.float32(color[ty, tx, cc, 1]) * sk * p1
+                    P[cc, k, 2] = np.float32(color[ty, tx, cc, 2]) * sk * p2
+        i1 = min(H, (ty + 1) * tile)
+        j1 = min(W, (tx + 1) * tile)
+        for i in range(ty * tile, i1):
+            for j in range(tx * tile, j1):
+                a0 = np.float32(0.0)
+                a1 = np.float32(0.0)
+                a2 = np.float32(0.0)
+                for cc in range(3):
+                    for k in range(rank[ty, tx, cc]):
+                        q = np.float32(coef[i, j, cc, k])
+                        a0 += q * P[cc, k, 0]
+                        a1 += q * P[cc, k, 1]
+                        a2 += q * P[cc, k, 2]
+                out[i, j, 0] = a0
+                out[i, j, 1] = a1
+                out[i, j, 2] = a2
+    return out
+
+
+def _operator_ref(basis, scale, color, rank, w):
+    """(..., K, L), (..., 3, K), (..., 3, 3), (..., 3), w (..., L, 3) -> P (..., 3, K, 3)."""
+    K = basis.shape[-2]
+    p = np.einsum("...kl,...lc->...kc", basis.astype(np.float32), w)  # (..., K, 3)
+    live = np.arange(K) < rank[..., None]  # (..., 3, K)
+    s = np.where(live, scale, 0.0).astype(np.float32)
+    return np.einsum("...dc,...dk,...kc->...dkc", color.astype(np.float32), s, p)
+
+
+def relight_ref(coef, basis, scale, color, rank, tile, w):
+    """NumPy twin of :func:`relight` (same arguments, same result)."""
+    H, W = coef.shape[:2]
+    w = np.asarray(w, np.float32)
+    if w.shape[1] == 1:
+        w = np.repeat(w, 3, axis=1)
+    P = _operator_ref(basis, scale, color, rank, w[None, None])  # (nty, ntx, 3, K, 3)
+    P = np.repeat(np.repeat(P, tile, axis=0), tile, axis=1)[:H, :W]
+    return np.einsum("ijdk,ijdkc->ijc", coef.astype(np.float32), P).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# decode_pixels: N queries, each with its own light weights -> (N, 3)
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, parallel=True)
+def decode_pixels(coef, basis, scale, color, rank, tile, rows, cols, w):
+    """Per-query light sums. rows, cols (N,) int64 pixel indices; w (N, L, C) float32, C in {1, 3}.
+
+    A query costs O(K L) for the projections of the basis and O(K) per channel for the decode.
+    Returns (N, 3) float32.
+    """
+    N = rows.shape[0]
+    L = basis.shape[3]
+    C = w.shape[2]
+    out = np.zeros((N, 3), np.float32)
+    for n in numba.prange(N):
+        i = rows[n]
+        j = cols[n]
+        ty = i // tile
+        tx = j // tile
+        R = max(rank[ty, tx, 0], rank[ty, tx, 1], rank[ty, tx, 2])
+        a0 = np.float32(0.0)
+        a1 = np.float32(0.0)
+        a2 = np.float32(0.0)
+        for k in range(R):
+            # y[c'] = scale[c', k] coef[c', k] for the color components that use slot k
+            y0 = np.float32(0.0)
+            y1 = np.float32(0.0)
+            y2 = np.float32(0.0)
+            if k < rank[ty, tx, 0]:
+                y0 = scale[ty, tx, 0, k] * np.float32(coef[i, j, 0, k])
+            if k < rank[ty, tx, 1]:
+                y1 = scale[ty, tx, 1, k] * np.float32(coef[i, j, 1, k])
+            if k < rank[ty, tx, 2]:
+                y2 = scale[ty, tx, 2, k] * np.float32(coef[i, j, 2, k])
+            p0 = np.float32(0.0)
+            p1 = np.float32(0.0)
+            p2 = np.float32(0.0)
+            if C == 3:
+                for l in range(L):
+                    b = np.float32(basis[ty, tx, k, l])
+                    p0 += b * w[n, l, 0]
+                    p1 += b * w[n, l, 1]
+                    p2 += b * w[n, l, 2]
+            else:
+                for l in range(L):
+                    p0 += np.float32(basis[ty, tx, k, l]) * w[n, l, 0]
+                p1 = p0
+                p2 = p0
+            a0 += p0 * (y0 * np.float32(color[ty, tx, 0, 0]) + y1 * np.float32(color[ty, tx, 1, 0])
+                            + y2 * np.float32(color[ty, tx, 2, 0]))
+            a1 += p1 * (y0 * np.float32(color[ty, tx, 0, 1]) + y1 * np.float32(color[ty, tx, 1, 1])
+                            + y2 * np.float32(color[ty, tx, 2, 1]))
+            a2 += p2 * (y0 * np.float32(color[ty, tx, 0, 2]) + y1 * np.float32(color[ty, tx, 1, 2])
+                            + y2 * np.float32(color[ty, tx, 2, 2]))
+        out[n, 0] = a0
+        out[n, 1] = a1
+        out[n, 2] = a2
+    return out
+
+
+def decode_pixels_ref(coef, basis, scale, color, rank, tile, rows, cols, w):
+    """NumPy twin of :func:`decode_pixels`."""
+    w = np.asarray(w, np.float32)
+    if w.shape[2] == 1:
+        w = np.repeat(w, 3, axis=2)
+    ty, tx = rows // tile, cols // tile
+    P = _operator_ref(basis[ty, tx], scale[ty, tx], color[ty, tx], rank[ty, tx], w)  # (N, 3, K, 3)
+    return np.einsum("ndk,ndkc->nc", coef[rows, cols].astype(np.float32), P).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# quantize: symmetric uniform quantization per (block, column) with exact error
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, parallel=True)
+def quantize(C, qmax):
+    """Quantize each column of each block with its own scale.
+
+    C (nb, n, K) float32. The scale of (block b, column k) is s = max_rows |C[b, :, k]| / qmax
+    and q = round(C / s) (so |q| <= qmax). Returns q (nb, n, K) int32, s (nb, K) float64 and
+    err (nb, K) float64 = sum_rows (C - s q)^2.
+    """
+    nb, n, K = C.shape
+    q = np.zeros((nb, n, K), np.int32)
+    s = np.zeros((nb, K), np.float64)
+    err = np.zeros((nb, K), np.float64)
+    for b in numba.prange(nb):
+        for k in range(K):
+            m = 0.0
+            for i in range(n):
+                a = abs(np.float64(C[b, i, k]))
+                if a > m:
+                    m = a
+            if m == 0.0:
+                continue
+            sk = m / qmax
+            inv = 1.0 / sk
+            e = 0.0
+            for i in range(n):
+                x = np.float64(C[b, i, k])
+                qi = min(qmax, max(-qmax, np.rint(x * inv)))
+                q[b, i, k] = np.int32(qi)
+                d = x - qi * sk
+                e += d * d
+            s[b, k] = sk
+            err[b, k] = e
+    return q, s, err
+
+
+def quantize_ref(C, qmax):
+    """NumPy twin of :func:`quantize`."""
+    C = np.asarray(C, np.float64)
+    s = np.abs(C).max(axis=1) / qmax  # (nb, K)
+    safe = np.where(s > 0, s, 1.0)
+    q = np.clip(np.rint(C * (1.0 / safe)[:, None, :]), -qmax, qmax)
+    q = np.where(s[:, None, :] > 0, q, 0.0)
+    err = ((C - q * s[:, None, :]) ** 2).sum(axis=1)
+    return q.astype(np.int32), s, err

@@ -1,0 +1,163 @@
+"""Acquisition: run the virtual light stage over a rig and write an SRF store, view by view.
+
+Each view is rendered under all its lights, compressed at once (so large presets never need the
+raw image stack on disk), written, and only then flagged done. The store is built in a
+temporary sibling ``NAME.partial`` and renamed to ``NAME`` when every view is done: an
+interrupted acquisition never leaves a store that opens as valid, and rerunning the same command
+resumes with the views still missing.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from srf import codec
+from srf.capture.scenes import builtin_scene
+from srf.capture.stage import DirectionalLights, LightStage
+from srf.errors import StoreError
+from srf.rig import PRESETS, Preset, Rig, get_preset
+from srf.store import SrfStore, commit, partial_path, remove
+
+ProgressFn = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class AcquireSettings:
+    """What an acquisition does beyond the rig; stored in the store's ``settings`` attribute."""
+
+    spp: int = 2
+    hull_resolution: int = 128
+    surfel_spacing_px: float = 1.0
+    tile: int = 16
+    k_max: int = 16
+    target_psnr_db: float = 42.0
+    keep_raw: bool = False
+
+    @staticmethod
+    def from_preset(p: Preset, keep_raw: bool = False) -> "AcquireSettings":
+        return AcquireSettings(spp=p.spp, hull_resolution=p.hull_resolution,
+                               surfel_spacing_px=p.surfel_spacing_px, tile=p.tile,
+                               keep_raw=keep_raw)
+
+    def as_attrs(self) -> dict:
+        return {"spp": self.spp, "hull_resolution": self.hull_resolution,
+                "surfel_spacing_px": self.surfel_spacing_px, "k_max": self.k_max,
+                "target_psnr_db": self.target_psnr_db}
+
+
+@dataclass
+class AcquireResult:
+    path: Path
+    views: int
+    views_rendered: int
+    seconds: float
+    rays: int
+    resumed: bool
+
+
+def _same_rig(a: Rig, b: Rig) -> bool:
+    return all(np.array_equal(getattr(a, n), getattr(b, n))
+               for n in ("K", "R", "t", "size", "light_dir", "light_rgb"))
+
+
+def acquire(
+    out: str | Path,
+    scene: str = "doll",
+    preset: str | None = "demo",
+    rig: Rig | None = None,
+    keep_raw: bool = False,
+    overwrite: bool = False,
+    progress: ProgressFn | None = None,
+    max_views: int | None = None,
+) -> AcquireResult:
+    """Acquire ``scene`` with ``rig`` (or the preset's rig) into the store ``out``.
+
+    ``max_views`` stops after rendering that many views (leaving a resumable partial store);
+    tests use it to simulate an interruption.
+    """
+    out = Path(out)
+    p = get_preset(preset) if preset is not None else None
+    if rig is None:
+        if p is None:
+            raise StoreError("acquire needs a preset or a rig")
+        rig = p.rig()
+    settings = AcquireSettings.from_preset(p or PRESETS["demo"], keep_raw=keep_raw)
+    if rig.height % settings.tile or rig.width % settings.tile:
+        raise StoreError(f"image size {rig.width}x{rig.height} must be a multiple of {settings.tile}")
+    the_scene = builtin_scene(scene)  # SceneError for unknown names, before touching the disk
+    if out.exists():
+        if not overwrite:
+            raise StoreError(f"{out} already exists (use --overwrite to replace it)")
+        remove(out)
+    part = partial_path(out)
+    scene_attrs = {"name": scene, "builtin": True}
+    resumed = False
+    if part.exists() and not overwrite:
+        try:
+            store = SrfStore.open(part, mode="r+", require=())
+        except StoreError:
+            store = None
+        ok = (
+            store is not None
+            and store.attrs.get("scene") == scene_attrs
+            and store.attrs.get("preset") == preset
+            and _same_rig(store.rig, rig)
+            and {k: store.settings.get(k) for k in settings.as_attrs()} == settings.as_attrs()
+            and bool(store.settings.get("keep_raw")) == keep_raw
+        )
+        if not ok:
+            raise StoreError(
+                f"{part} holds an unfinished acquisition with other settings; "
+                "remove it or pass --overwrite"
+            )
+        resumed = True
+    else:
+        remove(part)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        store = SrfStore.create(part, rig, scene=scene_attrs, preset=preset,
+                                settings=settings.as_attrs(), keep_raw=keep_raw,
+                                tile=settings.tile)
+
+    done = store.views_done()
+    todo = np.flatnonzero(~done)
+    stage = LightStage(the_scene, spp=settings.spp)
+    t0 = time.perf_counter()
+    rays = 0
+    rendered = 0
+    if progress:
+        progress(int(done.sum()), rig.n_views)
+    for v in todo:
+        if max_views is not None and rendered >= max_views:
+            break
+        cam = rig.camera(int(v))
+        lights = DirectionalLights(rig.light_dir[v], rig.light_rgb[v])
+        img = stage.render(cam, lights)
+        # primary rays for every subsample, one shadow ray per hit subsample and light
+        S = settings.spp * settings.spp
+        rays += rig.width * rig.height * S + int(round(float(img.mask.sum()) * S)) * rig.n_lights
+        code = codec.encode_view(img.images, img.mask, tile=settings.tile, k_max=settings.k_max,
+                                 target_psnr_db=settings.target_psnr_db)
+        store.write_view(int(v), img.mask, img.images if keep_raw else None, code)
+        rendered += 1
+        if progress:
+            progress(int(done.sum()) + rendered, rig.n_views)
+    seconds = time.perf_counter() - t0
+    prev = store.stage("acquire") or {}
+    total_seconds = float(prev.get("seconds", 0.0)) + seconds
+    total_rays = int(prev.get("rays", 0)) + rays
+    if not store.views_done().all():
+        store.set_stage("acquire", {"complete": False, "seconds": total_seconds, "rays": total_rays})
+        return AcquireResult(part, rig.n_views, rendered, seconds, rays, resumed)
+    store.set_stage("acquire", {
+        "complete": True, "seconds": total_seconds, "rays": total_rays,
+        "rays_per_second": total_rays / total_seconds if total_seconds > 0 else 0.0,
+    })
+    store.set_stage("codes", {"complete": True, "k_max": int(store.group["codes/coef"].shape[-1]),
+                              "target_psnr_db": settings.target_psnr_db})
+    commit(part, out)
+    return AcquireResult(out, rig.n_views, rendered, seconds, rays, resumed)

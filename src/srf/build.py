@@ -1,0 +1,146 @@
+"""Build: turn an acquired store into a renderable one (codes and impostor), resumably.
+
+Stages, each recorded in ``attrs["stages"]`` only once its arrays are fully written:
+
+- ``codes``: compress the raw images view by view (skipped when acquisition already did it);
+  views already coded are skipped on a rerun.
+- ``impostor``: visual hull from the masks, surfels with their local frames and camera
+  visibility bits (DESIGN section 6), and, for builtin scenes whose true mesh is known, the hull
+  error and the visibility agreement measured against the true surface.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from srf import codec
+from srf.errors import StoreError
+from srf.store import SrfStore
+
+ProgressFn = Callable[[str, int, int], None]
+
+
+@dataclass
+class BuildResult:
+    stages_run: list[str]
+    seconds: dict[str, float]
+
+
+def build(path: str, force: bool = False, progress: ProgressFn | None = None,
+          evaluate: bool = True) -> BuildResult:
+    """Run the missing build stages of the store at ``path`` (all of them with ``force``)."""
+    store = SrfStore.open(path, mode="r+", require=("acquire",))
+    # a cheap full read: checksums catch corrupted chunks before we build on them
+    store.verify()
+    run: list[str] = []
+    secs: dict[str, float] = {}
+    st = store.settings
+
+    codes = store.stage("codes") or {}
+    if force or not codes.get("complete"):
+        if not store.has("images"):
+            raise StoreError(f"{path}: no codes and no raw images to make them from")
+        t0 = time.perf_counter()
+        cg_done = store.group.attrs.get("codes_done", [])
+        done = set(int(v) for v in cg_done) if not force else set()
+        V = store.n_views
+        for v in range(V):
+            if v in done:
+                continue
+            code = codec.encode_view(store.images(v), store.mask(v), tile=store.tile,
+                                     k_max=int(st.get("k_max", 16)),
+                                     target_psnr_db=float(st.get("target_psnr_db", 42.0)))
+            store.write_code(v, code)
+            done.add(v)
+            store.group.attrs["codes_done"] = sorted(done)
+            if progress:
+                progress("codes", len(done), V)
+        store.set_stage("codes", {"complete": True, "k_max": int(store.group["codes/coef"].shape[-1]),
+                                  "target_psnr_db": float(st.get("target_psnr_db", 42.0))})
+        secs["codes"] = time.perf_counter() - t0
+        run.append("codes")
+
+    imp = store.stage("impostor") or {}
+    if force or not imp.get("complete"):
+        from srf.impostor.surfels import build_impostor
+
+        store.clear_stage("impostor")
+        t0 = time.perf_counter()
+        if progress:
+            progress("impostor", 0, 1)
+        surfels, hv, hf = build_impostor(store.rig, store.masks(),
+                                         resolution=int(st.get("hull_resolution", 128)),
+                                         spacing_px=float(st.get("surfel_spacing_px", 1.0)))
+        store.write_impostor(surfels, hv, hf)
+        info: dict = {"complete": True, "surfels": int(len(surfels.p0)),
+                      "spacing": float(surfels.spacing), "hull_faces": int(len(hf))}
+        info["seconds"] = time.perf_counter() - t0
+        if progress:
+            progress("impostor", 1, 1)
+        scene = store.attrs.get("scene", {})
+        if evaluate and scene.get("builtin"):
+            info.update(evaluate_impostor(store, surfels))
+        store.set_stage("impostor", info)
+        secs["impostor"] = info["seconds"]
+        run.append("impostor")
+    return BuildResult(run, secs)
+
+
+def evaluate_impostor(store: SrfStore, surfels) -> dict:
+    """Hull error and visibility agreement against the builtin scene's true mesh."""
+    from srf.capture.scenes import builtin_scene
+    from srf.impostor.evaluate import hull_error, visibility_agreement
+
+    t0 = time.perf_counter()
+    scene = builtin_scene(store.attrs["scene"]["name"])
+    err = hull_error(surfels.p0, scene.vertices, scene.faces)
+    agree = visibility_agreement(surfels, store.rig, scene.vertices, scene.faces)
+    return {
+        "hull_error_mean": float(err["mean"]),
+        "hull_error_p95": float(err["p95"]),
+        "hull_error_max": float(err["max"]),
+        "vis_agreement": float(agree),
+        "eval_seconds": time.perf_counter() - t0,
+    }
+
+
+def store_info(store: SrfStore) -> dict:
+    """The figures `srf info` prints (also its --json output)."""
+    a = store.attrs
+    stages = a.get("stages", {})
+    acq = stages.get("acquire", {})
+    imp = stages.get("impostor", {})
+    d: dict = {
+        "path": store.path,
+        "srf_format": a.get("srf_format"),
+        "created_by": a.get("created_by"),
+        "scene": a.get("scene", {}).get("name"),
+        "preset": a.get("preset"),
+        "views": store.n_views,
+        "lights": store.n_lights,
+        "height": store.height,
+        "width": store.width,
+        "shared_lights": store.rig.shared_lights,
+        "raw_images": store.has("images"),
+        "surfels": store.n_surfels,
+        "store_bytes": store.store_bytes(),
+        "acquire_seconds": acq.get("seconds"),
+        "rays_per_second": acq.get("rays_per_second"),
+        "stages": {k: bool(v.get("complete")) for k, v in stages.items()},
+    }
+    cs = store.codec_stats()
+    if cs:
+        d.update(cs)
+    for k in ("hull_error_mean", "hull_error_p95", "hull_error_max", "vis_agreement", "spacing"):
+        if k in imp:
+            d[k] = imp[k]
+    if "seconds" in imp:
+        d["impostor_seconds"] = imp["seconds"]
+    for k, v in list(d.items()):
+        if isinstance(v, (np.floating, np.integer)):
+            d[k] = v.item()
+    return d

@@ -1,0 +1,198 @@
+"""The `srf` command line: thin; parses arguments, calls the API, prints.
+
+User errors (:class:`srf.errors.SrfError`) print one line on stderr and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from srf.errors import SrfError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="srf: render deformable surface reflectance fields.",
+)
+out = Console()
+err = Console(stderr=True)
+
+
+def user_errors(fn):
+    """Turn SrfError into a one-line message and exit status 2 (no traceback)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except SrfError as e:
+            err.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            err.print("interrupted", highlight=False)
+            raise typer.Exit(130) from None
+
+    return wrapper
+
+
+class _LazyProgress:
+    """A rich progress bar that appears only once work starts, so an early error prints alone."""
+
+    def __init__(self) -> None:
+        self.prog: Progress | None = None
+        self.tasks: dict[str, int] = {}
+
+    def update(self, name: str, done: int, total: int | None) -> None:
+        if self.prog is None:
+            self.prog = Progress(
+                TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(),
+                console=err, transient=False,
+            )
+            self.prog.start()
+        if name not in self.tasks:
+            self.tasks[name] = self.prog.add_task(name, total=total)
+        self.prog.update(self.tasks[name], completed=done, total=total)
+
+    def __enter__(self) -> "_LazyProgress":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.prog is not None:
+            self.prog.stop()
+
+
+@app.command()
+@user_errors
+def acquire(
+    output: Path = typer.Option(..., "-o", "--output", help="Store to write (a directory, e.g. doll.srf)."),
+    scene: str = typer.Option("doll", "--scene", help="Builtin scene: doll, materials or bunny."),
+    preset: str = typer.Option("demo", "--preset", help="Rig and settings preset: tiny, demo or doll."),
+    rig: Optional[Path] = typer.Option(None, "--rig", help="Rig JSON replacing the preset's rig (see docs/rig.md)."),
+    keep_raw: bool = typer.Option(False, "--keep-raw", help="Also store the raw float16 images."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store or partial acquisition."),
+):
+    """Render a builtin scene in the virtual light stage into a new SRF store (resumable)."""
+    from srf.acquire import acquire as run
+    from srf.rig import Rig, get_preset
+
+    get_preset(preset)
+    the_rig = Rig.from_json(rig) if rig is not None else None
+    with _LazyProgress() as prog:
+
+        def cb(done: int, total: int) -> None:
+            prog.update(f"acquire {scene}/{preset}", done, total)
+
+        res = run(output, scene=scene, preset=preset, rig=the_rig, keep_raw=keep_raw,
+                  overwrite=overwrite, progress=cb)
+    rate = ""
+    if res.seconds > 0 and res.rays:
+        rate = f", {res.rays / res.seconds / 1e6:.1f} Mrays/s"
+    out.print(f"acquired {res.views_rendered} views{' (resumed)' if res.resumed else ''} "
+              f"in {res.seconds:.1f} s{rate} -> {res.path}", highlight=False)
+
+
+@app.command()
+@user_errors
+def build(
+    store: str = typer.Argument(..., help="SRF store to build."),
+    force: bool = typer.Option(False, "--force", help="Rebuild stages already complete."),
+    no_eval: bool = typer.Option(False, "--no-eval", help="Skip measuring the hull against the true mesh."),
+):
+    """Build the impostor (visual hull surfels with visibility) and the codes of a store."""
+    from srf.build import build as run
+
+    with _LazyProgress() as prog:
+        cb = prog.update
+
+        res = run(store, force=force, progress=cb, evaluate=not no_eval)
+    if res.stages_run:
+        out.print("built " + ", ".join(f"{s} ({res.seconds[s]:.1f} s)" for s in res.stages_run),
+                  highlight=False)
+    else:
+        out.print("nothing to build: every stage is complete", highlight=False)
+
+
+@app.command()
+@user_errors
+def info(
+    store: str = typer.Argument(..., help="SRF store."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    verify: bool = typer.Option(True, "--verify/--no-verify", help="Read every chunk to check its checksum."),
+):
+    """Describe a store: shape, stages, size, compression, impostor quality."""
+    from srf.build import store_info
+    from srf.store import SrfStore
+
+    s = SrfStore.open(store, require=("acquire",))
+    if verify:
+        s.verify()
+    d = store_info(s)
+    if as_json:
+        print(json.dumps(d, indent=1))
+        return
+    t = Table(show_header=False, box=None)
+    for k, v in d.items():
+        if isinstance(v, float):
+            v = f"{v:.4g}"
+        t.add_row(k, str(v))
+    out.print(t)
+
+
+@app.command()
+@user_errors
+def sheet(
+    store: str = typer.Argument(..., help="SRF store."),
+    output: Path = typer.Option(..., "-o", "--output", help="PNG to write."),
+    views: int = typer.Option(4, "--views", min=1, max=64),
+    lights: int = typer.Option(6, "--lights", min=1, max=64),
+):
+    """Write a tone-mapped contact sheet of reflectance images (decoded) and masks."""
+    from srf.store import SrfStore
+    from srf.viz import contact_sheet, write_png
+
+    s = SrfStore.open(store, require=("acquire", "codes"))
+    img = contact_sheet(s, views=views, lights=min(lights, s.n_lights))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    write_png(output, img)
+    out.print(f"wrote {output}", highlight=False)
+
+
+@app.command("rig")
+@user_errors
+def rig_cmd(
+    output: Path = typer.Option(..., "-o", "--output", help="Rig JSON to write."),
+    preset: str = typer.Option("demo", "--preset"),
+):
+    """Export a preset's rig as JSON (edit it to describe your own scanner)."""
+    from srf.rig import get_preset
+
+    get_preset(preset).rig().to_json(output)
+    out.print(f"wrote {output}", highlight=False)
+
+
+@app.command()
+def scenes():
+    """List the builtin scenes and presets."""
+    from srf.capture.scenes import SCENES
+    from srf.rig import PRESETS
+
+    out.print("scenes:  " + ", ".join(SCENES))
+    for name, p in PRESETS.items():
+        r = p.turntable
+        V = len(r.camera_elevations_deg) * r.steps
+        L = len(r.light_elevations_deg) * r.light_rotations
+        out.print(f"preset {name}: {V} views x {L} lights x {r.width}x{r.height}", highlight=False)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,524 @@
+"""Calibrated acquisition rig: pinhole cameras and directional lights (DESIGN section 3).
+
+Conventions
+-----------
+World = acquisition frame, right-handed, +Z up (the turntable axis), object at the origin.
+Cameras follow OpenCV: camera x right, y down, z forward; ``x_cam = R X + t``;
+``K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``; pixel (row i, col j) has its center at continuous
+image coordinates ``(x, y) = (j + 0.5, i + 0.5)``.
+Acquisition lights are unit vectors pointing from the object toward the light, stored per view
+``(V, L, 3)`` (a shared set is the same rows repeated), with an RGB intensity ``(V, L, 3)``.
+
+The rig JSON format (``Rig.to_json`` / ``Rig.from_json``) is documented in ``docs/rig.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from srf.errors import RigError
+
+RIG_FORMAT = 1
+
+
+# --------------------------------------------------------------------------------------------
+# Camera
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Camera:
+    """One OpenCV pinhole camera.
+
+    K (3, 3) f8 intrinsics; R (3, 3) f8 world-to-camera rotation; t (3,) f8 translation;
+    width, height in pixels.
+    """
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    width: int
+    height: int
+
+    @property
+    def center(self) -> np.ndarray:
+        """Camera center in world coordinates, (3,) f8: ``C = -R^T t``."""
+        return -self.R.T @ self.t
+
+    @property
+    def forward(self) -> np.ndarray:
+        """Optical axis (camera +z) in world coordinates, (3,) f8."""
+        return self.R[2].copy()
+
+    def world_to_camera(self, X: np.ndarray) -> np.ndarray:
+        """(N, 3) world points -> (N, 3) camera-frame points."""
+        return np.asarray(X, np.float64) @ self.R.T + self.t
+
+    def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project world points.
+
+        Returns ``xy`` (N, 2) f8 continuous image coordinates (x = column + 0.5 at a pixel
+        center) and ``z`` (N,) f8 depth along the optical axis (<= 0 means behind the camera).
+        """
+        Xc = self.world_to_camera(X)
+        z = Xc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = self.K[0, 0] * Xc[:, 0] / z + self.K[0, 1] * Xc[:, 1] / z + self.K[0, 2]
+            y = self.K[1, 1] * Xc[:, 1] / z + self.K[1, 2]
+        return np.stack([x, y], axis=1), z
+
+    def pixel_rays(self, spp: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """World-space rays through an ``spp x spp`` stratified grid inside every pixel.
+
+        Returns ``origins`` (H, W, S, 3) f8 (all the camera center) and unit ``directions``
+        (H, W, S, 3) f8 with S = spp * spp; sample s = a * spp + b sits at
+        ``(j + (b + 0.5) / spp, i + (a + 0.5) / spp)``. With spp = 1 that is the pixel center.
+        """
+        off = (np.arange(spp) + 0.5) / spp
+        oy, ox = np.meshgrid(off, off, indexing="ij")
+        ox, oy = ox.ravel(), oy.ravel()
+        jj, ii = np.meshgrid(np.arange(self.width), np.arange(self.height), indexing="xy")
+        x = jj[:, :, None] + ox[None, None, :]
+        y = ii[:, :, None] + oy[None, None, :]
+        return self.rays_through(x, y)
+
+    def rays_through(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rays through continuous image coordinates ``x, y`` (any equal shapes S).
+
+        Returns origins (S..., 3) and unit directions (S..., 3), world frame, f8.
+        """
+        Kinv = np.linalg.inv(self.K)
+        pix = np.stack([x, y, np.ones_like(x, dtype=np.float64)], axis=-1)
+        d_cam = pix @ Kinv.T
+        d = d_cam @ self.R  # R^T d_cam, row-wise
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        o = np.broadcast_to(self.center, d.shape).copy()
+        return o, d
+
+    @staticmethod
+    def look_at(
+        eye,
+        target=(0.0, 0.0, 0.0),
+        up=(0.0, 0.0, 1.0),
+        fov_deg: float = 32.0,
+        width: int = 128,
+        height: int = 128,
+    ) -> "Camera":
+        """A camera at ``eye`` looking at ``target`` with horizontal field of view ``fov_deg``.
+
+        ``up`` only disambiguates the roll; it must not be parallel to the viewing direction.
+        """
+        eye = np.asarray(eye, np.float64)
+        target = np.asarray(target, np.float64)
+        up = np.asarray(up, np.float64)
+        f = target - eye
+        dist = np.linalg.norm(f)
+        if not np.isfinite(dist) or dist <= 0:
+            raise RigError("camera eye and target coincide")
+        f /= dist
+        r = np.cross(f, up)
+        if np.linalg.norm(r) < 1e-9:
+            # looking straight along the up axis: choose any perpendicular right vector
+            r = np.cross(f, np.array([0.0, 1.0, 0.0]) if abs(f[1]) < 0.9 else np.array([1.0, 0, 0]))
+        r /= np.linalg.norm(r)
+        d = np.cross(f, r)  # camera y (down)
+        R = np.stack([r, d, f])
+        t = -R @ eye
+        if not (0.0 < fov_deg < 179.0):
+            raise RigError(f"field of view must be in (0, 179) degrees, got {fov_deg}")
+        fx = 0.5 * width / math.tan(math.radians(fov_deg) / 2)
+        K = np.array([[fx, 0.0, width / 2], [0.0, fx, height / 2], [0.0, 0.0, 1.0]])
+        return Camera(K=K, R=R, t=t, width=int(width), height=int(height))
+
+    @staticmethod
+    def orbit(
+        azimuth_deg: float,
+        elevation_deg: float,
+        distance: float,
+        fov_deg: float = 32.0,
+        width: int = 128,
+        height: int = 128,
+        target=(0.0, 0.0, 0.0),
+    ) -> "Camera":
+        """Camera on a sphere around ``target``: azimuth about +Z from +X, elevation above XY."""
+        eye = np.asarray(target, np.float64) + distance * direction_from_angles(
+            azimuth_deg, elevation_deg
+        )
+        return Camera.look_at(eye, target, fov_deg=fov_deg, width=width, height=height)
+
+
+def direction_from_angles(azimuth_deg, elevation_deg) -> np.ndarray:
+    """Unit vector(s) for azimuth (about +Z, from +X toward +Y) and elevation (above XY), degrees.
+
+    Scalars give (3,); arrays of shape S give (S..., 3). f8.
+    """
+    az = np.radians(np.asarray(azimuth_deg, np.float64))
+    el = np.radians(np.asarray(elevation_deg, np.float64))
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
+# Rig
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Rig:
+    """All acquisition cameras and lights.
+
+    K (V, 3, 3) f8, R (V, 3, 3) f8, t (V, 3) f8, size (V, 2) i4 as (width, height),
+    light_dir (V, L, 3) f8 unit vectors toward the lights (world frame), light_rgb (V, L, 3) f8.
+    ``meta`` carries free-form provenance (the turntable description of a preset, say).
+    """
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    size: np.ndarray
+    light_dir: np.ndarray
+    light_rgb: np.ndarray
+    name: str = "custom"
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.K = np.asarray(self.K, np.float64)
+        self.R = np.asarray(self.R, np.float64)
+        self.t = np.asarray(self.t, np.float64)
+        self.size = np.asarray(self.size, np.int32)
+        self.light_dir = np.asarray(self.light_dir, np.float64)
+        self.light_rgb = np.asarray(self.light_rgb, np.float64)
+        self.validate()
+
+    # -- shape ------------------------------------------------------------------------------
+    @property
+    def n_views(self) -> int:
+        return int(self.K.shape[0])
+
+    @property
+    def n_lights(self) -> int:
+        return int(self.light_dir.shape[1])
+
+    @property
+    def width(self) -> int:
+        """Common image width (all presets use one size; validate() requires it)."""
+        return int(self.size[0, 0])
+
+    @property
+    def height(self) -> int:
+        return int(self.size[0, 1])
+
+    @property
+    def centers(self) -> np.ndarray:
+        """Camera centers (V, 3) f8."""
+        return -np.einsum("vji,vj->vi", self.R, self.t)
+
+    @property
+    def shared_lights(self) -> bool:
+        """True when every view has the same light directions and colors."""
+        return bool(
+            np.array_equal(self.light_dir, np.broadcast_to(self.light_dir[:1], self.light_dir.shape))
+            and np.array_equal(
+                self.light_rgb, np.broadcast_to(self.light_rgb[:1], self.light_rgb.shape)
+            )
+        )
+
+    def camera(self, v: int) -> Camera:
+        if not 0 <= v < self.n_views:
+            raise RigError(f"camera index {v} out of range 0..{self.n_views - 1}")
+        w, h = (int(s) for s in self.size[v])
+        return Camera(K=self.K[v].copy(), R=self.R[v].copy(), t=self.t[v].copy(), width=w, height=h)
+
+    def cameras(self) -> list[Camera]:
+        return [self.camera(v) for v in range(self.n_views)]
+
+    # -- validation -------------------------------------------------------------------------
+    def validate(self) -> None:
+        """Raise :class:`RigError` naming the first problem found."""
+        V = self.K.shape[0] if self.K.ndim == 3 else -1
+        if V < 1 or self.K.shape != (V, 3, 3):
+            raise RigError(f"rig K must have shape (V, 3, 3), got {self.K.shape}")
+        for name, arr, shape in (
+            ("R", self.R, (V, 3, 3)),
+            ("t", self.t, (V, 3)),
+            ("size", self.size, (V, 2)),
+        ):
+            if arr.shape != shape:
+                raise RigError(f"rig {name} must have shape {shape}, got {arr.shape}")
+        if self.light_dir.ndim != 3 or self.light_dir.shape[0] != V or self.light_dir.shape[2] != 3:
+            raise RigError(f"rig light_dir must have shape ({V}, L, 3), got {self.light_dir.shape}")
+        if self.light_dir.shape[1] < 1:
+            raise RigError("rig has no lights")
+        if self.light_rgb.shape != self.light_dir.shape:
+            raise RigError(
+                f"rig light_rgb must have shape {self.light_dir.shape}, got {self.light_rgb.shape}"
+            )
+        for name, arr in (("K", self.K), ("R", self.R), ("t", self.t), ("light_dir", self.light_dir),
+                          ("light_rgb", self.light_rgb)):
+            if not np.all(np.isfinite(arr)):
+                raise RigError(f"rig {name} contains non-finite values")
+        # intrinsics
+        fx, fy = self.K[:, 0, 0], self.K[:, 1, 1]
+        bad = np.flatnonzero((fx <= 0) | (fy <= 0))
+        if bad.size:
+            raise RigError(
+                f"camera {bad[0]}: focal length must be positive, got fx={fx[bad[0]]:g}, fy={fy[bad[0]]:g}"
+            )
+        if np.any(np.abs(self.K[:, 1, 0]) > 0) or np.any(self.K[:, 2] != np.array([0.0, 0.0, 1.0])):
+            raise RigError("camera K must be upper triangular with last row [0, 0, 1]")
+        if np.any(self.size <= 0):
+            raise RigError("camera image sizes must be positive")
+        if not np.all(self.size == self.size[0]):
+            raise RigError("all cameras must share one image size")
+        # extrinsics: orthonormal rotations, det +1
+        err = np.abs(np.einsum("vij,vkj->vik", self.R, self.R) - np.eye(3)).max(axis=(1, 2))
+        bad = np.flatnonzero(err > 1e-6)
+        if bad.size:
+            raise RigError(
+                f"camera {bad[0]}: rotation R is not orthonormal (|R R^T - I| = {err[bad[0]]:.3g})"
+            )
+        det = np.linalg.det(self.R)
+        bad = np.flatnonzero(det < 0)
+        if bad.size:
+            raise RigError(f"camera {bad[0]}: rotation R has determinant {det[bad[0]]:.3g} (a reflection)")
+        nrm = np.linalg.norm(self.light_dir, axis=-1)
+        if np.any(np.abs(nrm - 1) > 1e-6):
+            raise RigError("light directions must be unit vectors")
+        if np.any(self.light_rgb < 0):
+            raise RigError("light intensities must be non-negative")
+
+    # -- turntable presets ------------------------------------------------------------------
+    @staticmethod
+    def turntable(spec: "TurntableSpec") -> "Rig":
+        """A rig of a turntable scanner: an arc of cameras at ``camera_elevations_deg`` times
+        ``steps`` turntable positions (cameras turn about +Z around the object), and one light
+        set shared by all views: an arc of lights at ``light_elevations_deg`` times
+        ``light_rotations`` rotations of that arc.
+        """
+        spec.check()
+        Ks, Rs, ts = [], [], []
+        for s in range(spec.steps):
+            az = spec.azimuth0_deg + 360.0 * s / spec.steps
+            for el in spec.camera_elevations_deg:
+                cam = Camera.orbit(az, el, spec.distance, spec.fov_deg, spec.width, spec.height)
+                Ks.append(cam.K)
+                Rs.append(cam.R)
+                ts.append(cam.t)
+        V = len(Ks)
+        dirs = []
+        for r in range(spec.light_rotations):
+            az = spec.light_azimuth0_deg + 360.0 * r / spec.light_rotations
+            for el in spec.light_elevations_deg:
+                dirs.append(direction_from_angles(az, el))
+        dirs = np.asarray(dirs)
+        L = len(dirs)
+        return Rig(
+            K=np.asarray(Ks),
+            R=np.asarray(Rs),
+            t=np.asarray(ts),
+            size=np.tile([spec.width, spec.height], (V, 1)),
+            light_dir=np.broadcast_to(dirs, (V, L, 3)).copy(),
+            light_rgb=np.ones((V, L, 3)),
+            name=spec.name,
+            meta={"turntable": spec.to_dict()},
+        )
+
+    # -- JSON -------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"srf_rig": RIG_FORMAT, "name": self.name}
+        d["cameras"] = [
+            {
+                "K": self.K[v].tolist(),
+                "R": self.R[v].tolist(),
+                "t": self.t[v].tolist(),
+                "width": int(self.size[v, 0]),
+                "height": int(self.size[v, 1]),
+            }
+            for v in range(self.n_views)
+        ]
+        if self.shared_lights:
+            d["lights"] = {
+                "directions": self.light_dir[0].tolist(),
+                "rgb": self.light_rgb[0].tolist(),
+            }
+        else:
+            d["lights"] = {
+                "per_view": [
+                    {"directions": self.light_dir[v].tolist(), "rgb": self.light_rgb[v].tolist()}
+                    for v in range(self.n_views)
+                ]
+            }
+        if self.meta:
+            d["meta"] = self.meta
+        return d
+
+    def to_json(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=1))
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> "Rig":
+        if not isinstance(d, dict):
+            raise RigError("rig JSON must be an object")
+        fmt = d.get("srf_rig")
+        if fmt != RIG_FORMAT:
+            raise RigError(f"rig JSON: unsupported or missing 'srf_rig' format {fmt!r} (expected {RIG_FORMAT})")
+        if "turntable" in d:
+            try:
+                spec = TurntableSpec(**d["turntable"])
+            except TypeError as e:
+                raise RigError(f"rig JSON 'turntable': {e}") from None
+            return Rig.turntable(spec)
+        try:
+            cams = d["cameras"]
+            K = np.array([c["K"] for c in cams], np.float64)
+            R = np.array([c["R"] for c in cams], np.float64)
+            t = np.array([c["t"] for c in cams], np.float64)
+            size = np.array([[c["width"], c["height"]] for c in cams], np.int64)
+            lights = d["lights"]
+            if "per_view" in lights:
+                ld = np.array([pv["directions"] for pv in lights["per_view"]], np.float64)
+                lr = np.array([pv.get("rgb", np.ones_like(pv["directions"])) for pv in lights["per_view"]], np.float64)
+            else:
+                dirs = np.array(lights["directions"], np.float64)
+                rgb = np.array(lights.get("rgb", np.ones_like(dirs)), np.float64)
+                ld = np.broadcast_to(dirs, (len(cams),) + dirs.shape).copy()
+                lr = np.broadcast_to(rgb, (len(cams),) + rgb.shape).copy()
+        except KeyError as e:
+            raise RigError(f"rig JSON: missing key {e}") from None
+        except (TypeError, ValueError) as e:
+            raise RigError(f"rig JSON: malformed arrays ({e})") from None
+        if K.ndim != 3 or len(cams) == 0:
+            raise RigError("rig JSON: 'cameras' must be a non-empty list of cameras")
+        return Rig(K=K, R=R, t=t, size=size, light_dir=ld, light_rgb=lr,
+                   name=str(d.get("name", "custom")), meta=dict(d.get("meta", {})))
+
+    @staticmethod
+    def from_json(path: str | Path) -> "Rig":
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as e:
+            raise RigError(f"cannot read rig file {p}: {e.strerror}") from None
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise RigError(f"rig file {p} is not valid JSON (line {e.lineno}: {e.msg})") from None
+        return Rig.from_dict(d)
+
+
+# --------------------------------------------------------------------------------------------
+# Presets
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TurntableSpec:
+    """Parametric turntable scanner (all angles in degrees)."""
+
+    name: str = "custom"
+    camera_elevations_deg: tuple[float, ...] = (0.0, 30.0, 60.0)
+    steps: int = 8
+    distance: float = 4.0
+    fov_deg: float = 32.0
+    width: int = 64
+    height: int = 64
+    azimuth0_deg: float = 0.0
+    light_elevations_deg: tuple[float, ...] = (-10.0, 30.0, 65.0)
+    light_rotations: int = 4
+    light_azimuth0_deg: float = 15.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "camera_elevations_deg", tuple(float(e) for e in self.camera_elevations_deg))
+        object.__setattr__(self, "light_elevations_deg", tuple(float(e) for e in self.light_elevations_deg))
+
+    def check(self) -> None:
+        if self.steps < 1 or self.light_rotations < 1:
+            raise RigError("turntable steps and light rotations must be at least 1")
+        if not self.camera_elevations_deg or not self.light_elevations_deg:
+            raise RigError("turntable needs at least one camera and one light elevation")
+        if any(abs(e) >= 90 for e in self.camera_elevations_deg):
+            raise RigError("camera elevations must lie strictly between -90 and 90 degrees")
+        if any(abs(e) > 90 for e in self.light_elevations_deg):
+            raise RigError("light elevations must lie in [-90, 90] degrees")
+        if self.distance <= 1.0:
+            raise RigError("camera distance must exceed 1 (the scene's bounding sphere)")
+        if self.width < 8 or self.height < 8:
+            raise RigError("image size must be at least 8 x 8")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "camera_elevations_deg": list(self.camera_elevations_deg),
+            "steps": self.steps,
+            "distance": self.distance,
+            "fov_deg": self.fov_deg,
+            "width": self.width,
+            "height": self.height,
+            "azimuth0_deg": self.azimuth0_deg,
+            "light_elevations_deg": list(self.light_elevations_deg),
+            "light_rotations": self.light_rotations,
+            "light_azimuth0_deg": self.light_azimuth0_deg,
+        }
+
+
+@dataclass(frozen=True)
+class Preset:
+    """An acquisition preset: the rig and the settings of acquisition and build.
+
+    spp: stratified samples per pixel side (spp x spp rays; anti-aliased masks and images).
+    hull_resolution: voxels along the longest side of the carving grid.
+    surfel_spacing_px: surfel spacing h in acquisition pixels at the object's distance.
+    tile: pixel tile side of store chunks and of the codec's blocks.
+    """
+
+    name: str
+    turntable: TurntableSpec
+    spp: int
+    hull_resolution: int
+    surfel_spacing_px: float
+    tile: int
+
+    def rig(self) -> Rig:
+        return Rig.turntable(self.turntable)
+
+
+PRESETS: dict[str, Preset] = {
+    "tiny": Preset(
+        "tiny",
+        TurntableSpec(
+            name="tiny", camera_elevations_deg=(-5.0, 25.0, 55.0), steps=8, width=64, height=64,
+            light_elevations_deg=(-15.0, 25.0, 65.0), light_rotations=4,
+        ),
+        spp=2, hull_resolution=64, surfel_spacing_px=1.5, tile=16,
+    ),
+    "demo": Preset(
+        "demo",
+        TurntableSpec(
+            name="demo", camera_elevations_deg=(-10.0, 10.0, 30.0, 50.0, 70.0), steps=30,
+            width=128, height=128,
+            light_elevations_deg=(-15.0, 20.0, 55.0), light_rotations=10,
+        ),
+        spp=2, hull_resolution=128, surfel_spacing_px=1.0, tile=16,
+    ),
+    "doll": Preset(
+        "doll",
+        TurntableSpec(
+            name="doll", camera_elevations_deg=(-15.0, 0.0, 15.0, 35.0, 55.0, 75.0), steps=72,
+            width=512, height=512,
+            light_elevations_deg=(-20.0, 10.0, 40.0, 70.0), light_rotations=15,
+        ),
+        spp=2, hull_resolution=256, surfel_spacing_px=1.0, tile=32,
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise RigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None

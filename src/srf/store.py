@@ -1,0 +1,453 @@
+"""The SRF store: one zarr v3 group holding a whole surface reflectance field (DESIGN section 4).
+
+Layout (V views, L lights, H x W images, T pixel tile, K code components, N surfels)::
+
+    attrs   srf_format, created_by, created, scene, preset, settings, bounds, stages, provenance
+    rig/K (V,3,3) f8   rig/R (V,3,3) f8   rig/t (V,3) f8   rig/size (V,2) i4 (width, height)
+    rig/light_dir (V,L,3) f8   rig/light_rgb (V,L,3) f8
+    masks   (V,H,W) f2                       coverage in [0,1], one chunk per view
+    images  (V,L,H,W,3) f2                   optional raw reflectance; chunk (1,L,T,T,3), shard a view
+    codes/coef  (V,H,W,3,K)                  per-(pixel, channel) coefficients; chunk (1,T,T,3,K)
+    codes/basis (V,H/T,W/T,K,L)              per-tile bases over lights (scales folded in)
+    codes/rank  (V,H/T,W/T) u1               components kept per tile
+    codes/psnr_db, codes/raw_bytes, codes/code_bytes (V,)    per-view codec statistics
+    progress/acquired (V,) u1                1 once every array of that view is written
+    impostor/p0 u0 v0 r0 (N,3) f4   impostor/vis (N, ceil(V/8)) u1
+    impostor/hull_vertices (Nv,3) f4   impostor/hull_faces (F,3) i4
+
+Every chunk is zstd-compressed and carries a crc32c checksum, so corruption is detected on read.
+``attrs["stages"]`` records which stages are complete; opening validates the format version, the
+arrays each complete stage promises, their shapes and dtypes, and raises :class:`StoreError`
+naming the first problem.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
+
+from srf import __version__
+from srf.errors import StoreError
+from srf.rig import Rig
+
+SRF_FORMAT = 1
+
+_COMPRESSORS = (ZstdCodec(level=3), Crc32cCodec())
+
+RIG_ARRAYS = ("K", "R", "t", "size", "light_dir", "light_rgb")
+IMPOSTOR_ARRAYS = ("p0", "u0", "v0", "r0", "vis", "hull_vertices", "hull_faces")
+CODE_ARRAYS = ("coef", "basis", "rank", "psnr_db", "raw_bytes", "code_bytes")
+
+
+def _is_url(path: str | os.PathLike) -> bool:
+    return "://" in str(path)
+
+
+def dir_bytes(path: str | os.PathLike) -> int:
+    """Total size in bytes of the files below ``path`` (0 for URLs)."""
+    if _is_url(path):
+        return 0
+    total = 0
+    for root, _dirs, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.path.getsize(os.path.join(root, f))
+            except OSError:
+                pass
+    return total
+
+
+class SrfStore:
+    """A handle on an SRF store. Construct with :meth:`create` or :meth:`open`.
+
+    Thin facade: it validates, caches the rig, and delegates array access to zarr.
+    """
+
+    def __init__(self, path: str | os.PathLike, group: zarr.Group, writable: bool):
+        self.path = str(path)
+        self.group = group
+        self.writable = writable
+        self._rig: Rig | None = None
+
+    # ---------------------------------------------------------------- creation / opening
+    @classmethod
+    def create(
+        cls,
+        path: str | os.PathLike,
+        rig: Rig,
+        *,
+        scene: dict[str, Any],
+        preset: str | None,
+        settings: dict[str, Any],
+        keep_raw: bool,
+        tile: int,
+    ) -> "SrfStore":
+        """Create an empty store for ``rig`` at ``path`` (which must not exist)."""
+        if Path(path).exists():
+            raise StoreError(f"{path} already exists")
+        V, L, W, H = rig.n_views, rig.n_lights, rig.width, rig.height
+        if H % tile or W % tile:
+            raise StoreError(f"image size {W}x{H} is not a multiple of the tile size {tile}")
+        g = zarr.open_group(str(path), mode="w-")
+        g.attrs.update(
+            {
+                "srf_format": SRF_FORMAT,
+                "created_by": f"srf {__version__}",
+                "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                "scene": scene,
+                "preset": preset,
+                "settings": {**settings, "tile": tile, "keep_raw": keep_raw},
+                "bounds": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]],
+                "stages": {},
+                "provenance": "virtual light stage" if scene.get("builtin") else "imported",
+            }
+        )
+        rg = g.create_group("rig")
+        for name in RIG_ARRAYS:
+            a = getattr(rig, name)
+            arr = rg.create_array(name, shape=a.shape, dtype=a.dtype, chunks=a.shape,
+                                  compressors=_COMPRESSORS)
+            arr[...] = a
+        rg.attrs.update({"name": rig.name, "meta": rig.meta})
+        g.create_array("masks", shape=(V, H, W), dtype="f2", chunks=(1, H, W),
+                       compressors=_COMPRESSORS, fill_value=0)
+        if keep_raw:
+            g.create_array("images", shape=(V, L, H, W, 3), dtype="f2",
+                           chunks=(1, L, tile, tile, 3), shards=(1, L, H, W, 3),
+                           compressors=_COMPRESSORS, fill_value=0)
+        pg = g.create_group("progress")
+        pg.create_array("acquired", shape=(V,), dtype="u1", chunks=(V,), fill_value=0,
+                        compressors=_COMPRESSORS)
+        return cls(path, g, writable=True)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, mode: str = "r",
+             require: tuple[str, ...] = ("acquire",)) -> "SrfStore":
+        """Open and validate a store. ``require`` names the stages that must be complete."""
+        spath = str(path)
+        if not _is_url(spath):
+            p = Path(spath)
+            if not p.exists():
+                raise StoreError(f"{spath}: no such store")
+            if not (p / "zarr.json").is_file():
+                raise StoreError(f"{spath} is not an SRF store (no zarr.json)")
+        try:
+            g = zarr.open_group(spath, mode=mode)
+        except Exception as e:  # zarr raises many types for a foreign or broken group
+            raise StoreError(f"{spath} is not an SRF store ({type(e).__name__}: {e})") from None
+        store = cls(spath, g, writable=(mode != "r"))
+        store.validate(require=require)
+        return store
+
+    # ---------------------------------------------------------------- validation
+    def validate(self, require: tuple[str, ...] = ("acquire",)) -> None:
+        """Check format, arrays, shapes and dtypes; raise StoreError naming what is wrong."""
+        a = self.group.attrs
+        fmt = a.get("srf_format")
+        if fmt is None:
+            raise StoreError(f"{self.path} is not an SRF store (no srf_format attribute)")
+        if fmt != SRF_FORMAT:
+            raise StoreError(
+                f"{self.path}: unsupported srf_format {fmt!r} (this srf reads format {SRF_FORMAT})"
+            )
+        for name in RIG_ARRAYS:
+            self._require_array(f"rig/{name}")
+        try:
+            rig = self.rig
+        except Exception as e:
+            raise StoreError(f"{self.path}: invalid rig: {e}") from None
+        V, L, H, W = rig.n_views, rig.n_lights, rig.height, rig.width
+        self._check("masks", (V, H, W), ("float16",))
+        self._check("progress/acquired", (V,), ("uint8",))
+        if self.has("images"):
+            self._check("images", (V, L, H, W, 3), ("float16",))
+        stages = a.get("stages", {})
+        if stages.get("codes", {}).get("complete"):
+            K = self.code_components
+            tile = self.tile
+            self._check("codes/coef", (V, H, W, 3, K), ("int8", "int16", "float16"))
+            self._check("codes/basis", (V, H // tile, W // tile, K, L), ("float16", "float32"))
+            self._check("codes/rank", (V, H // tile, W // tile), ("uint8",))
+            for n in ("psnr_db", "raw_bytes", "code_bytes"):
+                self._check(f"codes/{n}", (V,), None)
+        if stages.get("impostor", {}).get("complete"):
+            n = self._require_array("impostor/p0").shape[0]
+            for name in ("p0", "u0", "v0", "r0"):
+                self._check(f"impostor/{name}", (n, 3), ("float32",))
+            self._check("impostor/vis", (n, (V + 7) // 8), ("uint8",))
+            self._require_array("impostor/hull_vertices")
+            self._require_array("impostor/hull_faces")
+        for st in require:
+            if not stages.get(st, {}).get("complete"):
+                if st == "acquire":
+                    done = int(np.count_nonzero(self.group["progress/acquired"][...]))
+                    raise StoreError(
+                        f"{self.path}: incomplete store, acquisition finished {done}/{V} views "
+                        "(rerun the same `srf acquire` command to resume)"
+                    )
+                raise StoreError(f"{self.path}: stage '{st}' is not complete (run `srf build`)")
+
+    def _require_array(self, name: str):
+        try:
+            arr = self.group[name]
+        except KeyError:
+            raise StoreError(f"{self.path}: missing array '{name}'") from None
+        except Exception as e:
+            raise StoreError(f"{self.path}: cannot read array '{name}' ({e})") from None
+        if not isinstance(arr, zarr.Array):
+            raise StoreError(f"{self.path}: '{name}' is not an array")
+        return arr
+
+    def _check(self, name: str, shape: tuple[int, ...], dtypes: tuple[str, ...] | None) -> None:
+        arr = self._require_array(name)
+        if tuple(arr.shape) != tuple(shape):
+            raise StoreError(f"{self.path}: array '{name}' has shape {tuple(arr.shape)}, expected {tuple(shape)}")
+        if dtypes is not None and str(arr.dtype) not in dtypes:
+            raise StoreError(f"{self.path}: array '{name}' has dtype {arr.dtype}, expected {' or '.join(dtypes)}")
+
+    def has(self, name: str) -> bool:
+        try:
+            self.group[name]
+            return True
+        except KeyError:
+            return False
+
+    def verify(self, progress=None) -> None:
+        """Read every chunk of every array, so checksums are checked; StoreError on corruption."""
+        names: list[str] = []
+
+        def walk(g: zarr.Group, prefix: str) -> None:
+            for k, v in g.members():
+                full = f"{prefix}{k}"
+                if isinstance(v, zarr.Group):
+                    walk(v, full + "/")
+                else:
+                    names.append(full)
+
+        walk(self.group, "")
+        for name in names:
+            arr = self.group[name]
+            n0 = arr.shape[0] if arr.ndim else 1
+            step = max(1, arr.chunks[0] if arr.ndim else 1)
+            for s in range(0, n0, step):
+                try:
+                    _ = arr[s:s + step] if arr.ndim else arr[...]
+                except Exception as e:
+                    raise StoreError(f"{self.path}: corrupted chunk in '{name}' near index {s} ({e})") from None
+                if progress is not None:
+                    progress(name, s, n0)
+
+    # ---------------------------------------------------------------- attributes
+    @property
+    def attrs(self) -> dict[str, Any]:
+        return dict(self.group.attrs)
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        return dict(self.group.attrs.get("settings", {}))
+
+    @property
+    def tile(self) -> int:
+        return int(self.settings["tile"])
+
+    @property
+    def code_components(self) -> int:
+        return int(self.group.attrs.get("stages", {}).get("codes", {}).get("k_max",
+                   self.settings.get("k_max", 0)))
+
+    def stage(self, name: str) -> dict[str, Any] | None:
+        return self.group.attrs.get("stages", {}).get(name)
+
+    def set_stage(self, name: str, info: dict[str, Any]) -> None:
+        stages = dict(self.group.attrs.get("stages", {}))
+        stages[name] = info
+        self.group.attrs["stages"] = stages
+
+    def clear_stage(self, name: str) -> None:
+        stages = dict(self.group.attrs.get("stages", {}))
+        stages.pop(name, None)
+        self.group.attrs["stages"] = stages
+
+    # ---------------------------------------------------------------- rig and shape
+    @property
+    def rig(self) -> Rig:
+        if self._rig is None:
+            rg = self.group["rig"]
+            arrs = {n: np.asarray(rg[n][...]) for n in RIG_ARRAYS}
+            self._rig = Rig(**arrs, name=str(rg.attrs.get("name", "custom")),
+                            meta=dict(rg.attrs.get("meta", {})))
+        return self._rig
+
+    @property
+    def n_views(self) -> int:
+        return self.rig.n_views
+
+    @property
+    def n_lights(self) -> int:
+        return self.rig.n_lights
+
+    @property
+    def height(self) -> int:
+        return self.rig.height
+
+    @property
+    def width(self) -> int:
+        return self.rig.width
+
+    # ---------------------------------------------------------------- per-view data
+    def views_done(self) -> np.ndarray:
+        """(V,) bool: views whose arrays are completely written."""
+        return np.asarray(self.group["progress/acquired"][...]) > 0
+
+    def masks(self) -> np.ndarray:
+        """(V, H, W) float32 coverage."""
+        return np.asarray(self.group["masks"][...], np.float32)
+
+    def mask(self, v: int) -> np.ndarray:
+        return np.asarray(self.group["masks"][v], np.float32)
+
+    def images(self, v: int) -> np.ndarray:
+        """(L, H, W, 3) float32 raw reflectance images of view v (only with keep_raw)."""
+        if not self.has("images"):
+            raise StoreError(f"{self.path}: store keeps no raw images (acquired without --keep-raw)")
+        return np.asarray(self.group["images"][v], np.float32)
+
+    def _ensure_code_arrays(self, code) -> None:
+        if self.has("codes/coef"):
+            return
+        V, L, H, W, T = self.n_views, self.n_lights, self.height, self.width, self.tile
+        K = int(code.coef.shape[-1])
+        cg = self.group.require_group("codes")
+        cg.create_array("coef", shape=(V, H, W, 3, K), dtype=code.coef.dtype,
+                        chunks=(1, T, T, 3, K), shards=(1, H, W, 3, K),
+                        compressors=_COMPRESSORS, fill_value=0)
+        cg.create_array("basis", shape=(V, H // T, W // T, K, L), dtype=code.basis.dtype,
+                        chunks=(1, H // T, W // T, K, L), compressors=_COMPRESSORS, fill_value=0)
+        cg.create_array("rank", shape=(V, H // T, W // T), dtype="u1",
+                        chunks=(1, H // T, W // T), compressors=_COMPRESSORS, fill_value=0)
+        cg.create_array("psnr_db", shape=(V,), dtype="f4", chunks=(V,), fill_value=0)
+        cg.create_array("raw_bytes", shape=(V,), dtype="i8", chunks=(V,), fill_value=0)
+        cg.create_array("code_bytes", shape=(V,), dtype="i8", chunks=(V,), fill_value=0)
+        cg.attrs.update({"k_max": K, "tile": T, "layout": "tile-svd-v1"})
+        s = self.settings
+        s["k_max"] = K
+        self.group.attrs["settings"] = s
+
+    def write_code(self, v: int, code) -> None:
+        """Write one view's codec output (a :class:`srf.codec.ViewCode`)."""
+        self._ensure_code_arrays(code)
+        cg = self.group["codes"]
+        cg["coef"][v] = code.coef
+        cg["basis"][v] = code.basis
+        cg["rank"][v] = code.rank
+        cg["psnr_db"][v] = code.psnr_db
+        cg["raw_bytes"][v] = code.raw_bytes
+        cg["code_bytes"][v] = code.code_bytes
+
+    def write_view(self, v: int, mask: np.ndarray, images: np.ndarray | None, code) -> None:
+        """Write every array of view v, then mark the view done (the flag is written last)."""
+        self.group["masks"][v] = mask.astype(np.float16)
+        if images is not None and self.has("images"):
+            self.group["images"][v] = images.astype(np.float16)
+        if code is not None:
+            self.write_code(v, code)
+        self.group["progress/acquired"][v] = 1
+
+    def code(self, v: int):
+        """Read one view's code back as a :class:`srf.codec.ViewCode`."""
+        from srf.codec import ViewCode
+
+        cg = self.group["codes"]
+        return ViewCode(
+            coef=np.asarray(cg["coef"][v]),
+            basis=np.asarray(cg["basis"][v]),
+            rank=np.asarray(cg["rank"][v]),
+            tile=self.tile,
+            psnr_db=float(cg["psnr_db"][v]),
+            raw_bytes=int(cg["raw_bytes"][v]),
+            code_bytes=int(cg["code_bytes"][v]),
+        )
+
+    def codec_stats(self) -> dict[str, float] | None:
+        if not self.has("codes/psnr_db"):
+            return None
+        cg = self.group["codes"]
+        psnr = np.asarray(cg["psnr_db"][...], np.float64)
+        raw = float(np.sum(cg["raw_bytes"][...]))
+        code = float(np.sum(cg["code_bytes"][...]))
+        disk = dir_bytes(os.path.join(self.path, "codes"))
+        return {
+            "codec_psnr_db": float(np.mean(psnr)),
+            "codec_psnr_min_db": float(np.min(psnr)),
+            "raw_object_bytes_f16": raw,
+            "code_payload_bytes": code,
+            "code_disk_bytes": float(disk),
+            "compression_ratio": raw / code if code > 0 else float("nan"),
+            "compression_ratio_disk": raw / disk if disk > 0 else float("nan"),
+        }
+
+    # ---------------------------------------------------------------- impostor
+    def write_impostor(self, surfels, hull_vertices: np.ndarray, hull_faces: np.ndarray) -> None:
+        """Write (replacing) the impostor arrays. The caller marks the stage complete after."""
+        if self.has("impostor"):
+            del self.group["impostor"]
+        ig = self.group.create_group("impostor")
+        arrays = {
+            "p0": surfels.p0, "u0": surfels.u0, "v0": surfels.v0, "r0": surfels.r0,
+            "vis": surfels.vis,
+            "hull_vertices": np.asarray(hull_vertices, np.float32),
+            "hull_faces": np.asarray(hull_faces, np.int32),
+        }
+        for name, a in arrays.items():
+            a = np.ascontiguousarray(a)
+            chunks = (min(len(a), 1 << 16),) + a.shape[1:] if len(a) else a.shape
+            arr = ig.create_array(name, shape=a.shape, dtype=a.dtype, chunks=chunks,
+                                  compressors=_COMPRESSORS)
+            if a.size:
+                arr[...] = a
+        ig.attrs["spacing"] = float(surfels.spacing)
+
+    def surfels(self):
+        """The impostor's surfels (a :class:`srf.impostor.surfels.Surfels`)."""
+        from srf.impostor.surfels import Surfels
+
+        ig = self.group["impostor"]
+        return Surfels(
+            p0=np.asarray(ig["p0"][...]), u0=np.asarray(ig["u0"][...]),
+            v0=np.asarray(ig["v0"][...]), r0=np.asarray(ig["r0"][...]),
+            vis=np.asarray(ig["vis"][...]), spacing=float(ig.attrs["spacing"]),
+        )
+
+    def hull(self) -> tuple[np.ndarray, np.ndarray]:
+        ig = self.group["impostor"]
+        return np.asarray(ig["hull_vertices"][...]), np.asarray(ig["hull_faces"][...])
+
+    @property
+    def n_surfels(self) -> int:
+        return int(self.group["impostor/p0"].shape[0]) if self.has("impostor/p0") else 0
+
+    def store_bytes(self) -> int:
+        return dir_bytes(self.path)
+
+
+def partial_path(path: str | os.PathLike) -> Path:
+    """The temporary sibling an acquisition writes into before it is renamed into place."""
+    p = Path(path)
+    return p.with_name(p.name + ".partial")
+
+
+def commit(partial: Path, final: Path) -> None:
+    """Atomically move a completed store into place (same file system: a rename)."""
+    os.replace(partial, final)
+
+
+def remove(path: str | os.PathLike) -> None:
+    if Path(path).exists():
+        shutil.rmtree(path)

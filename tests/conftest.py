@@ -1,0 +1,29 @@
+"""Shared fixtures. Numba's cache goes to a project folder so reruns skip compilation."""
+
+import os
+import shutil
+from pathlib import Path
+
+os.environ.setdefault("NUMBA_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "numba"))
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def tiny_store(tmp_path_factory) -> Path:
+    """The doll acquired with the `tiny` preset (raw images kept) and built. Do not modify it:
+    copy it with `store_copy` first."""
+    from srf.acquire import acquire
+    from srf.build import build
+
+    path = tmp_path_factory.mktemp("stores") / "doll_tiny.srf"
+    acquire(path, scene="doll", preset="tiny", keep_raw=True)
+    build(str(path))
+    return path
+
+
+@pytest.fixture
+def store_copy(tiny_store, tmp_path) -> Path:
+    dst = tmp_path / "copy.srf"
+    shutil.copytree(tiny_store, dst)
+    return dst

@@ -1,0 +1,118 @@
+"""CLI: commands work, and bad input gets one line on stderr and exit status 2."""
+
+import json
+import shutil
+
+import pytest
+from typer.testing import CliRunner
+
+from srf.cli import app
+from srf.rig import get_preset
+
+runner = CliRunner()
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def assert_user_error(res, *fragments):
+    assert res.exit_code == 2, (res.exit_code, res.output)
+    assert "Traceback" not in res.output
+    text = res.output.strip()
+    assert len(text.splitlines()) == 1, text
+    for f in fragments:
+        assert f in text, text
+
+
+def test_info_json(tiny_store):
+    res = run("info", tiny_store, "--json")
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.stdout)
+    assert d["views"] == 24 and d["lights"] == 12 and d["surfels"] > 0
+    res = run("info", tiny_store)
+    assert res.exit_code == 0 and "compression_ratio" in res.output
+
+
+def test_sheet_writes_png(tiny_store, tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "sheet.png"
+    res = run("sheet", tiny_store, "-o", out, "--views", 3, "--lights", 4)
+    assert res.exit_code == 0, res.output
+    im = Image.open(out)
+    assert im.size == (5 * 64 + 4 * 2, 3 * 64 + 2 * 2)
+
+
+def test_build_is_idempotent(store_copy):
+    res = run("build", store_copy)
+    assert res.exit_code == 0 and "nothing to build" in res.output
+
+
+def test_info_on_non_store(tmp_path):
+    assert_user_error(run("info", tmp_path / "nope.srf"), "no such store")
+    (tmp_path / "dir").mkdir()
+    assert_user_error(run("build", tmp_path / "dir"), "not an SRF store")
+
+
+def test_info_on_missing_array(store_copy):
+    shutil.rmtree(store_copy / "rig" / "K")
+    assert_user_error(run("info", store_copy), "missing array 'rig/K'")
+
+
+def test_info_and_build_on_corrupted_chunk(store_copy):
+    files = sorted(p for p in (store_copy / "codes" / "coef").rglob("*") if p.is_file() and p.name != "zarr.json")
+    b = bytearray(files[0].read_bytes())
+    b[10] ^= 0x55
+    files[0].write_bytes(bytes(b))
+    assert_user_error(run("info", store_copy), "corrupted chunk in 'codes/coef'")
+    assert_user_error(run("build", store_copy, "--force"), "corrupted chunk")
+
+
+def test_unknown_format_version(store_copy):
+    meta = json.loads((store_copy / "zarr.json").read_text())
+    meta["attributes"]["srf_format"] = 7
+    (store_copy / "zarr.json").write_text(json.dumps(meta))
+    assert_user_error(run("info", store_copy), "unsupported srf_format 7")
+    assert_user_error(run("build", store_copy), "unsupported srf_format 7")
+
+
+def test_unknown_scene_and_preset(tmp_path):
+    assert_user_error(run("acquire", "--scene", "teapot", "--preset", "tiny", "-o", tmp_path / "a.srf"),
+                      "unknown scene 'teapot'")
+    assert_user_error(run("acquire", "--scene", "doll", "--preset", "huge", "-o", tmp_path / "a.srf"),
+                      "unknown preset 'huge'")
+    assert not (tmp_path / "a.srf").exists()
+
+
+@pytest.mark.parametrize("defect,fragment", [
+    ("rotation", "not orthonormal"),
+    ("focal", "focal length must be positive"),
+    ("json", "not valid JSON"),
+])
+def test_bad_rig_json(tmp_path, defect, fragment):
+    d = get_preset("tiny").rig().to_dict()
+    f = tmp_path / "rig.json"
+    if defect == "rotation":
+        d["cameras"][0]["R"][1][1] += 0.2
+        f.write_text(json.dumps(d))
+    elif defect == "focal":
+        d["cameras"][5]["K"][1][1] = -10
+        f.write_text(json.dumps(d))
+    else:
+        f.write_text("{")
+    assert_user_error(run("acquire", "--scene", "doll", "--preset", "tiny", "--rig", f,
+                          "-o", tmp_path / "a.srf"), fragment)
+    assert not (tmp_path / "a.srf").exists()
+
+
+def test_existing_output_is_not_overwritten(tiny_store):
+    assert_user_error(run("acquire", "--scene", "doll", "--preset", "tiny", "-o", tiny_store),
+                      "already exists")
+
+
+def test_rig_export_round_trip(tmp_path):
+    f = tmp_path / "r.json"
+    assert run("rig", "--preset", "tiny", "-o", f).exit_code == 0
+    d = json.loads(f.read_text())
+    assert d["srf_rig"] == 1 and len(d["cameras"]) == 24 and len(d["lights"]["directions"]) == 12

@@ -1,0 +1,164 @@
+"""The SRF store: layout, validation, atomic and resumable acquisition, corruption detection."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from srf import codec
+from srf.acquire import acquire
+from srf.build import build, store_info
+from srf.errors import SceneError, StoreError
+from srf.store import SRF_FORMAT, SrfStore, partial_path
+
+
+def test_tiny_store_is_complete_and_consistent(tiny_store):
+    s = SrfStore.open(tiny_store, require=("acquire", "codes", "impostor"))
+    assert (s.n_views, s.n_lights, s.height, s.width) == (24, 12, 64, 64)
+    assert s.attrs["srf_format"] == SRF_FORMAT
+    assert s.views_done().all()
+    m = s.masks()
+    assert m.min() >= 0 and m.max() <= 1 and (m > 0.5).mean() > 0.05
+    # anti-aliased masks: fractional coverage exists, on a thin band only
+    frac = (m > 0.01) & (m < 0.99)
+    assert 0 < frac.mean() < 0.2 * (m > 0.01).mean()
+    # codes decode close to the raw images, and the stored PSNR is the measured one
+    for v in (0, 11, 23):
+        raw = s.images(v)
+        code = s.code(v)
+        dec = codec.decode_view(code)
+        p = codec.psnr_db(raw, dec, s.mask(v))
+        assert p >= 40.0
+        assert abs(p - code.psnr_db) < 0.5
+    sf = s.surfels()
+    assert len(sf.p0) == s.n_surfels > 500
+    assert sf.vis.shape == (len(sf.p0), 3)
+
+
+def test_info_reports_the_required_figures(tiny_store):
+    d = store_info(SrfStore.open(tiny_store))
+    for k in ("views", "lights", "height", "width", "surfels", "store_bytes", "compression_ratio",
+              "codec_psnr_db", "hull_error_mean", "hull_error_p95"):
+        assert k in d, k
+    # 12 lights leave little to factor: the 10:1 figure is for the demo preset (README)
+    assert d["compression_ratio"] >= 2.0
+    assert d["codec_psnr_db"] >= 40.0
+    assert d["hull_error_mean"] < 0.02 and d["hull_error_p95"] < 0.05
+    assert d["vis_agreement"] >= 0.95
+    json.dumps(d)
+
+
+def test_not_a_store(tmp_path):
+    with pytest.raises(StoreError, match="no such store"):
+        SrfStore.open(tmp_path / "nothing.srf")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(StoreError, match="not an SRF store"):
+        SrfStore.open(tmp_path / "empty")
+
+
+def test_missing_array_is_named(store_copy):
+    import shutil
+
+    shutil.rmtree(store_copy / "masks")
+    with pytest.raises(StoreError, match="missing array 'masks'"):
+        SrfStore.open(store_copy)
+    shutil.rmtree(store_copy / "impostor" / "vis")
+    with pytest.raises(StoreError):
+        SrfStore.open(store_copy, require=())
+
+
+def test_unknown_format_version(store_copy):
+    meta = json.loads((store_copy / "zarr.json").read_text())
+    meta["attributes"]["srf_format"] = 999
+    (store_copy / "zarr.json").write_text(json.dumps(meta))
+    with pytest.raises(StoreError, match="unsupported srf_format 999"):
+        SrfStore.open(store_copy)
+
+
+def _chunk_files(root: Path):
+    return sorted(p for p in root.rglob("*") if p.is_file() and p.name != "zarr.json")
+
+
+def test_corrupted_chunk_is_detected(store_copy):
+    f = _chunk_files(store_copy / "masks")[3]
+    b = bytearray(f.read_bytes())
+    b[len(b) // 2] ^= 0xFF
+    f.write_bytes(bytes(b))
+    s = SrfStore.open(store_copy)  # metadata is fine...
+    with pytest.raises(StoreError, match="corrupted chunk in 'masks'"):
+        s.verify()  # ...the checksum is not
+    with pytest.raises(StoreError, match="corrupted"):
+        build(str(store_copy), force=True)
+
+
+def test_wrong_shape_is_named(store_copy):
+    meta_p = store_copy / "impostor" / "p0" / "zarr.json"
+    meta = json.loads(meta_p.read_text())
+    meta["shape"][1] = 4
+    meta["chunk_grid"]["configuration"]["chunk_shape"][1] = 4
+    meta_p.write_text(json.dumps(meta))
+    with pytest.raises(StoreError, match="'impostor/p0' has shape"):
+        SrfStore.open(store_copy)
+
+
+def test_unknown_scene_leaves_nothing(tmp_path):
+    with pytest.raises(SceneError):
+        acquire(tmp_path / "x.srf", scene="teapot", preset="tiny")
+    assert not (tmp_path / "x.srf").exists() and not partial_path(tmp_path / "x.srf").exists()
+
+
+def test_interrupted_acquisition_is_invisible_and_resumes(tmp_path, tiny_store):
+    out = tmp_path / "doll.srf"
+    r = acquire(out, scene="doll", preset="tiny", keep_raw=True, max_views=7)
+    assert r.views_rendered == 7 and not out.exists()
+    with pytest.raises(StoreError, match="incomplete store, acquisition finished 7/24 views"):
+        SrfStore.open(partial_path(out))
+    r2 = acquire(out, scene="doll", preset="tiny", keep_raw=True)
+    assert r2.resumed and r2.views_rendered == 17 and out.exists()
+    a, b = SrfStore.open(out), SrfStore.open(tiny_store)
+    assert np.array_equal(a.masks(), b.masks())
+    for v in (0, 6, 7, 23):
+        assert np.array_equal(a.images(v), b.images(v))
+        assert np.array_equal(a.code(v).coef, b.code(v).coef)
+
+
+def test_resume_with_other_settings_is_refused(tmp_path):
+    out = tmp_path / "doll.srf"
+    acquire(out, scene="doll", preset="tiny", max_views=2)
+    with pytest.raises(StoreError, match="other settings"):
+        acquire(out, scene="materials", preset="tiny")
+
+
+def test_killed_acquisition_process_resumes(tmp_path, tiny_store):
+    """Kill a real `srf acquire` process part-way (SIGKILL), rerun it, get the same store."""
+    out = tmp_path / "k.srf"
+    cmd = [sys.executable, "-m", "srf.cli", "acquire", "--scene", "doll", "--preset", "tiny",
+           "--keep-raw", "-o", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    flag = partial_path(out) / "progress" / "acquired"
+    deadline = time.time() + 120
+    done = 0
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            done = int(np.count_nonzero(SrfStore.open(partial_path(out), require=()).views_done()))
+        except Exception:
+            done = 0
+        if done >= 3:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert 3 <= done < 24, "the process finished before it could be killed"
+    assert not out.exists()
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    a, b = SrfStore.open(out), SrfStore.open(tiny_store)
+    assert np.array_equal(a.masks(), b.masks())
+    for v in range(0, 24, 5):
+        assert np.array_equal(a.images(v), b.images(v))
