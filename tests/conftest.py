@@ -4,6 +4,7 @@ import os
 import shutil
 from pathlib import Path
 
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "numba"))
 
 import pytest  # noqa: E402
@@ -27,3 +28,15 @@ def store_copy(tiny_store, tmp_path) -> Path:
     dst = tmp_path / "copy.srf"
     shutil.copytree(tiny_store, dst)
     return dst
+
+
+@pytest.fixture(scope="session")
+def demo_store(tmp_path_factory) -> Path:
+    """The doll acquired with the `demo` preset and built (about a minute). Do not modify it."""
+    from srf.acquire import acquire
+    from srf.build import build
+
+    path = tmp_path_factory.mktemp("stores") / "doll_demo.srf"
+    acquire(path, scene="doll", preset="demo")
+    build(str(path))
+    return path

@@ -50,8 +50,21 @@ def test_info_reports_the_required_figures(tiny_store):
     assert d["compression_ratio"] >= 2.0
     assert d["codec_psnr_db"] >= 40.0
     assert d["hull_error_mean"] < 0.02 and d["hull_error_p95"] < 0.05
-    assert d["vis_agreement"] >= 0.95
+    # 45-degree turntable steps at 64 px: the braid is thinner than the surfel spacing; the 95%
+    # criterion is for the demo preset (test_demo_store_meets_the_issue_figures)
+    assert d["vis_agreement"] >= 0.92
     json.dumps(d)
+
+
+def test_demo_store_meets_the_issue_figures(demo_store):
+    """The acceptance figures of the capture issue, on the `demo` preset of the doll."""
+    d = store_info(SrfStore.open(demo_store))
+    assert (d["views"], d["lights"], d["height"], d["width"]) == (150, 30, 128, 128)
+    assert d["compression_ratio"] >= 10.0
+    assert d["codec_psnr_db"] >= 40.0 and d["codec_psnr_min_db"] >= 40.0
+    assert d["vis_agreement"] >= 0.95
+    assert d["hull_error_mean"] < 0.005 and d["hull_error_p95"] < 0.01
+    assert d["surfels"] > 10000
 
 
 def test_not_a_store(tmp_path):

@@ -34,8 +34,9 @@ class AcquireSettings:
     hull_resolution: int = 128
     surfel_spacing_px: float = 1.0
     tile: int = 16
-    k_max: int = 16
-    target_psnr_db: float = 42.0
+    codec_tile: int = codec.DEFAULT_TILE
+    k_max: int = 32
+    target_psnr_db: float = 40.5
     keep_raw: bool = False
 
     @staticmethod
@@ -46,8 +47,8 @@ class AcquireSettings:
 
     def as_attrs(self) -> dict:
         return {"spp": self.spp, "hull_resolution": self.hull_resolution,
-                "surfel_spacing_px": self.surfel_spacing_px, "k_max": self.k_max,
-                "target_psnr_db": self.target_psnr_db}
+                "surfel_spacing_px": self.surfel_spacing_px, "codec_tile": self.codec_tile,
+                "k_max": self.k_max, "target_psnr_db": self.target_psnr_db}
 
 
 @dataclass
@@ -140,8 +141,8 @@ def acquire(
         # primary rays for every subsample, one shadow ray per hit subsample and light
         S = settings.spp * settings.spp
         rays += rig.width * rig.height * S + int(round(float(img.mask.sum()) * S)) * rig.n_lights
-        code = codec.encode_view(img.images, img.mask, tile=settings.tile, k_max=settings.k_max,
-                                 target_psnr_db=settings.target_psnr_db)
+        code = codec.encode_view(img.images, img.mask, tile=settings.codec_tile,
+                                 k_max=settings.k_max, target_psnr_db=settings.target_psnr_db)
         store.write_view(int(v), img.mask, img.images if keep_raw else None, code)
         rendered += 1
         if progress:
@@ -157,7 +158,6 @@ def acquire(
         "complete": True, "seconds": total_seconds, "rays": total_rays,
         "rays_per_second": total_rays / total_seconds if total_seconds > 0 else 0.0,
     })
-    store.set_stage("codes", {"complete": True, "k_max": int(store.group["codes/coef"].shape[-1]),
-                              "target_psnr_db": settings.target_psnr_db})
+    store.set_stage("codes", {"complete": True, "target_psnr_db": settings.target_psnr_db})
     commit(part, out)
     return AcquireResult(out, rig.n_views, rendered, seconds, rays, resumed)

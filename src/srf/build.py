@@ -31,9 +31,26 @@ class BuildResult:
 
 
 def build(path: str, force: bool = False, progress: ProgressFn | None = None,
-          evaluate: bool = True) -> BuildResult:
-    """Run the missing build stages of the store at ``path`` (all of them with ``force``)."""
+          evaluate: bool = True, spacing_px: float | None = None,
+          hull_resolution: int | None = None) -> BuildResult:
+    """Run the missing build stages of the store at ``path`` (all of them with ``force``).
+
+    ``spacing_px`` (surfel spacing in acquisition pixels) and ``hull_resolution`` override the
+    store's settings; giving either rebuilds the impostor.
+    """
     store = SrfStore.open(path, mode="r+", require=("acquire",))
+    if spacing_px is not None or hull_resolution is not None:
+        if spacing_px is not None and not (0.05 <= spacing_px <= 20):
+            raise StoreError(f"surfel spacing must be in [0.05, 20] pixels, got {spacing_px}")
+        if hull_resolution is not None and not (16 <= hull_resolution <= 1024):
+            raise StoreError(f"hull resolution must be in [16, 1024], got {hull_resolution}")
+        s = store.settings
+        if spacing_px is not None:
+            s["surfel_spacing_px"] = float(spacing_px)
+        if hull_resolution is not None:
+            s["hull_resolution"] = int(hull_resolution)
+        store.group.attrs["settings"] = s
+        store.clear_stage("impostor")
     # a cheap full read: checksums catch corrupted chunks before we build on them
     store.verify()
     run: list[str] = []
@@ -51,16 +68,17 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         for v in range(V):
             if v in done:
                 continue
-            code = codec.encode_view(store.images(v), store.mask(v), tile=store.tile,
-                                     k_max=int(st.get("k_max", 16)),
-                                     target_psnr_db=float(st.get("target_psnr_db", 42.0)))
+            code = codec.encode_view(store.images(v), store.mask(v),
+                                     tile=int(st.get("codec_tile", codec.DEFAULT_TILE)),
+                                     k_max=int(st.get("k_max", 32)),
+                                     target_psnr_db=float(st.get("target_psnr_db", 40.5)))
             store.write_code(v, code)
             done.add(v)
             store.group.attrs["codes_done"] = sorted(done)
             if progress:
                 progress("codes", len(done), V)
-        store.set_stage("codes", {"complete": True, "k_max": int(store.group["codes/coef"].shape[-1]),
-                                  "target_psnr_db": float(st.get("target_psnr_db", 42.0))})
+        store.set_stage("codes", {"complete": True,
+                                  "target_psnr_db": float(st.get("target_psnr_db", 40.5))})
         secs["codes"] = time.perf_counter() - t0
         run.append("codes")
 

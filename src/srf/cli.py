@@ -7,6 +7,11 @@ from __future__ import annotations
 
 import functools
 import json
+import os
+
+# Small batched eigendecompositions (the codec) run up to 25x slower with OpenBLAS's own threads
+# competing against Embree's and Numba's; one BLAS thread is faster here. Must precede numpy.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from pathlib import Path
 from typing import Optional
 
@@ -107,6 +112,8 @@ def build(
     store: str = typer.Argument(..., help="SRF store to build."),
     force: bool = typer.Option(False, "--force", help="Rebuild stages already complete."),
     no_eval: bool = typer.Option(False, "--no-eval", help="Skip measuring the hull against the true mesh."),
+    spacing_px: Optional[float] = typer.Option(None, "--spacing-px", help="Surfel spacing in acquisition pixels (default: the preset's)."),
+    hull_resolution: Optional[int] = typer.Option(None, "--hull-resolution", help="Voxels along the longest side of the carving grid."),
 ):
     """Build the impostor (visual hull surfels with visibility) and the codes of a store."""
     from srf.build import build as run
@@ -114,7 +121,8 @@ def build(
     with _LazyProgress() as prog:
         cb = prog.update
 
-        res = run(store, force=force, progress=cb, evaluate=not no_eval)
+        res = run(store, force=force, progress=cb, evaluate=not no_eval, spacing_px=spacing_px,
+                  hull_resolution=hull_resolution)
     if res.stages_run:
         out.print("built " + ", ".join(f"{s} ({res.seconds[s]:.1f} s)" for s in res.stages_run),
                   highlight=False)

@@ -1,42 +1,50 @@
 """Compression of reflectance images: tile-based adaptive-rank SVD (DESIGN section 7).
 
-One view's reflectance images ``R_j(x)``, j < L, are cut into pixel tiles of side T. In each tile:
+One view's reflectance images ``R_j(x)``, j < L, are cut into pixel tiles of side T (default 8;
+a store chunk, 16 or 32 pixels in the presets, holds whole codec tiles). In each tile:
 
 1. **Color rotation.** The tile's RGB values are rotated onto their principal color axes
-   (eigenvectors of the tile's 3 x 3 color moment matrix, over pixels and lights). Metals and
+   (eigenvectors of the tile's 3 x 3 color moment matrix over pixels and lights). Metals and
    most dyed materials keep one dominant color per tile, so the 2nd and 3rd color components
-   carry little energy and get few (often no) components.
+   carry little energy and keep few (often no) basis rows.
 2. **Light basis.** The rows (pixel, color component) against the columns (lights) form
    ``M_b (3 n_b, L)``; its SVD gives one basis over lights shared by the three color components
-   and a coefficient per (pixel, color component, component).
-3. **Rate allocation.** Per view, a Lagrangian rate-distortion search picks for every tile the
-   number of basis rows and, per color component, how many of them it uses, minimizing the
-   stored bytes subject to the view's squared-error budget (``target_psnr_db``). The error of a
-   choice is the energy left out plus the quantization error of what is kept, both computed
-   exactly from the quantized values.
-4. **Quantization.** Basis rows and coefficients are int8 with a scale per (tile, color
-   component, component); the encoder decodes its own output and tightens the budget if the
-   measured PSNR falls short of the target, so ``psnr_db`` is what a decoder gets.
+   and a coefficient per (pixel, color component, basis row).
+3. **Rate allocation.** Per view, a Lagrangian rate-distortion search picks for every tile its
+   number of basis rows R and, per color component c', how many rows r it uses and how many w
+   of those get 8-bit coefficients (the rest get 4-bit ones), minimizing the stored bytes
+   within the view's squared-error budget (``target_psnr_db``). The error of a choice is the
+   energy left out plus the quantization error of what is kept, computed from the quantized
+   values; the encoder then decodes its own output and tightens the budget if the measured PSNR
+   falls short, so ``ViewCode.psnr_db`` is what a decoder gets.
+4. **Quantization.** Basis entries are int8 (scale per row), coefficients int8 or signed 4-bit
+   pairs (scale per tile, color component and row); all scales of a row are folded into one
+   float32. Lights that reach no pixel of a tile give exact zeros in its basis rows; the
+   payload count stores only lit entries (plus a bit mask), the arrays keep the zeros.
 
-All views are encoded independently (large captures compress view by view, as acquired).
+Views are encoded independently (large captures compress view by view, as acquired).
 
-Layout of one view's code (K = ``k_max`` slots, zeros beyond a rank, nty = ceil(H / T),
-ntx = ceil(W / T)); a store chunk of side ``m T`` holds whole codec tiles::
+Layout of one view's code (K = ``k_max`` slots / basis rows, zeros beyond the ranks,
+nty = ceil(H / T), ntx = ceil(W / T)); the kernels in ``srf._kernels.codec`` document it too::
 
-    coef  (H, W, 3, K)      int8     coefficient of pixel (i, j), color component c', slot k
-    basis (nty, ntx, K, L)  int8     the tile's basis over lights (unit rows, quantized)
-    scale (nty, ntx, 3, K)  float32  scale of (c', k): coefficient scale x basis-row scale
+    coef  (H, W, 3, K)      int8     coefficient slots of pixel (i, j), color component c'
+    basis (nty, ntx, K, L)  int8     the tile's basis rows over lights
+    scale (nty, ntx, 3, K)  float32  scale of (c', row k): coefficient scale x basis-row scale
     color (nty, ntx, 3, 3)  float16  color[c', c]: RGB channel c of color component c'
-    rank  (nty, ntx, 3)     uint8    slots used by each color component; basis rows used = max
+    rank  (nty, ntx, 3)     uint8    r: basis rows used by color component c'
+    wide  (nty, ntx, 3)     uint8    w <= r: how many of them have 8-bit coefficients
 
-Decoding pixel (i, j) of tile (ti, tj), RGB channel c, under light weights ``w (L,)`` (or RGB
-weights ``w (L, 3)``, column c for channel c)::
+Slot k holds row k's coefficient for k < w; rows w <= k < r are signed 4-bit pairs, row k in
+slot w + (k - w) // 2, low nibble when k - w is even, high nibble when odd. Decoding pixel
+(i, j) of tile (ti, tj), RGB channel c, under light weights ``w (L,)`` (or RGB weights
+``w (L, 3)``, column c for channel c), with q[c', k] the unpacked coefficients::
 
     p[k]       = basis[ti, tj, k, :] @ w                                    per tile, O(K L)
     R(i, j, c) = sum_c' color[ti, tj, c', c] * sum_{k < rank[ti, tj, c']}
-                     scale[ti, tj, c', k] * coef[i, j, c', k] * p[k]         per pixel, O(K)
+                     scale[ti, tj, c', k] * q[c', k] * p[k]                 per pixel, O(K)
 
-which is linear in w: a light sum happens in code space, before one decode. Background pixels
+which is linear in w: a light sum happens in code space, before one decode
+(:func:`relight_view`, :func:`decode_pixels`, :func:`tile_operator`). Background pixels
 (mask == 0) have zero coefficients and decode to 0.
 """
 
@@ -56,20 +64,35 @@ __all__ = [
     "decode_view",
     "decode_tile",
     "tile_operator",
+    "unpack_coef",
     "relight_view",
     "decode_pixels",
     "psnr_db",
     "PSNR_PEAK_PERCENTILE",
+    "LAYOUT",
+    "CODE_ARRAYS",
+    "DEFAULT_TILE",
 ]
 
 #: PSNR peak: this percentile of the raw values over a view's object pixels (all lights, channels).
 PSNR_PEAK_PERCENTILE = 99.5
+#: Name of the code layout (for a store's attributes) and the arrays that make up one view's code.
+LAYOUT = "tile-svd-color-v1"
+CODE_ARRAYS = ("coef", "basis", "scale", "color", "rank", "wide")
+#: Codec tile that measured best on the builtin scenes (8 divides the presets' chunk tiles).
+DEFAULT_TILE = 8
 
-_QMAX = 127.0  # int8, symmetric
+_QMAX = 127.0  # 8-bit coefficients and basis entries, symmetric
+_QMAX4 = 7.0  # 4-bit coefficients, symmetric
 # Bytes of the per-tile side information counted in code_bytes.
 _SCALE_BYTES = 4  # one float32 per kept (color component, slot)
 _COLOR_BYTES = 9 * 2  # the 3 x 3 float16 color matrix of a tile that keeps anything
-_RANK_BYTES = 3  # three uint8 ranks per tile
+_RANK_BYTES = 6  # rank and wide: three uint8 each per tile
+
+
+def _mask_bytes(L: int) -> int:
+    """Bytes of a tile's bit mask of lit lights (its basis rows store those entries only)."""
+    return (L + 7) // 8
 
 
 @dataclass
@@ -77,12 +100,13 @@ class ViewCode:
     """One view's code (layout in the module docstring) and its statistics.
 
     coef (H, W, 3, K) int8, basis (nty, ntx, K, L) int8, rank (nty, ntx, 3) uint8, tile T,
-    scale (nty, ntx, 3, K) float32, color (nty, ntx, 3, 3) float16.
+    scale (nty, ntx, 3, K) float32, color (nty, ntx, 3, 3) float16, wide (nty, ntx, 3) uint8.
     psnr_db: PSNR of the decoded view against the encoder's input (as :func:`psnr_db`);
     raw_bytes: float16 size of the object pixels' raw data (n_obj * L * 3 * 2);
-    code_bytes: the meaningful payload: kept coefficients on object pixels, kept basis rows,
-    their scales, the color matrices of non-empty tiles and the ranks. Codes read back from a
-    store may carry nan / 0 statistics.
+    code_bytes: the meaningful payload: the used coefficient slots on object pixels, the lit
+    entries of the kept basis rows, one float32 scale per kept (c', row), the color matrix and
+    lit-light bit mask of every non-empty tile, and the rank and wide bytes of every tile.
+    Codes read back from a store may carry nan / 0 statistics.
     """
 
     coef: np.ndarray
@@ -91,6 +115,7 @@ class ViewCode:
     tile: int
     scale: np.ndarray
     color: np.ndarray
+    wide: np.ndarray
     psnr_db: float = math.nan
     raw_bytes: int = 0
     code_bytes: int = 0
@@ -113,6 +138,28 @@ class ViewCode:
         """Compression ratio raw_bytes / code_bytes (nan when unknown)."""
         return self.raw_bytes / self.code_bytes if self.code_bytes else math.nan
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays of the code by name (:data:`CODE_ARRAYS`), e.g. for a store to write."""
+        return {name: getattr(self, name) for name in CODE_ARRAYS}
+
+    @classmethod
+    def from_arrays(cls, arrays, tile: int, psnr_db: float = math.nan, raw_bytes: int = 0,
+                    code_bytes: int = 0) -> "ViewCode":
+        """Rebuild a code from :meth:`arrays` (any mapping with those names), checked."""
+        missing = [name for name in CODE_ARRAYS if name not in arrays]
+        if missing:
+            raise InputError(f"codec: code arrays missing: {', '.join(missing)}")
+        code = cls(tile=int(tile), psnr_db=float(psnr_db), raw_bytes=int(raw_bytes), code_bytes=int(code_bytes),
+                   **{name: np.asarray(arrays[name]) for name in CODE_ARRAYS})
+        code.check()
+        return code
+
+    def kernel_args(self) -> tuple:
+        """The arrays in the order of the ``srf._kernels.codec`` kernels:
+        (coef, basis, scale, color as float32 (Numba has no float16), rank, wide, tile)."""
+        return (self.coef, self.basis, self.scale, np.ascontiguousarray(self.color, np.float32),
+                self.rank, self.wide, int(self.tile))
+
     def check(self) -> None:
         """Raise :class:`InputError` if the arrays do not form a valid code."""
         c, T = self.coef, self.tile
@@ -129,11 +176,14 @@ class ViewCode:
             ("scale", self.scale, (nty, ntx, 3, K), (np.float32,)),
             ("color", self.color, (nty, ntx, 3, 3), (np.float16, np.float32)),
             ("rank", self.rank, (nty, ntx, 3), (np.uint8,)),
+            ("wide", self.wide, (nty, ntx, 3), (np.uint8,)),
         ):
             if arr.shape != shape or arr.dtype not in dts:
                 raise InputError(f"codec: {name} must be {shape} {dts[0].__name__}, got {arr.shape} {arr.dtype}")
         if self.rank.size and int(self.rank.max()) > K:
-            raise InputError(f"codec: rank {int(self.rank.max())} exceeds the {K} component slots")
+            raise InputError(f"codec: rank {int(self.rank.max())} exceeds the {K} basis rows")
+        if np.any(self.wide > self.rank):
+            raise InputError("codec: wide (8-bit rows) must not exceed rank")
 
 
 # --------------------------------------------------------------------------------------------
@@ -215,65 +265,74 @@ def _check_inputs(images, mask, tile, k_max, target_psnr_db):
     return images, mask, int(tile), int(k_max)
 
 
-def _allocate(err: np.ndarray, coef_cost: np.ndarray, row_cost: float, tile_cost: float,
-              budget: float) -> tuple[np.ndarray, np.ndarray]:
+def _allocate(total, g8, g4, n_pix, row_cost, tile_cost, budget):
     """Rate allocation over the tiles of a view (Lagrangian rate-distortion search).
 
-    err (n, 3, K + 1) f8: squared error of tile b's color component c' when it keeps its first
-    r components; coef_cost (n,) bytes of one kept (c', k) column of a tile (its coefficients and
-    scale); row_cost: bytes of one basis row; tile_cost: fixed bytes of a tile that keeps anything.
-    For a price lam per byte every tile minimizes error + lam * bytes over its basis rows R and
-    its ranks r[c'] <= R (exactly, by enumeration); lam is bisected to the largest price whose
-    total error is within ``budget`` (all useful components if even that is not enough).
-    Returns R (n,) int and r (n, 3) int.
+    total (n, 3) f8: energy of each tile's color components; g8, g4 (n, 3, K) f8: error removed
+    by keeping basis row k with 8-bit / 4-bit coefficients (its energy minus its quantization
+    error); n_pix (n,) object pixels per tile; row_cost (n,) bytes of one basis row; tile_cost
+    (n,) fixed bytes of a tile that keeps anything. A color component keeps rows k < r, the
+    first w of them at 8 bits, the rest at 4 bits; a tile stores R = max r basis rows.
+    For a price lam per byte every tile minimizes error + lam * bytes exactly over (R, r, w) (the
+    best w <= r is a running minimum, so this is O(K) per color component); lam is bisected to
+    the largest price whose total error is within ``budget`` (all useful rows if even lam = 0
+    misses it). Returns R (n,), r (n, 3), w (n, 3) ints and the model's total error.
     """
-    n, _, K1 = err.shape
-    r = np.arange(K1)
-    col = coef_cost[:, None, None] * r  # (n, 1, K1) bytes of r columns
-    rows = row_cost * r + tile_cost * (r > 0)
-
-    def solve(lam: float):
-        Jc = err + lam * col  # (n, 3, K1)
-        Jbest = np.minimum.accumulate(Jc, axis=2)  # best rank <= R per color component
-        R = np.argmin(Jbest.sum(axis=1) + lam * rows, axis=1)  # (n,)
-        Jc = np.where(r[None, None, :] <= R[:, None, None], Jc, np.inf)
-        rc = np.argmin(Jc, axis=2)
-        rc = np.where(R[:, None] > 0, rc, 0)
-        e = float(np.take_along_axis(err, rc[:, :, None], axis=2).sum())
-        return e, rc.max(axis=1), rc
-
+    n, _, K = g8.shape
     if n == 0:
-        return np.zeros(0, np.int64), np.zeros((0, 3), np.int64)
-    e0, R0, r0 = solve(0.0)
-    if e0 > budget:
-        return R0, r0
-    lo, hi = math.log(1e-18 * max(float(err[:, :, 0].sum()), 1e-300)), math.log(max(float(err[:, :, 0].sum()), 1e-300))
-    best = (R0, r0)
+        z = np.zeros((0, 3), np.int64)
+        return np.zeros(0, np.int64), z, z, 0.0
+    zero = np.zeros((n, 3, 1))
+    c8 = np.concatenate([zero, np.cumsum(g8, axis=2)], axis=2)  # (n, 3, K + 1)
+    c4 = np.concatenate([zero, np.cumsum(g4, axis=2)], axis=2)
+    k = np.arange(K + 1)
+    npx = n_pix[:, None, None].astype(np.float64)
+
+    def solve(lam):
+        # bytes of (r, w): npx (w + (r - w) / 2) + scale bytes r; error: total - c8[w] - (c4[r] - c4[w])
+        f = c4 - c8 + lam * 0.5 * npx * k  # the part that depends on w alone
+        fmin = np.minimum.accumulate(f, axis=2)
+        J = total[:, :, None] - c4 + lam * (0.5 * npx + _SCALE_BYTES) * k + fmin  # best w <= r
+        Jb = np.minimum.accumulate(J, axis=2)  # best r <= R per color component
+        R = np.argmin(Jb.sum(axis=1) + lam * (row_cost[:, None] * k + tile_cost[:, None] * (k > 0)), axis=1)
+        r = np.argmin(np.where(k[None, None, :] <= R[:, None, None], J, np.inf), axis=2)
+        # w: the first minimizer of f over w <= r (recover it from the running minimum)
+        fm_r = np.take_along_axis(fmin, r[:, :, None], axis=2)
+        w = np.argmax((f <= fm_r) & (k[None, None, :] <= r[:, :, None]), axis=2)
+        tk = lambda c, i: np.take_along_axis(c, i[:, :, None], axis=2)[:, :, 0]  # noqa: E731
+        err = total - tk(c8, w) - (tk(c4, r) - tk(c4, w))
+        return r.max(axis=1), r, w, float(np.maximum(err, 0.0).sum())
+
+    sol = solve(0.0)
+    if sol[3] > budget:
+        return sol
+    top = max(float(total.sum()), 1e-300)
+    lo, hi = math.log(top * 1e-18), math.log(top)
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        e, R, rc = solve(math.exp(mid))
-        if e <= budget:
-            lo, best = mid, (R, rc)
+        trial = solve(math.exp(mid))
+        if trial[3] <= budget:
+            lo, sol = mid, trial
         else:
             hi = mid
-    return best
+    return sol
 
 
 def encode_view(
     images: np.ndarray,
     mask: np.ndarray,
-    tile: int = 8,
-    k_max: int = 24,
-    target_psnr_db: float = 41.0,
+    tile: int = DEFAULT_TILE,
+    k_max: int = 32,
+    target_psnr_db: float = 40.5,
 ) -> ViewCode:
     """Compress one view's reflectance images.
 
     images (L, H, W, 3) float32 linear HDR, premultiplied by coverage; mask (H, W) float32 in
     [0, 1], object pixels are mask > 0 (the others are encoded as 0). tile: side T of the codec
-    tiles (a store chunk should hold whole tiles); k_max: component slots per tile (at most L
-    are used); target_psnr_db: the error budget, with :func:`psnr_db`'s definition, quantization
+    tiles (a store chunk should hold whole tiles); k_max: basis rows per tile (at most L are
+    used); target_psnr_db: the error budget, with :func:`psnr_db`'s definition, quantization
     included. Returns a :class:`ViewCode`; its ``psnr_db`` is measured on the actual decode and
-    meets the target unless the target is out of reach of int8 codes with k_max components.
+    meets the target unless the target is out of reach of int8 codes with k_max rows.
     """
     images, mask, T, k_max = _check_inputs(images, mask, tile, k_max, target_psnr_db)
     L, H, W, _ = images.shape
@@ -293,6 +352,11 @@ def encode_view(
     Xs = np.ascontiguousarray(_to_tiles(X, T)[live])  # (n, P, 3, L) f32
     del X
     n = len(live)
+    n_pix = n_obj_t[live]
+    # lights that reach no pixel of a tile (unlit, shadowed) give exact zeros in its basis rows,
+    # which are not stored: a tile keeps a bit mask of its lit lights and those entries only
+    lit = np.any(Xs != 0, axis=(1, 2))  # (n, L)
+    n_lit = lit.sum(axis=1)
 
     # 1. color rotation: rows of D are the tile's principal colors (float16, as stored)
     cm = np.einsum("bpcl,bpdl->bcd", Xs, Xs, dtype=np.float64)
@@ -307,50 +371,59 @@ def encode_view(
     G = np.matmul(Yr.transpose(0, 2, 1), Yr).astype(np.float64)
     _, V = np.linalg.eigh(G)
     V = np.ascontiguousarray(V[:, :, ::-1][:, :, :Kc]).astype(np.float32)  # (n, L, Kc)
+    V[~lit] = 0.0  # exact zeros where the tile is dark (eigh leaves round-off there)
     Vq, sb, _ = _k.quantize(V, _QMAX)  # int8 basis rows with a scale per row
     Vh = (Vq * sb[:, None, :]).astype(np.float32)
     vn2 = np.einsum("blk,blk->bk", Vh, Vh, dtype=np.float64)  # |v_k|^2, 1 up to quantization
     Cf = np.matmul(Yr, Vh).reshape(n * 3, P, Kc)  # coefficients, rows (c', pixel)
-    energy = np.einsum("bpk,bpk->bk", Cf, Cf, dtype=np.float64)
-    q, sc, qerr = _k.quantize(Cf, _QMAX)
+    energy = np.einsum("bpk,bpk->bk", Cf, Cf, dtype=np.float64).reshape(n, 3, Kc)
+    q8, s8, e8 = _k.quantize(Cf, _QMAX)
+    q4, s4, e4 = _k.quantize(Cf, _QMAX4)
     del Cf, G, Yr
 
-    # 3. error of keeping r components per color component: a row y loses
-    #    |y - c v|^2 - |y|^2 = -c^2 (2 - |v|^2) with c = y . v, plus the quantization error of c
-    #    (cross terms between components vanish to first order in the basis quantization)
-    gain = energy.reshape(n, 3, Kc) * (2.0 - vn2[:, None, :]) - qerr.reshape(n, 3, Kc)
-    err = np.concatenate([total[:, :, None], total[:, :, None] - np.cumsum(gain, axis=2)], axis=2)
-    err = np.maximum(err, 0.0)
-    coef_cost = n_obj_t[live].astype(np.float64) + _SCALE_BYTES
-    q = q.reshape(n, 3, P, Kc)
-    sc = sc.reshape(n, 3, Kc)
-    slots = np.arange(Kc)
+    # 3. error removed by keeping a row: a row y loses |y - c v|^2 - |y|^2 = -c^2 (2 - |v|^2)
+    #    with c = y . v, and gains the quantization error of c (cross terms between rows vanish to
+    #    first order in the basis quantization; the encoder measures the result anyway)
+    kept = energy * (2.0 - vn2[:, None, :])
+    g8 = kept - e8.reshape(n, 3, Kc)
+    g4 = kept - e4.reshape(n, 3, Kc)
+    row_cost = n_lit.astype(np.float64)
+    tile_cost = np.full(n, float(_COLOR_BYTES + _mask_bytes(L)))
+    rows = np.arange(Kc)
+    q8 = q8.reshape(n, 3, P, Kc)
+    q4 = q4.reshape(n, 3, P, Kc)
+    s8 = s8.reshape(n, 3, Kc)
+    s4 = s4.reshape(n, 3, Kc)
 
     def assemble(bud):
-        R, r = _allocate(err, coef_cost, float(L), float(_COLOR_BYTES), bud)
-        keep = slots[None, None, :] < r[:, :, None]  # (n, 3, Kc)
-        qk = np.where(keep[:, :, None, :], q, 0).astype(np.int8)
-        scale = np.where(keep, sc * sb[:, None, :], 0.0).astype(np.float32)
-        basis = np.where(slots[None, :, None] < R[:, None, None], Vq.transpose(0, 2, 1), 0).astype(np.int8)
+        R, r, w, model = _allocate(total, g8, g4, n_pix, row_cost, tile_cost, bud)
+        is8 = rows[None, None, :] < w[:, :, None]  # (n, 3, Kc)
+        is4 = ~is8 & (rows[None, None, :] < r[:, :, None])
+        q = np.where(is8[:, :, None, :], q8, np.where(is4[:, :, None, :], q4, 0))  # (n, 3, P, Kc)
+        scale = (np.where(is8, s8, np.where(is4, s4, 0.0)) * sb[:, None, :]).astype(np.float32)
+        basis = np.where(rows[None, :, None] < R[:, None, None], Vq.transpose(0, 2, 1), 0).astype(np.int8)
         # measured error of exactly what a decoder computes
-        Yh = np.matmul(qk.astype(np.float32) * scale[:, :, None, :], basis[:, None].astype(np.float32))
+        Yh = np.matmul(q.astype(np.float32) * scale[:, :, None, :], basis[:, None].astype(np.float32))
         Xh = np.einsum("bdpl,bdc->bpcl", Yh, D.astype(np.float32))
         e = float(np.einsum("bpcl,bpcl->", Xs - Xh, Xs - Xh, dtype=np.float64))
-        return R, r, qk, scale, basis, e
+        return R, r, w, q, scale, basis, model, e
 
-    R, r, qk, scale, basis, e = assemble(budget)
-    for _ in range(4):  # the error model is first order in the basis error: close any gap
+    best = assemble(budget)
+    bud = budget
+    for _ in range(6):  # the error model is first order in the basis error: close any gap
+        model, e = best[-2:]
         if e <= budget * 1.0005 or budget <= 0:
             break
-        trial = assemble(budget * budget / e * 0.995)
-        if trial[-1] >= e:
-            break
-        R, r, qk, scale, basis, e = trial
+        bud = min(bud, model) * budget / e * 0.999  # below the last model error: a new solution
+        trial = assemble(bud)
+        if trial[-1] < e:
+            best = trial
+    R, r, w, q, scale, basis, _, e = best
     mse = e / (n_obj * L * 3) if n_obj else 0.0
 
     # scatter the coded tiles into the view's arrays
     coef_t = np.zeros((nt, P, 3, k_max), np.int8)
-    coef_t[live, :, :, :Kc] = qk.transpose(0, 2, 1, 3)
+    coef_t[live] = _k.pack_slots(q.transpose(0, 2, 1, 3), r[:, None, :], w[:, None, :], k_max)
     basis_a = np.zeros((nt, k_max, L), np.int8)
     basis_a[live, :Kc] = basis
     scale_a = np.zeros((nt, 3, k_max), np.float32)
@@ -359,9 +432,16 @@ def encode_view(
     color_a[live] = D
     rank_a = np.zeros((nt, 3), np.uint8)
     rank_a[live] = r
+    wide_a = np.zeros((nt, 3), np.uint8)
+    wide_a[live] = w
 
+    slots = w + (r - w + 1) // 2
     code_bytes = int(
-        (r.sum(axis=1) * coef_cost).sum() + (R * L).sum() + _COLOR_BYTES * np.count_nonzero(R) + _RANK_BYTES * nt
+        (slots.sum(axis=1) * n_pix).sum()  # coefficients on object pixels
+        + _SCALE_BYTES * r.sum()
+        + (R * n_lit).sum()  # basis entries of lit lights
+        + (_COLOR_BYTES + _mask_bytes(L)) * np.count_nonzero(R)
+        + _RANK_BYTES * nt
     )
     return ViewCode(
         coef=np.ascontiguousarray(_from_tiles(coef_t, H, W, T)),
@@ -370,6 +450,7 @@ def encode_view(
         tile=T,
         scale=scale_a.reshape(nty, ntx, 3, k_max),
         color=color_a.reshape(nty, ntx, 3, 3),
+        wide=wide_a.reshape(nty, ntx, 3),
         psnr_db=_psnr_from(mse, peak),
         raw_bytes=n_obj * L * 3 * 2,
         code_bytes=code_bytes,
@@ -385,26 +466,34 @@ def tile_operator(basis_tile, scale_tile, color_tile, rank_tile, w) -> np.ndarra
     """The code-space operator of a light sum on one tile.
 
     basis_tile (K, L) int8, scale_tile (3, K), color_tile (3, 3), rank_tile (3,), w (L,) or
-    (L, 3). Returns P (3, K, 3) float32 with ``R(x, c) = sum_{c', k} coef[x, c', k] P[c', k, c]``
-    for every pixel x of the tile: forming P is O(K L), applying it O(K) per pixel.
+    (L, 3). Returns P (3, K, 3) float32 with ``R(x, c) = sum_{c', k} q[x, c', k] P[c', k, c]``
+    for the unpacked row coefficients q of every pixel x of the tile (:func:`unpack_coef`):
+    forming P is O(K L), applying it O(K) per pixel.
     """
     basis_tile = np.asarray(basis_tile)
     K, L = basis_tile.shape
     wl = _weights_lc(w, L, "tile_operator")
     if wl.shape[1] == 1:
         wl = np.repeat(wl, 3, axis=1)
-    return _k._operator_ref(basis_tile, np.asarray(scale_tile, np.float32), np.asarray(color_tile),
-                            np.asarray(rank_tile), wl)
+    return _k.light_operator(basis_tile, np.asarray(scale_tile, np.float32), np.asarray(color_tile),
+                           np.asarray(rank_tile), wl)
 
 
-def decode_tile(coef_tile, basis_tile, w, scale_tile, color_tile, rank_tile) -> np.ndarray:
+def unpack_coef(coef, rank, wide) -> np.ndarray:
+    """Coefficient slots (..., 3, K) int8 -> integer coefficient of each basis row (..., 3, K)
+    int32, zero beyond the rank; rank and wide (..., 3) broadcast against the slots."""
+    return _k.unpack_slots(coef, rank, wide)
+
+
+def decode_tile(coef_tile, basis_tile, w, scale_tile, color_tile, rank_tile, wide_tile) -> np.ndarray:
     """Decode one tile under light weights w (L,) or (L, 3).
 
-    coef_tile (h, w, 3, K) int8 and the tile's basis (K, L), scale (3, K), color (3, 3) and
-    rank (3,) (slices of a :class:`ViewCode`'s arrays). Returns (h, w, 3) float32.
+    coef_tile (h, w, 3, K) int8 and the tile's basis (K, L), scale (3, K), color (3, 3), rank (3,)
+    and wide (3,) (slices of a :class:`ViewCode`'s arrays). Returns (h, w, 3) float32.
     """
     P = tile_operator(basis_tile, scale_tile, color_tile, rank_tile, w)
-    return np.einsum("ijdk,dkc->ijc", np.asarray(coef_tile, np.float32), P).astype(np.float32)
+    q = unpack_coef(coef_tile, rank_tile, wide_tile).astype(np.float32)
+    return np.einsum("ijdk,dkc->ijc", q, P).astype(np.float32)
 
 
 def decode_view(code: ViewCode, mask: np.ndarray | None = None) -> np.ndarray:
@@ -418,8 +507,9 @@ def decode_view(code: ViewCode, mask: np.ndarray | None = None) -> np.ndarray:
     keep = np.arange(K)[None, None, :] < rank[live][:, :, None]
     scale = np.where(keep, code.scale.reshape(-1, 3, K)[live], 0.0).astype(np.float32)
     basis = code.basis.reshape(-1, K, L)[live].astype(np.float32)
-    q = _to_tiles(code.coef, T)[live].astype(np.float32)  # (n, P, 3, K)
-    Y = np.matmul(q.transpose(0, 2, 1, 3) * scale[:, :, None, :], basis[:, None])  # (n, 3, P, L)
+    slots = _to_tiles(code.coef, T)[live]  # (n, P, 3, K)
+    q = unpack_coef(slots, rank[live][:, None, :], code.wide.reshape(-1, 3)[live][:, None, :])
+    Y = np.matmul(q.transpose(0, 2, 1, 3).astype(np.float32) * scale[:, :, None, :], basis[:, None])
     Xt = np.zeros((nty * ntx, T * T, 3, L), np.float32)
     Xt[live] = np.einsum("bdpl,bdc->bpcl", Y, code.color.reshape(-1, 3, 3)[live].astype(np.float32))
     out = np.ascontiguousarray(_from_tiles(Xt, H, W, T).transpose(3, 0, 1, 2))
@@ -435,7 +525,7 @@ def relight_view(code: ViewCode, weights) -> np.ndarray:
     """``sum_j w_j R_j`` formed in code space: weights (L,) or (L, 3) RGB -> (H, W, 3) float32."""
     code.check()
     w = _weights_lc(weights, code.n_lights, "relight_view")
-    return _k.relight(code.coef, code.basis, code.scale, code.color, code.rank, code.tile, w)
+    return _k.relight(*code.kernel_args(), w)
 
 
 def decode_pixels(code: ViewCode, rows, cols, weights) -> np.ndarray:
@@ -466,8 +556,7 @@ def decode_pixels(code: ViewCode, rows, cols, weights) -> np.ndarray:
         )
     if not np.all(np.isfinite(w)):
         raise InputError("decode_pixels: weights contain non-finite values")
-    return _k.decode_pixels(code.coef, code.basis, code.scale, code.color, code.rank, code.tile,
-                            rows, cols, np.ascontiguousarray(w))
+    return _k.decode_pixels(*code.kernel_args(), rows, cols, np.ascontiguousarray(w))
 
 
 def psnr_db(raw: np.ndarray, decoded: np.ndarray, mask: np.ndarray) -> float:

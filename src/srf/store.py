@@ -7,9 +7,12 @@ Layout (V views, L lights, H x W images, T pixel tile, K code components, N surf
     rig/light_dir (V,L,3) f8   rig/light_rgb (V,L,3) f8
     masks   (V,H,W) f2                       coverage in [0,1], one chunk per view
     images  (V,L,H,W,3) f2                   optional raw reflectance; chunk (1,L,T,T,3), shard a view
-    codes/coef  (V,H,W,3,K)                  per-(pixel, channel) coefficients; chunk (1,T,T,3,K)
-    codes/basis (V,H/T,W/T,K,L)              per-tile bases over lights (scales folded in)
-    codes/rank  (V,H/T,W/T) u1               components kept per tile
+    codes/coef  (V,H,W,3,K) i1               per-(pixel, color component) coefficients;
+                                             chunk (1,T,T,3,K), shard a view
+    codes/basis (V,H/t,W/t,K,L) i1           per codec tile t: basis rows over lights
+    codes/scale (V,H/t,W/t,3,K) f4           per codec tile: row scales
+    codes/color (V,H/t,W/t,3,3) f2           per codec tile: color rotation
+    codes/rank, codes/wide (V,H/t,W/t,3) u1  per codec tile: rows used, rows with 8-bit coefficients
     codes/psnr_db, codes/raw_bytes, codes/code_bytes (V,)    per-view codec statistics
     progress/acquired (V,) u1                1 once every array of that view is written
     impostor/p0 u0 v0 r0 (N,3) f4   impostor/vis (N, ceil(V/8)) u1
@@ -43,7 +46,7 @@ _COMPRESSORS = (ZstdCodec(level=3), Crc32cCodec())
 
 RIG_ARRAYS = ("K", "R", "t", "size", "light_dir", "light_rgb")
 IMPOSTOR_ARRAYS = ("p0", "u0", "v0", "r0", "vis", "hull_vertices", "hull_faces")
-CODE_ARRAYS = ("coef", "basis", "rank", "psnr_db", "raw_bytes", "code_bytes")
+CODE_STATS = ("psnr_db", "raw_bytes", "code_bytes")
 
 
 def _is_url(path: str | os.PathLike) -> bool:
@@ -170,13 +173,7 @@ class SrfStore:
             self._check("images", (V, L, H, W, 3), ("float16",))
         stages = a.get("stages", {})
         if stages.get("codes", {}).get("complete"):
-            K = self.code_components
-            tile = self.tile
-            self._check("codes/coef", (V, H, W, 3, K), ("int8", "int16", "float16"))
-            self._check("codes/basis", (V, H // tile, W // tile, K, L), ("float16", "float32"))
-            self._check("codes/rank", (V, H // tile, W // tile), ("uint8",))
-            for n in ("psnr_db", "raw_bytes", "code_bytes"):
-                self._check(f"codes/{n}", (V,), None)
+            self._validate_codes(V, L, H, W)
         if stages.get("impostor", {}).get("complete"):
             n = self._require_array("impostor/p0").shape[0]
             for name in ("p0", "u0", "v0", "r0"):
@@ -193,6 +190,30 @@ class SrfStore:
                         "(rerun the same `srf acquire` command to resume)"
                     )
                 raise StoreError(f"{self.path}: stage '{st}' is not complete (run `srf build`)")
+
+    def _validate_codes(self, V: int, L: int, H: int, W: int) -> None:
+        from srf.codec import CODE_ARRAYS, LAYOUT
+
+        cg = self._require_array("codes/coef")
+        layout = self.group["codes"].attrs.get("layout")
+        if layout != LAYOUT:
+            raise StoreError(f"{self.path}: codes have layout {layout!r}, this srf reads {LAYOUT!r}")
+        K = int(cg.shape[-1])
+        t = int(self.group["codes"].attrs["tile"])
+        nty, ntx = -(-H // t), -(-W // t)
+        shapes = {
+            "coef": ((V, H, W, 3, K), ("int8",)),
+            "basis": ((V, nty, ntx, K, L), ("int8",)),
+            "scale": ((V, nty, ntx, 3, K), ("float32",)),
+            "color": ((V, nty, ntx, 3, 3), ("float16",)),
+            "rank": ((V, nty, ntx, 3), ("uint8",)),
+            "wide": ((V, nty, ntx, 3), ("uint8",)),
+        }
+        for name in CODE_ARRAYS:
+            shape, dts = shapes[name]
+            self._check(f"codes/{name}", shape, dts)
+        for name in CODE_STATS:
+            self._check(f"codes/{name}", (V,), None)
 
     def _require_array(self, name: str):
         try:
@@ -258,9 +279,9 @@ class SrfStore:
         return int(self.settings["tile"])
 
     @property
-    def code_components(self) -> int:
-        return int(self.group.attrs.get("stages", {}).get("codes", {}).get("k_max",
-                   self.settings.get("k_max", 0)))
+    def code_tile(self) -> int:
+        """Side of the codec's tiles (divides the chunk tile)."""
+        return int(self.group["codes"].attrs["tile"])
 
     def stage(self, name: str) -> dict[str, Any] | None:
         return self.group.attrs.get("stages", {}).get(name)
@@ -320,33 +341,34 @@ class SrfStore:
         return np.asarray(self.group["images"][v], np.float32)
 
     def _ensure_code_arrays(self, code) -> None:
+        from srf.codec import LAYOUT
+
         if self.has("codes/coef"):
             return
         V, L, H, W, T = self.n_views, self.n_lights, self.height, self.width, self.tile
-        K = int(code.coef.shape[-1])
+        t = int(code.tile)
+        if T % t:
+            raise StoreError(f"codec tile {t} does not divide the chunk tile {T}")
         cg = self.group.require_group("codes")
-        cg.create_array("coef", shape=(V, H, W, 3, K), dtype=code.coef.dtype,
-                        chunks=(1, T, T, 3, K), shards=(1, H, W, 3, K),
-                        compressors=_COMPRESSORS, fill_value=0)
-        cg.create_array("basis", shape=(V, H // T, W // T, K, L), dtype=code.basis.dtype,
-                        chunks=(1, H // T, W // T, K, L), compressors=_COMPRESSORS, fill_value=0)
-        cg.create_array("rank", shape=(V, H // T, W // T), dtype="u1",
-                        chunks=(1, H // T, W // T), compressors=_COMPRESSORS, fill_value=0)
-        cg.create_array("psnr_db", shape=(V,), dtype="f4", chunks=(V,), fill_value=0)
-        cg.create_array("raw_bytes", shape=(V,), dtype="i8", chunks=(V,), fill_value=0)
-        cg.create_array("code_bytes", shape=(V,), dtype="i8", chunks=(V,), fill_value=0)
-        cg.attrs.update({"k_max": K, "tile": T, "layout": "tile-svd-v1"})
-        s = self.settings
-        s["k_max"] = K
-        self.group.attrs["settings"] = s
+        for name, a in code.arrays().items():
+            # every array is chunked by the same pixel tiles (T x T pixels; T/t codec tiles), so
+            # one (view, tile) chunk of each holds everything needed to decode those pixels;
+            # one shard per view keeps the file count sane
+            side = T if name == "coef" else T // t
+            chunks, shards = (1, side, side) + a.shape[2:], (1,) + a.shape
+            cg.create_array(name, shape=(V,) + a.shape, dtype=a.dtype, chunks=chunks,
+                            shards=shards, compressors=_COMPRESSORS, fill_value=0)
+        for name, dt in (("psnr_db", "f4"), ("raw_bytes", "i8"), ("code_bytes", "i8")):
+            cg.create_array(name, shape=(V,), dtype=dt, chunks=(V,), fill_value=0,
+                            compressors=_COMPRESSORS)
+        cg.attrs.update({"k_max": int(code.coef.shape[-1]), "tile": t, "layout": LAYOUT})
 
     def write_code(self, v: int, code) -> None:
         """Write one view's codec output (a :class:`srf.codec.ViewCode`)."""
         self._ensure_code_arrays(code)
         cg = self.group["codes"]
-        cg["coef"][v] = code.coef
-        cg["basis"][v] = code.basis
-        cg["rank"][v] = code.rank
+        for name, a in code.arrays().items():
+            cg[name][v] = a
         cg["psnr_db"][v] = code.psnr_db
         cg["raw_bytes"][v] = code.raw_bytes
         cg["code_bytes"][v] = code.code_bytes
@@ -362,14 +384,12 @@ class SrfStore:
 
     def code(self, v: int):
         """Read one view's code back as a :class:`srf.codec.ViewCode`."""
-        from srf.codec import ViewCode
+        from srf.codec import CODE_ARRAYS, ViewCode
 
         cg = self.group["codes"]
-        return ViewCode(
-            coef=np.asarray(cg["coef"][v]),
-            basis=np.asarray(cg["basis"][v]),
-            rank=np.asarray(cg["rank"][v]),
-            tile=self.tile,
+        return ViewCode.from_arrays(
+            {name: np.asarray(cg[name][v]) for name in CODE_ARRAYS},
+            tile=self.code_tile,
             psnr_db=float(cg["psnr_db"][v]),
             raw_bytes=int(cg["raw_bytes"][v]),
             code_bytes=int(cg["code_bytes"][v]),

@@ -1,21 +1,29 @@
 """Numba kernels of the reflectance codec (``srf.codec``), each with a plain-NumPy twin ``*_ref``.
 
-Code layout of one view (see ``srf.codec`` for the meaning): tile side T, K component slots,
-L lights, nty = ceil(H / T), ntx = ceil(W / T)::
+Code layout of one view (``srf.codec`` explains it): tile side T, K slots, L lights,
+nty = ceil(H / T), ntx = ceil(W / T)::
 
-    coef  (H, W, 3, K)       int8     coefficient of pixel (i, j), color component c', slot k
-    basis (nty, ntx, K, L)   int8     quantized basis over lights, shared by the 3 color components
-    scale (nty, ntx, 3, K)   float32  scale of (color component c', slot k), basis scale folded in
-    color (nty, ntx, 3, 3)   float16  color[c', c]: weight of color component c' in RGB channel c
-    rank  (nty, ntx, 3)      uint8    components used by each color component
+    coef  (H, W, 3, K)       int8     coefficient slots of pixel (i, j), color component c'
+    basis (nty, ntx, K, L)   int8     the tile's basis rows over lights
+    scale (nty, ntx, 3, K)   float32  scale of (color component c', basis row k)
+    color (nty, ntx, 3, 3)   float32  color[c', c]: RGB channel c of color component c' (float16
+                                      in a ViewCode; Numba has no float16, see ViewCode.kernel_args)
+    rank  (nty, ntx, 3)      uint8    basis rows used by color component c' (r)
+    wide  (nty, ntx, 3)      uint8    how many of them have 8-bit coefficients (w <= r)
 
-Pixel (i, j) in tile (ti, tj) = (i // T, j // T), RGB channel c, light weights ``w (L, C)``::
+Coefficient of row k of color component c' at a pixel: slot k (int8) for k < w; for
+w <= k < r, 4-bit pairs: slot w + (k - w) // 2 holds row k in its low nibble when k - w is even
+and in its high nibble when odd (signed nibbles). Pixel (i, j) of tile (ti, tj), RGB channel c,
+light weights ``w (L, C)``::
 
-    p[k, c]     = sum_l basis[ti, tj, k, l] * w[l, c]              (per tile, O(K L))
-    value(i,j,c) = sum_c' color[ti, tj, c', c] * sum_{k < rank[ti, tj, c']}
-                          scale[ti, tj, c', k] * coef[i, j, c', k] * p[k, c]   (per pixel, O(K))
+    p[k, c]      = sum_l basis[ti, tj, k, l] * w[l, c]                      per tile, O(K L)
+    value(i,j,c) = sum_c' color[c', c] sum_{k < r[c']} scale[c', k] q[i, j, c', k] p[k, c]
+                                                                             per pixel, O(K)
 
 Weights have C = 1 (the same weights for R, G and B) or C = 3 (RGB weights).
+
+``pack_slots``, ``unpack_slots`` and ``light_operator`` are plain NumPy helpers (not kernels)
+shared by the encoder, the decoders of ``srf.codec`` and the reference twins.
 """
 
 from __future__ import annotations
@@ -25,17 +33,59 @@ import numpy as np
 
 
 # --------------------------------------------------------------------------------------------
+# coefficient slots <-> per-row integer coefficients
+# --------------------------------------------------------------------------------------------
+
+
+def pack_slots(q, rank, wide, K):
+    """Per-row integer coefficients -> slots.
+
+    q (..., 3, Kr) integer, |q| <= 127 for rows k < wide and <= 7 for wide <= k < rank;
+    rank, wide (..., 3). Returns slots (..., 3, K) int8 (zero beyond the used slots).
+    """
+    q = np.asarray(q, np.int16)
+    Kr = q.shape[-1]
+    out = np.zeros(q.shape[:-1] + (K,), np.int16)
+    k = np.arange(Kr)
+    r = np.broadcast_to(np.asarray(rank), q.shape[:-1])[..., None].astype(np.int64)
+    w = np.broadcast_to(np.asarray(wide), q.shape[:-1])[..., None].astype(np.int64)
+    wide_row = k < w
+    narrow = (k >= w) & (k < r)
+    odd = ((k - w) % 2 == 1) & narrow
+    slot = np.where(wide_row, k, w + (k - w) // 2)
+    val = np.where(wide_row, q, np.where(odd, q * 16, q & 15))  # low nibble unsigned, high signed
+    val = np.where(wide_row | narrow, val, 0)
+    slot = np.where(wide_row | narrow, slot, 0)
+    lead = np.indices(slot.shape)[:-1]
+    np.add.at(out, tuple(lead) + (slot,), val)
+    return out.astype(np.int8)
+
+
+def unpack_slots(slots, rank, wide):
+    """Slots (..., 3, K) int8 -> per-row integer coefficients (..., 3, K) int32 (0 beyond rank)."""
+    s = np.asarray(slots).astype(np.int32)
+    K = s.shape[-1]
+    k = np.arange(K)
+    r = np.asarray(rank)[..., None].astype(np.int64)
+    w = np.asarray(wide)[..., None].astype(np.int64)
+    idx = np.where(k < w, k, np.minimum(w + (k - w) // 2, K - 1))
+    b = np.take_along_axis(s, np.broadcast_to(idx, s.shape[:-1] + (K,)), axis=-1)
+    lo = ((b & 15) ^ 8) - 8
+    hi = b >> 4
+    v = np.where(k < w, b, np.where((k - w) % 2 == 0, lo, hi))
+    return np.where(k < r, v, 0).astype(np.int32)
+
+
+# --------------------------------------------------------------------------------------------
 # relight: one weight vector for the whole view -> (H, W, 3)
 # --------------------------------------------------------------------------------------------
 
 
 @numba.njit(cache=True, parallel=True)
-def relight(coef, basis, scale, color, rank, tile, w):
+def relight(coef, basis, scale, color, rank, wide, tile, w):
     """Light sum of a whole view in code space, then one decode per pixel.
 
-    coef (H, W, 3, K) int8, basis (nty, ntx, K, L) int8, scale (nty, ntx, 3, K) f4,
-    color (nty, ntx, 3, 3), rank (nty, ntx, 3) uint8, tile T, w (L, C) float32, C in {1, 3}.
-    Returns (H, W, 3) float32.
+    Arrays as in the module docstring; w (L, C) float32, C in {1, 3}. Returns (H, W, 3) float32.
     """
     H, W = coef.shape[0], coef.shape[1]
     nty, ntx, K, L = basis.shape
@@ -78,35 +128,58 @@ def relight(coef, basis, scale, color, rank, tile, w):
                 a1 = np.float32(0.0)
                 a2 = np.float32(0.0)
                 for cc in range(3):
-                    for k in range(rank[ty, tx, cc]):
+                    r = rank[ty, tx, cc]
+                    wd = wide[ty, tx, cc]
+                    for k in range(wd):
                         q = np.float32(coef[i, j, cc, k])
                         a0 += q * P[cc, k, 0]
                         a1 += q * P[cc, k, 1]
                         a2 += q * P[cc, k, 2]
+                    k = wd
+                    s = wd
+                    while k < r:
+                        byte = np.int32(coef[i, j, cc, s])
+                        q = np.float32(((byte & 15) ^ 8) - 8)  # low nibble, signed
+                        a0 += q * P[cc, k, 0]
+                        a1 += q * P[cc, k, 1]
+                        a2 += q * P[cc, k, 2]
+                        if k + 1 < r:
+                            q = np.float32(byte >> 4)  # high nibble: the shift keeps the sign
+                            a0 += q * P[cc, k + 1, 0]
+                            a1 += q * P[cc, k + 1, 1]
+                            a2 += q * P[cc, k + 1, 2]
+                        k += 2
+                        s += 1
                 out[i, j, 0] = a0
                 out[i, j, 1] = a1
                 out[i, j, 2] = a2
     return out
 
 
-def _operator_ref(basis, scale, color, rank, w):
-    """(..., K, L), (..., 3, K), (..., 3, 3), (..., 3), w (..., L, 3) -> P (..., 3, K, 3)."""
+def light_operator(basis, scale, color, rank, w):
+    """Code-space operator of a light sum: (..., K, L), (..., 3, K), (..., 3, 3), (..., 3),
+    w (..., L, 3) -> P (..., 3, K, 3) float32 with value(c) = sum_{c', k} q[c', k] P[c', k, c]."""
     K = basis.shape[-2]
     p = np.einsum("...kl,...lc->...kc", basis.astype(np.float32), w)  # (..., K, 3)
-    live = np.arange(K) < rank[..., None]  # (..., 3, K)
+    live = np.arange(K) < np.asarray(rank)[..., None]  # (..., 3, K)
     s = np.where(live, scale, 0.0).astype(np.float32)
-    return np.einsum("...dc,...dk,...kc->...dkc", color.astype(np.float32), s, p)
+    return np.einsum("...dc,...dk,...kc->...dkc", color.astype(np.float32), s, p).astype(np.float32)
 
 
-def relight_ref(coef, basis, scale, color, rank, tile, w):
+def relight_ref(coef, basis, scale, color, rank, wide, tile, w):
     """NumPy twin of :func:`relight` (same arguments, same result)."""
     H, W = coef.shape[:2]
     w = np.asarray(w, np.float32)
     if w.shape[1] == 1:
         w = np.repeat(w, 3, axis=1)
-    P = _operator_ref(basis, scale, color, rank, w[None, None])  # (nty, ntx, 3, K, 3)
+    P = light_operator(basis, scale, color, rank, w[None, None])  # (nty, ntx, 3, K, 3)
     P = np.repeat(np.repeat(P, tile, axis=0), tile, axis=1)[:H, :W]
-    return np.einsum("ijdk,ijdkc->ijc", coef.astype(np.float32), P).astype(np.float32)
+
+    def per_pixel(a):
+        return np.repeat(np.repeat(a, tile, axis=0), tile, axis=1)[:H, :W]
+
+    q = unpack_slots(coef, per_pixel(rank), per_pixel(wide)).astype(np.float32)
+    return np.einsum("ijdk,ijdkc->ijc", q, P).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------
@@ -114,14 +187,31 @@ def relight_ref(coef, basis, scale, color, rank, tile, w):
 # --------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True)
+def _row_coefs(coef, i, j, cc, r, wd, out):
+    """Unpack the r row coefficients of color component cc at pixel (i, j) into out[:r]."""
+    for k in range(wd):
+        out[k] = np.float32(coef[i, j, cc, k])
+    k = wd
+    s = wd
+    while k < r:
+        b = np.int32(coef[i, j, cc, s])
+        out[k] = np.float32(((b & 15) ^ 8) - 8)
+        if k + 1 < r:
+            out[k + 1] = np.float32(b >> 4)
+        k += 2
+        s += 1
+
+
 @numba.njit(cache=True, parallel=True)
-def decode_pixels(coef, basis, scale, color, rank, tile, rows, cols, w):
+def decode_pixels(coef, basis, scale, color, rank, wide, tile, rows, cols, w):
     """Per-query light sums. rows, cols (N,) int64 pixel indices; w (N, L, C) float32, C in {1, 3}.
 
     A query costs O(K L) for the projections of the basis and O(K) per channel for the decode.
     Returns (N, 3) float32.
     """
     N = rows.shape[0]
+    K = basis.shape[2]
     L = basis.shape[3]
     C = w.shape[2]
     out = np.zeros((N, 3), np.float32)
@@ -130,21 +220,22 @@ def decode_pixels(coef, basis, scale, color, rank, tile, rows, cols, w):
         j = cols[n]
         ty = i // tile
         tx = j // tile
-        R = max(rank[ty, tx, 0], rank[ty, tx, 1], rank[ty, tx, 2])
+        r0 = rank[ty, tx, 0]
+        r1 = rank[ty, tx, 1]
+        r2 = rank[ty, tx, 2]
+        R = max(r0, r1, r2)
+        q = np.zeros((3, K), np.float32)
+        _row_coefs(coef, i, j, 0, r0, wide[ty, tx, 0], q[0])
+        _row_coefs(coef, i, j, 1, r1, wide[ty, tx, 1], q[1])
+        _row_coefs(coef, i, j, 2, r2, wide[ty, tx, 2], q[2])
         a0 = np.float32(0.0)
         a1 = np.float32(0.0)
         a2 = np.float32(0.0)
         for k in range(R):
-            # y[c'] = scale[c', k] coef[c', k] for the color components that use slot k
-            y0 = np.float32(0.0)
-            y1 = np.float32(0.0)
-            y2 = np.float32(0.0)
-            if k < rank[ty, tx, 0]:
-                y0 = scale[ty, tx, 0, k] * np.float32(coef[i, j, 0, k])
-            if k < rank[ty, tx, 1]:
-                y1 = scale[ty, tx, 1, k] * np.float32(coef[i, j, 1, k])
-            if k < rank[ty, tx, 2]:
-                y2 = scale[ty, tx, 2, k] * np.float32(coef[i, j, 2, k])
+            # y[c'] = scale[c', k] q[c', k] for the color components that use row k
+            y0 = scale[ty, tx, 0, k] * q[0, k] if k < r0 else np.float32(0.0)
+            y1 = scale[ty, tx, 1, k] * q[1, k] if k < r1 else np.float32(0.0)
+            y2 = scale[ty, tx, 2, k] * q[2, k] if k < r2 else np.float32(0.0)
             p0 = np.float32(0.0)
             p1 = np.float32(0.0)
             p2 = np.float32(0.0)
@@ -160,25 +251,26 @@ def decode_pixels(coef, basis, scale, color, rank, tile, rows, cols, w):
                 p1 = p0
                 p2 = p0
             a0 += p0 * (y0 * np.float32(color[ty, tx, 0, 0]) + y1 * np.float32(color[ty, tx, 1, 0])
-                            + y2 * np.float32(color[ty, tx, 2, 0]))
+                        + y2 * np.float32(color[ty, tx, 2, 0]))
             a1 += p1 * (y0 * np.float32(color[ty, tx, 0, 1]) + y1 * np.float32(color[ty, tx, 1, 1])
-                            + y2 * np.float32(color[ty, tx, 2, 1]))
+                        + y2 * np.float32(color[ty, tx, 2, 1]))
             a2 += p2 * (y0 * np.float32(color[ty, tx, 0, 2]) + y1 * np.float32(color[ty, tx, 1, 2])
-                            + y2 * np.float32(color[ty, tx, 2, 2]))
+                        + y2 * np.float32(color[ty, tx, 2, 2]))
         out[n, 0] = a0
         out[n, 1] = a1
         out[n, 2] = a2
     return out
 
 
-def decode_pixels_ref(coef, basis, scale, color, rank, tile, rows, cols, w):
+def decode_pixels_ref(coef, basis, scale, color, rank, wide, tile, rows, cols, w):
     """NumPy twin of :func:`decode_pixels`."""
     w = np.asarray(w, np.float32)
     if w.shape[2] == 1:
         w = np.repeat(w, 3, axis=2)
     ty, tx = rows // tile, cols // tile
-    P = _operator_ref(basis[ty, tx], scale[ty, tx], color[ty, tx], rank[ty, tx], w)  # (N, 3, K, 3)
-    return np.einsum("ndk,ndkc->nc", coef[rows, cols].astype(np.float32), P).astype(np.float32)
+    P = light_operator(basis[ty, tx], scale[ty, tx], color[ty, tx], rank[ty, tx], w)  # (N, 3, K, 3)
+    q = unpack_slots(coef[rows, cols], rank[ty, tx], wide[ty, tx]).astype(np.float32)
+    return np.einsum("ndk,ndkc->nc", q, P).astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------

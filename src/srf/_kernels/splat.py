@@ -1,0 +1,446 @@
+"""Kernels of EWA surface splatting (``srf.splat``), each with a plain-NumPy twin ``*_ref``.
+
+Three stages, all in the camera's pixel grid (pixel (i, j) has its center at (j + 0.5, i + 0.5)):
+
+``setup``   per splat: the inverse homography ``Hi`` from the screen to the splat's (s, t)
+            coordinates, the projected center, the camera-z of the center, the depth tolerance
+            and the pixel bounding box; or the splat is dropped (back-facing, crossing the
+            camera plane, degenerate, off-screen).
+``bin``     a counting sort of (tile, splat) pairs, splats in ascending order within a tile.
+``raster``  per tile, two passes over its splats: (1) the front depth and the depth threshold of
+            every pixel, (2) the accumulation of ``sum w c`` and ``sum w`` of the splats within
+            the threshold. Each tile belongs to one thread: no races, and the result does not
+            depend on the thread count.
+
+The homography (2D Gaussian splatting style). With camera-frame axes ``uc = R u``, ``vc = R v``
+and center ``pc = R p + t``, the splat point ``pc + s uc + t vc`` projects through
+``H = K [uc | vc | pc]`` (columns): ``H (s, t, 1)^T = z (x, y, 1)^T`` with z its camera depth. So
+for a pixel (x, y), ``Hi (x, y, 1)^T = (s, t, 1) / z`` with ``Hi = [uc | vc | pc]^-1 K^-1``: the
+exact intersection of the pixel ray with the splat plane, valid for skewed, stretched u, v, and
+its depth ``z = 1 / (third component)``. ``Hi`` is stored row-major, (N, 9) float64.
+
+The kernel. With ``q_obj = (s^2 + t^2) / sigma^2`` and ``q_scr = (d / lowpass)^2 / sigma^2``
+(d the screen distance from the pixel center to the projected splat center, pixels),
+``q = min(q_obj, q_scr)`` and the weight is the Gaussian tapered to zero at the cutoff
+``qc = cutoff^2 / sigma^2``::
+
+    w(q) = (exp(-q / 2) - exp(-qc / 2)) / (1 - exp(-qc / 2))    for q < qc, else 0
+
+(peak 1, continuous at the cutoff). Where the screen term wins, the depth is the center's
+camera-z (the splat is minified; the plane's depth beyond the disk means nothing).
+
+Per-splat parameters of ``raster`` (from ``setup``): ``ctr (N, 4) f8`` = (x, y, z of the
+center, depth tolerance in camera-z), ``box (N, 4) i4`` = (j0, j1, i0, i1) inclusive pixel
+ranges, ``live (N,) bool``.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+# A splat whose disk comes closer to the camera plane than this (camera-z, relative to the
+# center's distance) is dropped: its screen image would be unbounded.
+NEAR_REL = 1e-6
+# |det [uc vc pc]| below this fraction of |uc| |vc| |pc|: the plane passes through the eye.
+DEGENERATE_REL = 1e-9
+
+
+# --------------------------------------------------------------------------------------------
+# setup, Numba
+
+
+@numba.njit(cache=True, parallel=True, fastmath=False)
+def setup(K, Kinv, R, t, p, u, v, W, H, cull, lowpass, cutoff, eps_radii, eps_abs,
+          Hi, ctr, box, live):
+    """Per-splat screen setup.
+
+    K, Kinv (3, 3) f8; R (3, 3) f8, t (3,) f8 world-to-camera; p, u, v (N, 3) f4 world frame;
+    W, H image size; cull back faces (bool); lowpass screen radius (px, 0 = off); cutoff in
+    disk radii; depth tolerance ``eps_abs`` (scene units along the view ray) if >= 0, else
+    ``eps_radii`` times the splat's larger radius. Fills Hi (N, 9) f8, ctr (N, 4) f8,
+    box (N, 4) i4, live (N,) bool.
+    """
+    N = p.shape[0]
+    c2 = cutoff * cutoff
+    for n in numba.prange(N):
+        live[n] = False
+        box[n, 0] = 0
+        box[n, 1] = -1
+        box[n, 2] = 0
+        box[n, 3] = -1
+        for k in range(9):
+            Hi[n, k] = 0.0
+        for k in range(4):
+            ctr[n, k] = 0.0
+        # camera frame
+        pc0 = R[0, 0] * p[n, 0] + R[0, 1] * p[n, 1] + R[0, 2] * p[n, 2] + t[0]
+        pc1 = R[1, 0] * p[n, 0] + R[1, 1] * p[n, 1] + R[1, 2] * p[n, 2] + t[1]
+        pc2 = R[2, 0] * p[n, 0] + R[2, 1] * p[n, 1] + R[2, 2] * p[n, 2] + t[2]
+        u0 = R[0, 0] * u[n, 0] + R[0, 1] * u[n, 1] + R[0, 2] * u[n, 2]
+        u1 = R[1, 0] * u[n, 0] + R[1, 1] * u[n, 1] + R[1, 2] * u[n, 2]
+        u2 = R[2, 0] * u[n, 0] + R[2, 1] * u[n, 1] + R[2, 2] * u[n, 2]
+        v0 = R[0, 0] * v[n, 0] + R[0, 1] * v[n, 1] + R[0, 2] * v[n, 2]
+        v1 = R[1, 0] * v[n, 0] + R[1, 1] * v[n, 1] + R[1, 2] * v[n, 2]
+        v2 = R[2, 0] * v[n, 0] + R[2, 1] * v[n, 1] + R[2, 2] * v[n, 2]
+        # unnormalized normal n = u x v; det [uc vc pc] = pc . n
+        n0 = u1 * v2 - u2 * v1
+        n1 = u2 * v0 - u0 * v2
+        n2 = u0 * v1 - u1 * v0
+        det = pc0 * n0 + pc1 * n1 + pc2 * n2
+        if cull and det >= 0.0:  # n . (p - C) >= 0: seen from behind
+            continue
+        lu = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+        lv = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        lp = np.sqrt(pc0 * pc0 + pc1 * pc1 + pc2 * pc2)
+        if not (abs(det) > DEGENERATE_REL * lu * lv * lp):
+            continue
+        # the whole disk (to the cutoff) must lie in front of the camera
+        if pc2 - cutoff * np.sqrt(u2 * u2 + v2 * v2) <= NEAR_REL * lp:
+            continue
+        # M^-1 rows: (v x p, p x u, u x v) / det
+        a0 = (v1 * pc2 - v2 * pc1) / det
+        a1 = (v2 * pc0 - v0 * pc2) / det
+        a2 = (v0 * pc1 - v1 * pc0) / det
+        b0 = (pc1 * u2 - pc2 * u1) / det
+        b1 = (pc2 * u0 - pc0 * u2) / det
+        b2 = (pc0 * u1 - pc1 * u0) / det
+        g0 = n0 / det
+        g1 = n1 / det
+        g2 = n2 / det
+        for c in range(3):
+            Hi[n, c] = a0 * Kinv[0, c] + a1 * Kinv[1, c] + a2 * Kinv[2, c]
+            Hi[n, 3 + c] = b0 * Kinv[0, c] + b1 * Kinv[1, c] + b2 * Kinv[2, c]
+            Hi[n, 6 + c] = g0 * Kinv[0, c] + g1 * Kinv[1, c] + g2 * Kinv[2, c]
+        # H = K [uc vc pc]; rows hx, hy, hw
+        hx0 = K[0, 0] * u0 + K[0, 1] * u1 + K[0, 2] * u2
+        hx1 = K[0, 0] * v0 + K[0, 1] * v1 + K[0, 2] * v2
+        hx2 = K[0, 0] * pc0 + K[0, 1] * pc1 + K[0, 2] * pc2
+        hy0 = K[1, 1] * u1 + K[1, 2] * u2
+        hy1 = K[1, 1] * v1 + K[1, 2] * v2
+        hy2 = K[1, 1] * pc1 + K[1, 2] * pc2
+        # dual conic of the disk s^2 + t^2 <= c^2: C* = H diag(1, 1, -1/c^2) H^T
+        cxx = hx0 * hx0 + hx1 * hx1 - hx2 * hx2 / c2
+        cyy = hy0 * hy0 + hy1 * hy1 - hy2 * hy2 / c2
+        cxw = hx0 * u2 + hx1 * v2 - hx2 * pc2 / c2
+        cyw = hy0 * u2 + hy1 * v2 - hy2 * pc2 / c2
+        cww = u2 * u2 + v2 * v2 - pc2 * pc2 / c2  # < 0: checked above
+        mx = cxw / cww
+        my = cyw / cww
+        hxr = np.sqrt(max(0.0, mx * mx - cxx / cww))
+        hyr = np.sqrt(max(0.0, my * my - cyy / cww))
+        x0 = mx - hxr
+        x1 = mx + hxr
+        y0 = my - hyr
+        y1 = my + hyr
+        px = hx2 / pc2
+        py = hy2 / pc2
+        if lowpass > 0.0:
+            rr = lowpass * cutoff
+            x0 = min(x0, px - rr)
+            x1 = max(x1, px + rr)
+            y0 = min(y0, py - rr)
+            y1 = max(y1, py + rr)
+        # pixel centers j + 0.5 inside [x0, x1] (clamped first: no integer overflow)
+        x0 = min(max(x0, -1.0), W + 1.0)
+        x1 = min(max(x1, -1.0), W + 1.0)
+        y0 = min(max(y0, -1.0), H + 1.0)
+        y1 = min(max(y1, -1.0), H + 1.0)
+        j0 = max(int(np.ceil(x0 - 0.5)), 0)
+        j1 = min(int(np.floor(x1 - 0.5)), W - 1)
+        i0 = max(int(np.ceil(y0 - 0.5)), 0)
+        i1 = min(int(np.floor(y1 - 0.5)), H - 1)
+        if j0 > j1 or i0 > i1:
+            continue
+        if eps_abs >= 0.0:
+            e = eps_abs
+        else:
+            e = eps_radii * max(lu, lv)
+        ctr[n, 0] = px
+        ctr[n, 1] = py
+        ctr[n, 2] = pc2
+        ctr[n, 3] = e * pc2 / lp  # along the ray to the center -> camera-z
+        box[n, 0] = j0
+        box[n, 1] = j1
+        box[n, 2] = i0
+        box[n, 3] = i1
+        live[n] = True
+
+
+def setup_ref(K, Kinv, R, t, p, u, v, W, H, cull, lowpass, cutoff, eps_radii, eps_abs):
+    """NumPy twin of :func:`setup`; returns (Hi, ctr, box, live) instead of filling them."""
+    p = np.asarray(p, np.float64)
+    u = np.asarray(u, np.float64)
+    v = np.asarray(v, np.float64)
+    N = p.shape[0]
+    pc = p @ R.T + t
+    uc = u @ R.T
+    vc = v @ R.T
+    nrm = np.cross(uc, vc)
+    det = np.einsum("ni,ni->n", pc, nrm)
+    lu = np.linalg.norm(uc, axis=1)
+    lv = np.linalg.norm(vc, axis=1)
+    lp = np.linalg.norm(pc, axis=1)
+    ok = np.abs(det) > DEGENERATE_REL * lu * lv * lp
+    if cull:
+        ok &= det < 0
+    ok &= pc[:, 2] - cutoff * np.hypot(uc[:, 2], vc[:, 2]) > NEAR_REL * lp
+    dsafe = np.where(ok, det, 1.0)[:, None]
+    Minv = np.stack([np.cross(vc, pc), np.cross(pc, uc), nrm], axis=1) / dsafe[:, :, None]
+    Hi = (Minv @ Kinv).reshape(N, 9)
+    Hm = np.einsum("ij,njk->nik", K, np.stack([uc, vc, pc], axis=2))  # (N, 3, 3) rows hx, hy, hw
+    D = np.diag([1.0, 1.0, -1.0 / cutoff**2])
+    C = np.einsum("nij,jk,nlk->nil", Hm, D, Hm)
+    cww = np.where(ok, C[:, 2, 2], -1.0)
+    mx, my = C[:, 0, 2] / cww, C[:, 1, 2] / cww
+    hxr = np.sqrt(np.maximum(0.0, mx**2 - C[:, 0, 0] / cww))
+    hyr = np.sqrt(np.maximum(0.0, my**2 - C[:, 1, 1] / cww))
+    x0, x1, y0, y1 = mx - hxr, mx + hxr, my - hyr, my + hyr
+    zc = np.where(ok, pc[:, 2], 1.0)
+    px, py = Hm[:, 0, 2] / zc, Hm[:, 1, 2] / zc
+    if lowpass > 0:
+        rr = lowpass * cutoff
+        x0, x1 = np.minimum(x0, px - rr), np.maximum(x1, px + rr)
+        y0, y1 = np.minimum(y0, py - rr), np.maximum(y1, py + rr)
+    with np.errstate(invalid="ignore"):
+        x0, x1 = np.clip(x0, -1.0, W + 1.0), np.clip(x1, -1.0, W + 1.0)
+        y0, y1 = np.clip(y0, -1.0, H + 1.0), np.clip(y1, -1.0, H + 1.0)
+        j0 = np.maximum(np.ceil(np.where(ok, x0, 0) - 0.5), 0).astype(np.int64)
+        j1 = np.minimum(np.floor(np.where(ok, x1, 0) - 0.5), W - 1).astype(np.int64)
+        i0 = np.maximum(np.ceil(np.where(ok, y0, 0) - 0.5), 0).astype(np.int64)
+        i1 = np.minimum(np.floor(np.where(ok, y1, 0) - 0.5), H - 1).astype(np.int64)
+    ok &= (j0 <= j1) & (i0 <= i1)
+    e = np.full(N, eps_abs) if eps_abs >= 0 else eps_radii * np.maximum(lu, lv)
+    ctr = np.stack([px, py, pc[:, 2], e * pc[:, 2] / np.where(ok, lp, 1.0)], axis=1)
+    box = np.stack([j0, j1, i0, i1], axis=1).astype(np.int32)
+    Hi[~ok] = 0.0
+    ctr[~ok] = 0.0
+    box[~ok] = (0, -1, 0, -1)
+    return Hi, ctr, box, ok
+
+
+# --------------------------------------------------------------------------------------------
+# binning into tiles
+
+
+@numba.njit(cache=True, parallel=True, fastmath=False)
+def bin_tiles(box, live, T, ntx, nty, nchunks):
+    """Counting sort of the (tile, splat) pairs of the live splats' boxes (tiles T x T, ntx x nty
+    of them, row-major). Returns offsets (ntiles + 1,) i8 and splat ids (P,) i4, ascending within
+    each tile. Splats are cut into ``nchunks`` contiguous chunks counted and filled in parallel."""
+    N = box.shape[0]
+    ntiles = ntx * nty
+    step = (N + nchunks - 1) // nchunks
+    counts = np.zeros((nchunks, ntiles), np.int64)
+    for c in numba.prange(nchunks):
+        for n in range(c * step, min(N, (c + 1) * step)):
+            if live[n]:
+                for ty in range(box[n, 2] // T, box[n, 3] // T + 1):
+                    for tx in range(box[n, 0] // T, box[n, 1] // T + 1):
+                        counts[c, ty * ntx + tx] += 1
+    off = np.zeros(ntiles + 1, np.int64)
+    pos = np.zeros((nchunks, ntiles), np.int64)
+    acc = 0
+    for k in range(ntiles):
+        off[k] = acc
+        for c in range(nchunks):
+            pos[c, k] = acc
+            acc += counts[c, k]
+    off[ntiles] = acc
+    ids = np.empty(acc, np.int32)
+    for c in numba.prange(nchunks):
+        for n in range(c * step, min(N, (c + 1) * step)):
+            if live[n]:
+                for ty in range(box[n, 2] // T, box[n, 3] // T + 1):
+                    for tx in range(box[n, 0] // T, box[n, 1] // T + 1):
+                        k = ty * ntx + tx
+                        ids[pos[c, k]] = n
+                        pos[c, k] += 1
+    return off, ids
+
+
+def bin_tiles_ref(box, live, T, ntx, nty):
+    """NumPy twin of :func:`bin_tiles`: (offsets (ntiles + 1,) i8, ids (P,) i4)."""
+    idx = np.flatnonzero(live)
+    b = box[idx].astype(np.int64) // T
+    nx = b[:, 1] - b[:, 0] + 1
+    ny = b[:, 3] - b[:, 2] + 1
+    cnt = nx * ny
+    rep = np.repeat(np.arange(idx.size), cnt)
+    k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    tx = b[rep, 0] + k % nx[rep]
+    ty = b[rep, 2] + k // nx[rep]
+    tile = ty * ntx + tx
+    order = np.argsort(tile, kind="stable")  # pairs are generated in ascending splat order
+    off = np.zeros(ntx * nty + 1, np.int64)
+    off[1:] = np.cumsum(np.bincount(tile, minlength=ntx * nty))
+    return off, idx[rep[order]].astype(np.int32)
+
+
+# --------------------------------------------------------------------------------------------
+# raster, Numba
+
+
+@numba.njit(cache=True, inline="always", fastmath=False)
+def _eval(Hi, ctr, n, x, y, inv_sig2, lp_inv2):
+    """(q, z) of splat n at pixel center (x, y): kernel argument and camera-z."""
+    qw = Hi[n, 6] * x + Hi[n, 7] * y + Hi[n, 8]
+    q = np.inf
+    z = np.inf
+    if qw > 0.0:  # ray meets the plane in front of the camera
+        s = (Hi[n, 0] * x + Hi[n, 1] * y + Hi[n, 2]) / qw
+        tt = (Hi[n, 3] * x + Hi[n, 4] * y + Hi[n, 5]) / qw
+        q = (s * s + tt * tt) * inv_sig2
+        z = 1.0 / qw
+    if lp_inv2 > 0.0:
+        dx = x - ctr[n, 0]
+        dy = y - ctr[n, 1]
+        qs = (dx * dx + dy * dy) * lp_inv2
+        if qs < q:
+            q = qs
+            z = ctr[n, 2]
+    return q, z
+
+
+@numba.njit(cache=True, parallel=True, fastmath=False)
+def raster(Hi, ctr, box, color, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc,
+           out_rgb, out_w, out_z):
+    """Two-pass fuzzy-depth splatting, one tile per task.
+
+    Hi (N, 9) f8, ctr (N, 4) f8, box (N, 4) i4 from :func:`setup`; color (N, 3) f4; off, ids
+    from :func:`bin_tiles`; inv_sig2 = 1 / sigma^2; lp_inv2 = 1 / (lowpass sigma)^2 (0: no
+    low-pass); qc the cutoff of q. Writes out_rgb (H, W, 3) f4 = sum w c / sum w (0 where
+    uncovered), out_w (H, W) f4 = sum w, out_z (H, W) f4 front camera-z (inf where uncovered).
+    """
+    ntiles = ntx * nty
+    ec = np.exp(-0.5 * qc)
+    norm = 1.0 / (1.0 - ec)
+    # static scheduling hands out contiguous ranges of k: a multiplicative permutation of the
+    # tiles spreads busy (object) and empty (background) tiles over the threads
+    stride = 1
+    for cand in (40503, 9973, 7919, 613, 97, 7, 3, 2):
+        ga, gb = cand, ntiles
+        while gb:
+            ga, gb = gb, ga % gb
+        if ga == 1:
+            stride = cand
+            break
+    for k in numba.prange(ntiles):
+        tile = (k * stride) % ntiles
+        ty = tile // ntx
+        tx = tile - ty * ntx
+        ti0 = ty * T
+        tj0 = tx * T
+        th = min(T, H - ti0)
+        tw = min(T, W - tj0)
+        zmin = np.full((th, tw), np.inf)
+        thr = np.full((th, tw), np.inf)
+        for m in range(off[tile], off[tile + 1]):
+            n = ids[m]
+            i0 = max(box[n, 2], ti0)
+            i1 = min(box[n, 3], ti0 + th - 1)
+            j0 = max(box[n, 0], tj0)
+            j1 = min(box[n, 1], tj0 + tw - 1)
+            e = ctr[n, 3]
+            for i in range(i0, i1 + 1):
+                y = i + 0.5
+                for j in range(j0, j1 + 1):
+                    q, z = _eval(Hi, ctr, n, j + 0.5, y, inv_sig2, lp_inv2)
+                    if q < qc:
+                        a = i - ti0
+                        b = j - tj0
+                        if z < zmin[a, b]:
+                            zmin[a, b] = z
+                        if z + e < thr[a, b]:
+                            thr[a, b] = z + e
+        acc = np.zeros((th, tw, 3))
+        ws = np.zeros((th, tw))
+        for m in range(off[tile], off[tile + 1]):
+            n = ids[m]
+            i0 = max(box[n, 2], ti0)
+            i1 = min(box[n, 3], ti0 + th - 1)
+            j0 = max(box[n, 0], tj0)
+            j1 = min(box[n, 1], tj0 + tw - 1)
+            c0 = color[n, 0]
+            c1 = color[n, 1]
+            c2 = color[n, 2]
+            for i in range(i0, i1 + 1):
+                y = i + 0.5
+                for j in range(j0, j1 + 1):
+                    q, z = _eval(Hi, ctr, n, j + 0.5, y, inv_sig2, lp_inv2)
+                    a = i - ti0
+                    b = j - tj0
+                    if q < qc and z <= thr[a, b]:
+                        w = (np.exp(-0.5 * q) - ec) * norm
+                        ws[a, b] += w
+                        acc[a, b, 0] += w * c0
+                        acc[a, b, 1] += w * c1
+                        acc[a, b, 2] += w * c2
+        for a in range(th):
+            for b in range(tw):
+                wab = ws[a, b]
+                out_w[ti0 + a, tj0 + b] = wab
+                out_z[ti0 + a, tj0 + b] = zmin[a, b]
+                if wab > 0.0:
+                    for c in range(3):
+                        out_rgb[ti0 + a, tj0 + b, c] = acc[a, b, c] / wab
+                else:
+                    for c in range(3):
+                        out_rgb[ti0 + a, tj0 + b, c] = 0.0
+
+
+# --------------------------------------------------------------------------------------------
+# raster, NumPy twin
+
+
+def eval_ref(Hi, ctr, n, x, y, inv_sig2, lp_inv2):
+    """NumPy twin of the per-pixel evaluation: arrays n, x, y (P,) -> q, z (P,) f8."""
+    h = Hi[n]
+    qw = h[:, 6] * x + h[:, 7] * y + h[:, 8]
+    front = qw > 0
+    qws = np.where(front, qw, 1.0)
+    s = (h[:, 0] * x + h[:, 1] * y + h[:, 2]) / qws
+    t = (h[:, 3] * x + h[:, 4] * y + h[:, 5]) / qws
+    q = np.where(front, (s * s + t * t) * inv_sig2, np.inf)
+    z = np.where(front, 1.0 / qws, np.inf)
+    if lp_inv2 > 0:
+        dx = x - ctr[n, 0]
+        dy = y - ctr[n, 1]
+        qs = (dx * dx + dy * dy) * lp_inv2
+        scr = qs < q
+        q = np.where(scr, qs, q)
+        z = np.where(scr, ctr[n, 2], z)
+    return q, z
+
+
+def raster_ref(Hi, ctr, box, live, color, W, H, inv_sig2, lp_inv2, qc):
+    """NumPy twin of :func:`raster` over all (splat, pixel-in-box) pairs at once (no tiles).
+    Returns (rgb (H, W, 3) f4, weight (H, W) f4, depth (H, W) f4)."""
+    idx = np.flatnonzero(live)
+    b = box[idx].astype(np.int64)
+    nx = b[:, 1] - b[:, 0] + 1
+    ny = b[:, 3] - b[:, 2] + 1
+    cnt = nx * ny
+    rep = np.repeat(np.arange(idx.size), cnt)
+    k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    j = b[rep, 0] + k % nx[rep]
+    i = b[rep, 2] + k // nx[rep]
+    n = idx[rep]
+    q, z = eval_ref(Hi, ctr, n, j + 0.5, i + 0.5, inv_sig2, lp_inv2)
+    pix = i * W + j
+    inside = q < qc
+    zmin = np.full(H * W, np.inf)
+    thr = np.full(H * W, np.inf)
+    np.minimum.at(zmin, pix[inside], z[inside])
+    np.minimum.at(thr, pix[inside], z[inside] + ctr[n[inside], 3])
+    acc = inside & (z <= thr[pix])
+    ec = np.exp(-0.5 * qc)
+    w = (np.exp(-0.5 * q[acc]) - ec) / (1.0 - ec)
+    pa = pix[acc]
+    ws = np.bincount(pa, weights=w, minlength=H * W)
+    rgb = np.stack(
+        [np.bincount(pa, weights=w * color[n[acc], c].astype(np.float64), minlength=H * W)
+         for c in range(3)], axis=1)
+    rgb = np.where(ws[:, None] > 0, rgb / np.where(ws > 0, ws, 1.0)[:, None], 0.0)
+    return (rgb.reshape(H, W, 3).astype(np.float32), ws.reshape(H, W).astype(np.float32),
+            zmin.reshape(H, W).astype(np.float32))

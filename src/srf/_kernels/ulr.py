@@ -1,0 +1,415 @@
+"""Numba kernels of the unstructured-lumigraph stage (DESIGN 10), each with a NumPy twin (``_ref``).
+
+- ``camera_select``: per query, the k best acquisition cameras by angular penalty among those
+  that see the point and in whose image it projects (fallback: in-image only), their blending
+  weights and the point's projection in each.
+- ``light_select``: per query (and per selected camera where light sets differ per view), the k
+  best acquisition lights by angular penalty and their blending weights.
+
+Both share the ULR weighting of :func:`blend_weights`: with the k + 1 smallest penalties sorted,
+the threshold ``thr`` is the (k+1)-th (fewer candidates: ``THR_MARGIN`` times the largest), and
+``w_i ~ (1 - pen_i / thr) / pen_i`` for the k best, normalized to sum 1. The ``1 - pen / thr``
+factor goes to zero as a camera reaches the threshold, so weights stay continuous while the set
+changes; the ``1 / pen`` factor (Buehler et al.'s epipole consistency) makes a query exactly on
+a camera's ray (pen = 0) take weight 1 on that camera.
+
+Brute force over all cameras (lights) per query: pass 1 computes a cheap, vectorizable ranking
+key for every camera (``-cos |cos|``, monotone in the angle: no sqrt, no trig); pass 2 keeps the
+k + 1 best valid ones by insertion, testing visibility bits and the projection only for keys that
+would enter; exact angles (atan2, accurate near 0) are computed for the selected few only. With
+the resolution term the penalty is not a function of the angle alone, so the key is the penalty.
+The twins compute the same quantities densely over (N, V) and select with a stable argsort (ties
+keep the lower index first, as the kernels' strict comparisons do).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import prange
+
+# Penalties (rad) are floored at this value in the 1 / pen factor; a threshold at or below it
+# means every selected penalty is ~0 (coincident cameras): uniform weights.
+PEN_EPS = 1e-12
+# With fewer than k + 1 candidates the threshold is this factor times the largest penalty, so
+# the worst candidate keeps a small positive weight.
+THR_MARGIN = 1.1
+# queries per parallel task (the per-task scratch buffers are allocated once per block)
+_BLOCK = 256
+
+
+# --------------------------------------------------------------------------------------------
+# Weights from sorted penalties
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, error_model="numpy")
+def blend_weights(pen, m, k, out):
+    """ULR weights of the k best of ``m`` candidates.
+
+    pen (>= min(m, k+1),) f8 penalties of the selected candidates in rank order (the (k+1)-th,
+    if m > k, is the threshold); out (k,) f8 receives the weights of the first min(m, k), which
+    are >= 0 and sum to 1 (entries beyond are set to 0).
+    """
+    for i in range(k):
+        out[i] = 0.0
+    if m <= 0:
+        return
+    nsel = min(m, k)
+    if m > k:
+        thr = pen[k]
+    else:
+        thr = pen[0]
+        for i in range(1, m):
+            if pen[i] > thr:
+                thr = pen[i]
+        thr *= THR_MARGIN
+    s = 0.0
+    if thr > PEN_EPS:
+        for i in range(nsel):
+            r = 1.0 - pen[i] / thr
+            if r < 0.0:
+                r = 0.0
+            wi = r / max(pen[i], PEN_EPS)
+            out[i] = wi
+            s += wi
+    if s > 0.0:
+        for i in range(nsel):
+            out[i] /= s
+    else:  # all selected penalties equal the threshold or are ~0: uniform
+        for i in range(nsel):
+            out[i] = 1.0 / nsel
+
+
+def blend_weights_ref(pen, m, k):
+    """NumPy twin of :func:`blend_weights` over a batch.
+
+    pen (N, >= k+1) f8 penalties in rank order (entries at rank >= m[n] are ignored), m (N,)
+    number of candidates. Returns (N, k) f8 weights.
+    """
+    pen = np.asarray(pen, np.float64)
+    N = pen.shape[0]
+    m = np.asarray(m, np.int64)
+    rank = np.arange(pen.shape[1])[None, :]
+    live = rank < m[:, None]
+    pmax = np.where(live, pen, -np.inf).max(axis=1, initial=-np.inf)
+    full = m > k
+    thr = np.where(full, pen[:, k] if pen.shape[1] > k else 0.0, THR_MARGIN * pmax)
+    p = pen[:, :k]
+    sel = rank[:, :k] < np.minimum(m, k)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.clip(1.0 - p / thr[:, None], 0.0, None)
+        wt = np.where(sel & (thr[:, None] > PEN_EPS), r / np.maximum(p, PEN_EPS), 0.0)
+    s = wt.sum(axis=1)
+    nsel = np.maximum(np.minimum(m, k), 1)
+    uniform = np.where(sel, 1.0 / nsel[:, None], 0.0)
+    w = np.where((s > 0)[:, None], wt / np.where(s > 0, s, 1.0)[:, None], uniform)
+    w[m <= 0] = 0.0
+    return w.reshape(N, k)
+
+
+# --------------------------------------------------------------------------------------------
+# Cameras
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _chunk_min(key, S, cm):
+    """cm[j] = min over i of key[i * S + j], i < 8 (key padded to 8 S with +inf). Vertical, so
+    it vectorizes without reassociation."""
+    for j in range(S):
+        cm[j] = key[j]
+    for i in range(1, 8):
+        o = i * S
+        for j in range(S):
+            a = key[o + j]
+            cm[j] = a if a < cm[j] else cm[j]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _select_cameras(key, cm, n, use_vis, vis, P, width, height, margin, px, py, pz,
+                    sk, sc, sx, sy):
+    """Pass 2: the (up to len(sk)) valid cameras of smallest (key, index), in that order, and
+    their projections (sx, sy). Chunks whose minimum key cannot enter are skipped. Returns how
+    many were found."""
+    S = cm.shape[0]
+    V = P.shape[0]
+    kk = sk.shape[0]
+    m = 0
+    worst = np.inf
+    wid = -1  # index of the current worst entry (-1: list not full, nothing ties with inf)
+    for j in range(S):
+        if not cm[j] <= worst:
+            continue
+        for q in range(8):
+            c = q * S + j
+            if c >= V:
+                break
+            kc = key[c]
+            if not (kc < worst or (kc == worst and c < wid)):
+                continue
+            if use_vis and ((vis[n, c >> 3] >> (c & 7)) & 1) == 0:
+                continue
+            z = P[c, 2, 0] * px + P[c, 2, 1] * py + P[c, 2, 2] * pz + P[c, 2, 3]
+            if not z > 0.0:
+                continue
+            x = (P[c, 0, 0] * px + P[c, 0, 1] * py + P[c, 0, 2] * pz + P[c, 0, 3]) / z
+            y = (P[c, 1, 0] * px + P[c, 1, 1] * py + P[c, 1, 2] * pz + P[c, 1, 3]) / z
+            if not (x >= margin and x <= width - margin and y >= margin and y <= height - margin):
+                continue
+            # insertion by (key, index); a full list drops its last entry
+            i = m if m < kk else kk - 1
+            while i > 0 and (sk[i - 1] > kc or (sk[i - 1] == kc and sc[i - 1] > c)):
+                sk[i] = sk[i - 1]
+                sc[i] = sc[i - 1]
+                sx[i] = sx[i - 1]
+                sy[i] = sy[i - 1]
+                i -= 1
+            sk[i] = kc
+            sc[i] = c
+            sx[i] = x
+            sy[i] = y
+            if m < kk:
+                m += 1
+            if m == kk:
+                worst = sk[kk - 1]
+                wid = sc[kk - 1]
+    return m
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _angle(vx, vy, vz, dx, dy, dz):
+    """Angle (rad) between v and d (neither needs to be unit): atan2(|v x d|, v . d)."""
+    cx = vy * dz - vz * dy
+    cy = vz * dx - vx * dz
+    cz = vx * dy - vy * dx
+    return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), vx * dx + vy * dy + vz * dz)
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
+    """The k best cameras per query, their ULR weights and the query's projections.
+
+    p (N, 3) f8 query points, v (N, 3) f8 desired view directions (nonzero; need not be unit),
+    acquisition frame; C (3, V) f8 camera centers (rows x, y, z: contiguous for SIMD); P (V, 3, 4)
+    f8 projection matrices ``K [R | t]``; width, height the image size; margin (px) the in-image
+    test is ``margin <= x <= width - margin`` (same for y) with z > 0; vis (N, ceil(V/8)) u1
+    packed visibility bits; eye (N,) f8 distances |eye - p*| and res_w >= 0 the weight of the
+    resolution term ``max(0, |C - p| - eye)`` (res_w = 0: angle only).
+
+    Returns cam (N, k) i4 (-1 padding), w (N, k) f4 (sum 1 over valid entries), xy (N, k, 2) f4
+    (0 at padding), fallback (N,) bool (no visible in-image camera: in-image cameras were
+    ranked without the visibility test).
+    """
+    N = p.shape[0]
+    V = C.shape[1]
+    kk = k + 1
+    cam = np.full((N, k), -1, np.int32)
+    w = np.zeros((N, k), np.float32)
+    xy = np.zeros((N, k, 2), np.float32)
+    fb = np.zeros(N, np.bool_)
+    use_res = res_w > 0.0
+    nblk = (N + _BLOCK - 1) // _BLOCK
+    S = (V + 7) // 8
+    for b in prange(nblk):
+        key = np.full(8 * S, np.inf)  # padding never enters
+        cm = np.empty(S)
+        sk = np.empty(kk)
+        sc = np.empty(kk, np.int64)
+        sx = np.empty(kk)
+        sy = np.empty(kk)
+        pen = np.empty(kk)
+        wb = np.empty(k)
+        for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
+            px, py, pz = p[n, 0], p[n, 1], p[n, 2]
+            vx, vy, vz = v[n, 0], v[n, 1], v[n, 2]
+            # pass 1: ranking key of every camera
+            if use_res:
+                en = eye[n]
+                for c in range(V):
+                    dx = C[0, c] - px
+                    dy = C[1, c] - py
+                    dz = C[2, c] - pz
+                    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    key[c] = _angle(vx, vy, vz, dx, dy, dz) + res_w * max(0.0, dist - en)
+            else:
+                for c in range(V):
+                    dx = C[0, c] - px
+                    dy = C[1, c] - py
+                    dz = C[2, c] - pz
+                    dot = vx * dx + vy * dy + vz * dz
+                    key[c] = -(dot * abs(dot)) / (dx * dx + dy * dy + dz * dz)
+            _chunk_min(key, S, cm)
+            # pass 2: the k + 1 best candidates
+            m = _select_cameras(key, cm, n, True, vis, P, width, height, margin, px, py, pz,
+                                sk, sc, sx, sy)
+            if m == 0:
+                fb[n] = True
+                m = _select_cameras(key, cm, n, False, vis, P, width, height, margin, px, py, pz,
+                                    sk, sc, sx, sy)
+            # exact penalties of the selected few
+            for i in range(m):
+                c = sc[i]
+                dx = C[0, c] - px
+                dy = C[1, c] - py
+                dz = C[2, c] - pz
+                pi = _angle(vx, vy, vz, dx, dy, dz)
+                if use_res:
+                    pi += res_w * max(0.0, math.sqrt(dx * dx + dy * dy + dz * dz) - eye[n])
+                pen[i] = pi
+            blend_weights(pen, m, k, wb)
+            for i in range(min(m, k)):
+                cam[n, i] = sc[i]
+                w[n, i] = wb[i]
+                xy[n, i, 0] = sx[i]
+                xy[n, i, 1] = sy[i]
+    return cam, w, xy, fb
+
+
+def _angle_ref(v, d):
+    """Angles (...) between v and d (..., 3), broadcast: atan2(|v x d|, v . d)."""
+    cx = v[..., 1] * d[..., 2] - v[..., 2] * d[..., 1]
+    cy = v[..., 2] * d[..., 0] - v[..., 0] * d[..., 2]
+    cz = v[..., 0] * d[..., 1] - v[..., 1] * d[..., 0]
+    dot = v[..., 0] * d[..., 0] + v[..., 1] * d[..., 1] + v[..., 2] * d[..., 2]
+    return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), dot)
+
+
+def _take_ranked(key, valid, kk):
+    """Stable ranking of valid entries by key: (N, kk) column ids (padded with 0) and counts."""
+    N, V = key.shape
+    kv = np.where(valid, key, np.inf)
+    order = np.argsort(kv, axis=1, kind="stable")[:, :kk]
+    if order.shape[1] < kk:
+        order = np.concatenate([order, np.zeros((N, kk - order.shape[1]), order.dtype)], axis=1)
+    m = np.minimum(valid.sum(axis=1), kk)
+    return order, m
+
+
+def camera_select_ref(p, v, C, P, width, height, margin, vis, k, eye, res_w):
+    """NumPy twin of :func:`camera_select` (same arguments and results), dense over (N, V)."""
+    p = np.asarray(p, np.float64)
+    v = np.asarray(v, np.float64)
+    N, V = p.shape[0], C.shape[1]
+    kk = k + 1
+    d = C.T[None, :, :] - p[:, None, :]  # (N, V, 3)
+    vb = v[:, None, :]
+    if res_w > 0:
+        dist = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+        key = _angle_ref(vb, d) + res_w * np.maximum(0.0, dist - eye[:, None])
+    else:
+        dot = vb[..., 0] * d[..., 0] + vb[..., 1] * d[..., 1] + vb[..., 2] * d[..., 2]
+        key = -(dot * np.abs(dot)) / (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+    X, Y, Z = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+
+    def row(r):
+        return P[None, :, r, 0] * X + P[None, :, r, 1] * Y + P[None, :, r, 2] * Z + P[None, :, r, 3]
+
+    z = row(2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = row(0) / z
+        y = row(1) / z
+    inimg = (z > 0) & (x >= margin) & (x <= width - margin) & (y >= margin) & (y <= height - margin)
+    bits = np.unpackbits(np.asarray(vis, np.uint8), axis=1, count=V, bitorder="little").astype(bool)
+    valid = bits & inimg
+    fb = ~valid.any(axis=1)
+    valid[fb] = inimg[fb]
+    order, m = _take_ranked(key, valid, kk)
+    rows = np.arange(N)[:, None]
+    ds = d[rows, order]
+    pen = _angle_ref(vb, ds)
+    if res_w > 0:
+        dist_s = np.sqrt(ds[..., 0] ** 2 + ds[..., 1] ** 2 + ds[..., 2] ** 2)
+        pen = pen + res_w * np.maximum(0.0, dist_s - eye[:, None])
+    wgt = blend_weights_ref(pen, m, k)
+    live = np.arange(k)[None, :] < np.minimum(m, k)[:, None]
+    cam = np.where(live, order[:, :k], -1).astype(np.int32)
+    xy = np.stack([x[rows, order[:, :k]], y[rows, order[:, :k]]], axis=-1)
+    xy = np.where(live[..., None], xy, 0.0).astype(np.float32)
+    return cam, wgt.astype(np.float32), xy, fb
+
+
+# --------------------------------------------------------------------------------------------
+# Lights
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def light_select(l, D, sets, k):
+    """The k best lights per (query, light set) and their ULR weights.
+
+    l (N, 3) f8 light directions toward the light (nonzero; need not be unit), acquisition frame;
+    D (S, 3, L) f8 unit light directions of each light set, components along axis 1 (contiguous
+    rows for SIMD); sets (N, kc) i4 the light set of each slot (a selected camera's view), -1
+    for none. Returns light (N, kc, k) i4 (-1 padding), w (N, kc, k) f4 (sum 1 over valid
+    entries).
+    """
+    N, kc = sets.shape
+    L = D.shape[2]
+    kk = k + 1
+    light = np.full((N, kc, k), -1, np.int32)
+    w = np.zeros((N, kc, k), np.float32)
+    nblk = (N + _BLOCK - 1) // _BLOCK
+    for b in prange(nblk):
+        key = np.empty(L)
+        sk = np.empty(kk)
+        sc = np.empty(kk, np.int64)
+        pen = np.empty(kk)
+        wb = np.empty(k)
+        for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
+            lx, ly, lz = l[n, 0], l[n, 1], l[n, 2]
+            for i in range(kc):
+                s = sets[n, i]
+                if s < 0:
+                    continue
+                # unit d: -l.d ranks by angle (smaller is better)
+                for j in range(L):
+                    key[j] = -(lx * D[s, 0, j] + ly * D[s, 1, j] + lz * D[s, 2, j])
+                m = 0
+                worst = np.inf
+                for j in range(L):
+                    kj = key[j]
+                    if not kj < worst:  # index order + strict test: ties keep the lower index
+                        continue
+                    q = m if m < kk else kk - 1
+                    while q > 0 and sk[q - 1] > kj:
+                        sk[q] = sk[q - 1]
+                        sc[q] = sc[q - 1]
+                        q -= 1
+                    sk[q] = kj
+                    sc[q] = j
+                    if m < kk:
+                        m += 1
+                    if m == kk:
+                        worst = sk[kk - 1]
+                for q in range(m):
+                    j = sc[q]
+                    pen[q] = _angle(lx, ly, lz, D[s, 0, j], D[s, 1, j], D[s, 2, j])
+                blend_weights(pen, m, k, wb)
+                for q in range(min(m, k)):
+                    light[n, i, q] = sc[q]
+                    w[n, i, q] = wb[q]
+    return light, w
+
+
+def light_select_ref(l, D, sets, k):
+    """NumPy twin of :func:`light_select` (same arguments and results), dense over (N, kc, L)."""
+    l = np.asarray(l, np.float64)
+    N, kc = sets.shape
+    L = D.shape[2]
+    kk = k + 1
+    ok = sets >= 0
+    Ds = np.swapaxes(D, 1, 2)[np.where(ok, sets, 0)]  # (N, kc, L, 3)
+    lb = l[:, None, None, :]
+    key = -(lb[..., 0] * Ds[..., 0] + lb[..., 1] * Ds[..., 1] + lb[..., 2] * Ds[..., 2])
+    key = key.reshape(N * kc, L)
+    order, m = _take_ranked(key, np.ones_like(key, bool), kk)
+    dsel = Ds.reshape(N * kc, L, 3)[np.arange(N * kc)[:, None], order]
+    pen = _angle_ref(np.repeat(l, kc, axis=0)[:, None, :], dsel)
+    wgt = blend_weights_ref(pen, m, k)
+    live = (np.arange(k)[None, :] < np.minimum(m, k)[:, None]) & ok.reshape(-1, 1)
+    light = np.where(live, order[:, :k], -1).astype(np.int32).reshape(N, kc, k)
+    wgt = np.where(live, wgt, 0.0).astype(np.float32).reshape(N, kc, k)
+    return light, wgt

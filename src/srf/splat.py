@@ -1,0 +1,260 @@
+"""EWA surface splatting: deformed surfels -> HDR image, coverage and depth (DESIGN section 13).
+
+A surfel is the ellipse ``x(s, t) = p + s u + t v``, ``s^2 + t^2 <= 1``, world frame; u, v are
+its (possibly skewed, stretched) tangent axes after deformation, |u| and |v| its splat radii.
+
+Per pixel of a splat's exact screen bounding box, the pixel ray is intersected with the splat
+plane exactly (the homography from (s, t) to the screen, as in 2D Gaussian splatting), giving
+(s, t) and the camera depth. The reconstruction kernel is a Gaussian in (s, t) of standard
+deviation ``SIGMA`` (disk radii), tapered to zero at ``cutoff`` (default: the disk's edge), peak
+1. It is combined with a screen-space low-pass filter, the same profile over a disk of radius
+``lowpass_px`` pixels about the projected center, by taking the smaller of the two normalized
+distances (so minified splats still cover about a pixel and do not alias).
+
+Visibility is a fuzzy z-buffer in two passes, so the result does not depend on the surfels'
+order: (1) per pixel, the front depth ``z_f = min z_i`` and the threshold ``min (z_i + eps_i)``
+over the splats covering it; (2) the splats with ``z_i <= threshold`` accumulate ``sum w c`` and
+``sum w``. A splat clearly in front of another thus replaces it, one clearly behind is discarded,
+and splats of one surface (within eps_i, about a radius along the view ray) blend.
+
+Outputs: ``rgb = sum w c / sum w`` where covered (0 elsewhere) and coverage
+``alpha = min(1, sum w / full_weight)``. With the default ``full_weight`` (half the kernel's peak)
+alpha is 1 inside any surface whose surfels overlap as the impostor's do (radius about 1.25
+spacing, Poisson-disk positions) and falls off smoothly over about a splat radius at silhouettes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from srf._kernels import splat as _k
+from srf.errors import InputError
+from srf.rig import Camera
+
+SIGMA = 0.5
+"""Standard deviation of the Gaussian kernel in (s, t), disk radii (the disk's edge is 2 sigma;
+neighbours at spacing 0.8 radius blend with < 4 % ripple of ``sum w``)."""
+DEFAULT_CUTOFF = 1.0
+"""Kernel support in disk radii: ``s^2 + t^2 < cutoff^2``."""
+DEPTH_EPS_RADII = 1.5
+"""Default fuzzy-depth tolerance: this many times a splat's larger radius, along the view ray."""
+FULL_WEIGHT = 0.5
+"""Default ``sum w`` that counts as full coverage (alpha = 1)."""
+TILE = 16
+"""Side of the square pixel tiles the Numba rasterizer works on."""
+
+
+@dataclass
+class SplatImage:
+    """One splatted frame, image layout ``[H, W]``, row 0 at the top.
+
+    rgb (H, W, 3) f32 linear HDR, ``sum(w c) / sum(w)`` where covered, 0 elsewhere;
+    alpha (H, W) f32 coverage in [0, 1]; depth (H, W) f32 camera-z of the front surface, inf where
+    empty; weight (H, W) f32 the accumulated ``sum(w)`` of the front surface (diagnostics).
+    """
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+    depth: np.ndarray
+    weight: np.ndarray
+
+
+# --------------------------------------------------------------------------------------------
+# the kernel
+
+
+def kernel_weight(rho2, cutoff: float = DEFAULT_CUTOFF) -> np.ndarray:
+    """Reconstruction kernel at ``rho2 = s^2 + t^2`` (any shape, f8): the Gaussian of standard
+    deviation SIGMA tapered to zero at ``cutoff``; 1 at the center, 0 at and beyond the cutoff."""
+    rho2 = np.asarray(rho2, np.float64)
+    ec = math.exp(-0.5 * cutoff**2 / SIGMA**2)
+    w = (np.exp(-0.5 * rho2 / SIGMA**2) - ec) / (1.0 - ec)
+    return np.where(rho2 < cutoff**2, w, 0.0)
+
+
+def kernel_integral(cutoff: float = DEFAULT_CUTOFF) -> float:
+    """``integral of kernel_weight(s^2 + t^2) ds dt`` over the plane, analytically.
+
+    A surface carrying splats at a density of D per unit of (s, t) area (D = |u x v| / area
+    per surfel) accumulates ``sum w`` of about ``D * kernel_integral()``.
+    """
+    ec = math.exp(-0.5 * cutoff**2 / SIGMA**2)
+    return 2.0 * math.pi * SIGMA**2 - math.pi * cutoff**2 * ec / (1.0 - ec)
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+
+
+def _check_camera(camera) -> None:
+    if not isinstance(camera, Camera):
+        raise InputError(f"splat needs a srf.rig.Camera, got {type(camera).__name__}")
+    if camera.width < 1 or camera.height < 1:
+        raise InputError(f"camera image size must be positive, got {camera.width} x {camera.height}")
+
+
+def _as_n3(name: str, a, N: int | None) -> np.ndarray:
+    try:
+        arr = np.asarray(a, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise InputError(f"splat: {name} must be a numeric (N, 3) array") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InputError(f"splat: {name} must have shape (N, 3), got {arr.shape}")
+    if N is not None and arr.shape[0] != N:
+        raise InputError(f"splat: {name} has {arr.shape[0]} rows, p has {N}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"splat: {name} contains non-finite values")
+    return np.ascontiguousarray(arr)
+
+
+def _check_params(lowpass_px, depth_eps, cutoff, full_weight):
+    if not (np.isfinite(lowpass_px) and lowpass_px >= 0):
+        raise InputError(f"splat: lowpass_px must be a finite number >= 0, got {lowpass_px}")
+    if not (np.isfinite(cutoff) and 0 < cutoff <= 4):
+        raise InputError(f"splat: cutoff must lie in (0, 4] disk radii, got {cutoff}")
+    if depth_eps is not None and not (np.isfinite(depth_eps) and depth_eps >= 0):
+        raise InputError(f"splat: depth_eps must be None or a finite number >= 0, got {depth_eps}")
+    if not (np.isfinite(full_weight) and full_weight > 0):
+        raise InputError(f"splat: full_weight must be a finite number > 0, got {full_weight}")
+
+
+def _prepare(camera, p, u, v, color, lowpass_px, depth_eps, cutoff, full_weight):
+    _check_camera(camera)
+    _check_params(lowpass_px, depth_eps, cutoff, full_weight)
+    p = _as_n3("p", p, None)
+    N = p.shape[0]
+    u = _as_n3("u", u, N)
+    v = _as_n3("v", v, N)
+    color = _as_n3("color", color, N)
+    K = np.ascontiguousarray(camera.K, np.float64)
+    Kinv = np.linalg.inv(K)
+    R = np.ascontiguousarray(camera.R, np.float64)
+    t = np.ascontiguousarray(camera.t, np.float64)
+    eps_abs = -1.0 if depth_eps is None else float(depth_eps)
+    return p, u, v, color, K, Kinv, R, t, eps_abs
+
+
+def _consts(lowpass_px, cutoff):
+    inv_sig2 = 1.0 / SIGMA**2
+    lp_inv2 = 1.0 / (lowpass_px * SIGMA) ** 2 if lowpass_px > 0 else 0.0
+    qc = cutoff**2 / SIGMA**2
+    return inv_sig2, lp_inv2, qc
+
+
+def _finish(rgb, w, z, full_weight) -> SplatImage:
+    alpha = np.minimum(w / np.float32(full_weight), np.float32(1.0)).astype(np.float32)
+    return SplatImage(rgb=rgb, alpha=alpha, depth=z, weight=w)
+
+
+# --------------------------------------------------------------------------------------------
+# public API
+
+
+def splat(
+    camera: Camera,
+    p,
+    u,
+    v,
+    color,
+    *,
+    cull_backfaces: bool = True,
+    lowpass_px: float = 1.0,
+    depth_eps: float | None = None,
+    cutoff: float = DEFAULT_CUTOFF,
+    full_weight: float = FULL_WEIGHT,
+) -> SplatImage:
+    """Splat N elliptical surfels into ``camera``'s image (Numba, parallel over pixel tiles).
+
+    p (N, 3) centers, u, v (N, 3) tangent axes (lengths = splat radii, skew allowed), all world
+    frame; color (N, 3) linear HDR. Splats whose normal ``u x v`` faces away from the camera are
+    culled when ``cull_backfaces``; splats whose disk reaches the camera plane are dropped.
+    lowpass_px: radius of the screen-space low-pass filter in pixels (0 turns it off).
+    depth_eps: fuzzy-depth tolerance in scene units along the view ray; None: DEPTH_EPS_RADII
+    times each splat's larger radius. cutoff: kernel support in disk radii. full_weight: the
+    ``sum w`` at which alpha reaches 1.
+    """
+    p, u, v, color, K, Kinv, R, t, eps_abs = _prepare(
+        camera, p, u, v, color, lowpass_px, depth_eps, cutoff, full_weight)
+    W, H = int(camera.width), int(camera.height)
+    N = p.shape[0]
+    Hi = np.empty((N, 9), np.float64)
+    ctr = np.empty((N, 4), np.float64)
+    box = np.empty((N, 4), np.int32)
+    live = np.empty(N, np.bool_)
+    _k.setup(K, Kinv, R, t, p, u, v, W, H, bool(cull_backfaces), float(lowpass_px),
+             float(cutoff), DEPTH_EPS_RADII, eps_abs, Hi, ctr, box, live)
+    ntx, nty = -(-W // TILE), -(-H // TILE)
+    nchunks = max(1, min(4 * numba.get_num_threads(), N // 2048))
+    off, ids = _k.bin_tiles(box, live, TILE, ntx, nty, nchunks)
+    inv_sig2, lp_inv2, qc = _consts(lowpass_px, cutoff)
+    rgb = np.empty((H, W, 3), np.float32)
+    w = np.empty((H, W), np.float32)
+    z = np.empty((H, W), np.float32)
+    _k.raster(Hi, ctr, box, color, off, ids, TILE, ntx, nty, W, H, inv_sig2, lp_inv2, qc,
+              rgb, w, z)
+    return _finish(rgb, w, z, full_weight)
+
+
+def splat_ref(
+    camera: Camera,
+    p,
+    u,
+    v,
+    color,
+    *,
+    cull_backfaces: bool = True,
+    lowpass_px: float = 1.0,
+    depth_eps: float | None = None,
+    cutoff: float = DEFAULT_CUTOFF,
+    full_weight: float = FULL_WEIGHT,
+) -> SplatImage:
+    """Plain-NumPy twin of :func:`splat` (same arguments and result; all (splat, pixel) pairs
+    at once, memory ~ 100 bytes per pair: for small images)."""
+    p, u, v, color, K, Kinv, R, t, eps_abs = _prepare(
+        camera, p, u, v, color, lowpass_px, depth_eps, cutoff, full_weight)
+    W, H = int(camera.width), int(camera.height)
+    Hi, ctr, box, live = _k.setup_ref(K, Kinv, R, t, p, u, v, W, H, bool(cull_backfaces),
+                                      float(lowpass_px), float(cutoff), DEPTH_EPS_RADII, eps_abs)
+    inv_sig2, lp_inv2, qc = _consts(lowpass_px, cutoff)
+    rgb, w, z = _k.raster_ref(Hi, ctr, box, live, color, W, H, inv_sig2, lp_inv2, qc)
+    return _finish(rgb, w, z, full_weight)
+
+
+def splat_coords(camera: Camera, p, u, v, x, y, *, cull_backfaces: bool = True):
+    """Where pixel rays meet splats: the splat coordinates (s, t) and camera-z of the
+    intersection of the ray through image point ``(x[n], y[n])`` with the plane of splat n.
+
+    p, u, v (N, 3) world frame; x, y (N,) continuous image coordinates. Returns s, t, z (N,) f8,
+    NaN where the splat is dropped (culled, crossing the camera plane, entirely off-screen) or the
+    ray meets its plane behind the camera. Uses the renderer's own setup and evaluation.
+    """
+    _check_camera(camera)
+    p = _as_n3("p", p, None)
+    N = p.shape[0]
+    u = _as_n3("u", u, N)
+    v = _as_n3("v", v, N)
+    x = np.asarray(x, np.float64).reshape(-1)
+    y = np.asarray(y, np.float64).reshape(-1)
+    if x.shape != (N,) or y.shape != (N,):
+        raise InputError(f"splat_coords: x and y must have shape ({N},)")
+    K = np.ascontiguousarray(camera.K, np.float64)
+    Hi = np.empty((N, 9), np.float64)
+    ctr = np.empty((N, 4), np.float64)
+    box = np.empty((N, 4), np.int32)
+    live = np.empty(N, np.bool_)
+    _k.setup(K, np.linalg.inv(K), np.ascontiguousarray(camera.R, np.float64),
+             np.ascontiguousarray(camera.t, np.float64), p, u, v, int(camera.width),
+             int(camera.height), bool(cull_backfaces), 0.0, DEFAULT_CUTOFF, DEPTH_EPS_RADII,
+             -1.0, Hi, ctr, box, live)
+    h = Hi
+    qw = h[:, 6] * x + h[:, 7] * y + h[:, 8]
+    ok = live & (qw > 0)
+    qws = np.where(ok, qw, 1.0)
+    s = np.where(ok, (h[:, 0] * x + h[:, 1] * y + h[:, 2]) / qws, np.nan)
+    t = np.where(ok, (h[:, 3] * x + h[:, 4] * y + h[:, 5]) / qws, np.nan)
+    z = np.where(ok, 1.0 / qws, np.nan)
+    return s, t, z
