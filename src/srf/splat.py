@@ -181,21 +181,18 @@ def splat(
         camera, p, u, v, color, lowpass_px, depth_eps, cutoff, full_weight)
     W, H = int(camera.width), int(camera.height)
     N = p.shape[0]
-    Hi = np.empty((N, 9), np.float64)
-    ctr = np.empty((N, 4), np.float64)
+    rec = np.empty((N, _k.REC), np.float32)
     box = np.empty((N, 4), np.int32)
-    live = np.empty(N, np.bool_)
-    _k.setup(K, Kinv, R, t, p, u, v, W, H, bool(cull_backfaces), float(lowpass_px),
-             float(cutoff), DEPTH_EPS_RADII, eps_abs, Hi, ctr, box, live)
+    _k.setup(K, Kinv, R, t, p, u, v, color, W, H, bool(cull_backfaces), float(lowpass_px),
+             float(cutoff), DEPTH_EPS_RADII, eps_abs, rec, box)
     ntx, nty = -(-W // TILE), -(-H // TILE)
     nchunks = max(1, min(4 * numba.get_num_threads(), N // 2048))
-    off, ids = _k.bin_tiles(box, live, TILE, ntx, nty, nchunks)
+    off, ids = _k.bin_tiles(box, TILE, ntx, nty, nchunks)
     inv_sig2, lp_inv2, qc = _consts(lowpass_px, cutoff)
     rgb = np.empty((H, W, 3), np.float32)
     w = np.empty((H, W), np.float32)
     z = np.empty((H, W), np.float32)
-    _k.raster(Hi, ctr, box, color, off, ids, TILE, ntx, nty, W, H, inv_sig2, lp_inv2, qc,
-              rgb, w, z)
+    _k.raster(rec, box, off, ids, TILE, ntx, nty, W, H, inv_sig2, lp_inv2, qc, rgb, w, z)
     return _finish(rgb, w, z, full_weight)
 
 
@@ -217,10 +214,10 @@ def splat_ref(
     p, u, v, color, K, Kinv, R, t, eps_abs = _prepare(
         camera, p, u, v, color, lowpass_px, depth_eps, cutoff, full_weight)
     W, H = int(camera.width), int(camera.height)
-    Hi, ctr, box, live = _k.setup_ref(K, Kinv, R, t, p, u, v, W, H, bool(cull_backfaces),
-                                      float(lowpass_px), float(cutoff), DEPTH_EPS_RADII, eps_abs)
+    rec, box = _k.setup_ref(K, Kinv, R, t, p, u, v, color, W, H, bool(cull_backfaces),
+                            float(lowpass_px), float(cutoff), DEPTH_EPS_RADII, eps_abs)
     inv_sig2, lp_inv2, qc = _consts(lowpass_px, cutoff)
-    rgb, w, z = _k.raster_ref(Hi, ctr, box, live, color, W, H, inv_sig2, lp_inv2, qc)
+    rgb, w, z = _k.raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc)
     return _finish(rgb, w, z, full_weight)
 
 
@@ -242,19 +239,21 @@ def splat_coords(camera: Camera, p, u, v, x, y, *, cull_backfaces: bool = True):
     if x.shape != (N,) or y.shape != (N,):
         raise InputError(f"splat_coords: x and y must have shape ({N},)")
     K = np.ascontiguousarray(camera.K, np.float64)
-    Hi = np.empty((N, 9), np.float64)
-    ctr = np.empty((N, 4), np.float64)
+    rec = np.empty((N, _k.REC), np.float32)
     box = np.empty((N, 4), np.int32)
-    live = np.empty(N, np.bool_)
     _k.setup(K, np.linalg.inv(K), np.ascontiguousarray(camera.R, np.float64),
-             np.ascontiguousarray(camera.t, np.float64), p, u, v, int(camera.width),
-             int(camera.height), bool(cull_backfaces), 0.0, DEFAULT_CUTOFF, DEPTH_EPS_RADII,
-             -1.0, Hi, ctr, box, live)
-    h = Hi
-    qw = h[:, 6] * x + h[:, 7] * y + h[:, 8]
+             np.ascontiguousarray(camera.t, np.float64), p, u, v, np.zeros_like(p),
+             int(camera.width), int(camera.height), bool(cull_backfaces), 0.0, DEFAULT_CUTOFF,
+             DEPTH_EPS_RADII, -1.0, rec, box)
+    r = rec.astype(np.float64)
+    live = box[:, 0] <= box[:, 1]
+    cz = np.where(live, r[:, 8], 1.0)
+    dx = x - (box[:, 0] + 0.5 + r[:, 6])
+    dy = y - (box[:, 2] + 0.5 + r[:, 7])
+    qw = r[:, 4] * dx + r[:, 5] * dy + 1.0 / cz
     ok = live & (qw > 0)
     qws = np.where(ok, qw, 1.0)
-    s = np.where(ok, (h[:, 0] * x + h[:, 1] * y + h[:, 2]) / qws, np.nan)
-    t = np.where(ok, (h[:, 3] * x + h[:, 4] * y + h[:, 5]) / qws, np.nan)
+    s = np.where(ok, (r[:, 0] * dx + r[:, 1] * dy) / qws, np.nan)
+    t = np.where(ok, (r[:, 2] * dx + r[:, 3] * dy) / qws, np.nan)
     z = np.where(ok, 1.0 / qws, np.nan)
     return s, t, z

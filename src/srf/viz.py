@@ -83,7 +83,7 @@ def contact_sheet(store, views: int = 4, lights: int = 6, gap: int = 2) -> np.nd
         cells.append([imgs[j] for j in ls])
         masks.append(m)
     vals = np.concatenate([img[m > 0].ravel() for row, m in zip(cells, masks) for img in row])
-    k = auto_exposure(vals)
+    k = auto_exposure(vals, percentile=97.0)  # highlights may clip; the materials stay readable
     rows, cols = len(vs), len(ls) + 1
     sheet = np.full((rows * (H + gap) - gap, cols * (W + gap) - gap, 3), 0.18, np.float32)
     for r in range(rows):

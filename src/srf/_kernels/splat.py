@@ -2,10 +2,10 @@
 
 Three stages, all in the camera's pixel grid (pixel (i, j) has its center at (j + 0.5, i + 0.5)):
 
-``setup``   per splat: the inverse homography ``Hi`` from the screen to the splat's (s, t)
-            coordinates, the projected center, the camera-z of the center, the depth tolerance
-            and the pixel bounding box; or the splat is dropped (back-facing, crossing the
-            camera plane, degenerate, off-screen).
+``setup``   per splat: the inverse homography from the screen to the splat's (s, t) coordinates,
+            the projected center, its camera-z, the depth tolerance and the exact pixel bounding
+            box of the kernel's support; or the splat is dropped (back-facing, reaching the
+            camera plane, degenerate, off-screen) by an empty box.
 ``bin``     a counting sort of (tile, splat) pairs, splats in ascending order within a tile.
 ``raster``  per tile, two passes over its splats: (1) the front depth and the depth threshold of
             every pixel, (2) the accumulation of ``sum w c`` and ``sum w`` of the splats within
@@ -14,24 +14,37 @@ Three stages, all in the camera's pixel grid (pixel (i, j) has its center at (j 
 
 The homography (2D Gaussian splatting style). With camera-frame axes ``uc = R u``, ``vc = R v``
 and center ``pc = R p + t``, the splat point ``pc + s uc + t vc`` projects through
-``H = K [uc | vc | pc]`` (columns): ``H (s, t, 1)^T = z (x, y, 1)^T`` with z its camera depth. So
-for a pixel (x, y), ``Hi (x, y, 1)^T = (s, t, 1) / z`` with ``Hi = [uc | vc | pc]^-1 K^-1``: the
-exact intersection of the pixel ray with the splat plane, valid for skewed, stretched u, v, and
-its depth ``z = 1 / (third component)``. ``Hi`` is stored row-major, (N, 9) float64.
+``H = K [uc | vc | pc]`` (columns): ``H (s, t, 1)^T = z (x, y, 1)^T`` with z its camera depth.
+So for an image point (x, y), ``Hi (x, y, 1)^T = (s, t, 1) / z`` with
+``Hi = [uc | vc | pc]^-1 K^-1``: the exact intersection of the pixel ray with the splat plane,
+valid for skewed, stretched u, v, and its depth ``z = 1 / (third component)``. Relative to the
+projected center (cx, cy), ``(dx, dy) = (x - cx, y - cy)``, the ray through the center meets the
+plane at p, so ``Hi`` maps (dx, dy, 1) to ``(A dx + B dy, C dx + D dy, E dx + F dy + 1 / cz)``:
+six numbers per splat.
 
 The kernel. With ``q_obj = (s^2 + t^2) / sigma^2`` and ``q_scr = (d / lowpass)^2 / sigma^2``
-(d the screen distance from the pixel center to the projected splat center, pixels),
-``q = min(q_obj, q_scr)`` and the weight is the Gaussian tapered to zero at the cutoff
-``qc = cutoff^2 / sigma^2``::
+(d = |(dx, dy)|, pixels), ``q = min(q_obj, q_scr)`` and the weight is the Gaussian tapered to
+zero at ``qc = cutoff^2 / sigma^2``::
 
     w(q) = (exp(-q / 2) - exp(-qc / 2)) / (1 - exp(-qc / 2))    for q < qc, else 0
 
-(peak 1, continuous at the cutoff). Where the screen term wins, the depth is the center's
-camera-z (the splat is minified; the plane's depth beyond the disk means nothing).
+(peak 1, continuous at the cutoff). Where the screen term wins, the depth is cz (the splat is
+minified; the plane's depth beyond the disk means nothing).
 
-Per-splat parameters of ``raster`` (from ``setup``): ``ctr (N, 4) f8`` = (x, y, z of the
-center, depth tolerance in camera-z), ``box (N, 4) i4`` = (j0, j1, i0, i1) inclusive pixel
-ranges, ``live (N,) bool``.
+Per-splat record ``rec (N, 16) float32`` (one 64-byte line; the rasterizer reads splats in tile
+order, not memory order)::
+
+    0..5  A, B, C, D, E, F         the homography above (per pixel)
+    6, 7  ox, oy                   cx - (j0 + 0.5), cy - (i0 + 0.5): the center relative to the
+                                   box corner (small numbers: float32 keeps 1e-7 px)
+    8     cz                       camera-z of p
+    9     eps                      depth tolerance, camera-z
+    10..12 r, g, b                 color
+    13..15                         unused (0)
+
+and ``box (N, 4) int32`` = (j0, j1, i0, i1), inclusive pixel ranges; dropped splats have
+(0, -1, 0, -1). Arithmetic on the record is float64; the twins evaluate the same expressions in
+the same order, so they agree to the last bit on everything but the order of summation.
 """
 
 from __future__ import annotations
@@ -44,6 +57,10 @@ import numpy as np
 NEAR_REL = 1e-6
 # |det [uc vc pc]| below this fraction of |uc| |vc| |pc|: the plane passes through the eye.
 DEGENERATE_REL = 1e-9
+# Row spans are widened by this many pixels: roots of the span quadratic carry rounding error,
+# and the per-pixel test decides anyway.
+SPAN_MARGIN = 1e-3
+REC = 16
 
 
 # --------------------------------------------------------------------------------------------
@@ -51,28 +68,24 @@ DEGENERATE_REL = 1e-9
 
 
 @numba.njit(cache=True, parallel=True, fastmath=False)
-def setup(K, Kinv, R, t, p, u, v, W, H, cull, lowpass, cutoff, eps_radii, eps_abs,
-          Hi, ctr, box, live):
+def setup(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_radii, eps_abs,
+          rec, box):
     """Per-splat screen setup.
 
     K, Kinv (3, 3) f8; R (3, 3) f8, t (3,) f8 world-to-camera; p, u, v (N, 3) f4 world frame;
-    W, H image size; cull back faces (bool); lowpass screen radius (px, 0 = off); cutoff in
-    disk radii; depth tolerance ``eps_abs`` (scene units along the view ray) if >= 0, else
-    ``eps_radii`` times the splat's larger radius. Fills Hi (N, 9) f8, ctr (N, 4) f8,
-    box (N, 4) i4, live (N,) bool.
+    color (N, 3) f4; W, H image size; cull back faces (bool); lowpass screen radius (px, 0 = off);
+    cutoff in disk radii; depth tolerance ``eps_abs`` (scene units along the view ray) if >= 0,
+    else ``eps_radii`` times the splat's larger radius. Fills rec (N, 16) f4, box (N, 4) i4.
     """
     N = p.shape[0]
     c2 = cutoff * cutoff
     for n in numba.prange(N):
-        live[n] = False
+        for k in range(REC):
+            rec[n, k] = 0.0
         box[n, 0] = 0
         box[n, 1] = -1
         box[n, 2] = 0
         box[n, 3] = -1
-        for k in range(9):
-            Hi[n, k] = 0.0
-        for k in range(4):
-            ctr[n, k] = 0.0
         # camera frame
         pc0 = R[0, 0] * p[n, 0] + R[0, 1] * p[n, 1] + R[0, 2] * p[n, 2] + t[0]
         pc1 = R[1, 0] * p[n, 0] + R[1, 1] * p[n, 1] + R[1, 2] * p[n, 2] + t[1]
@@ -83,7 +96,7 @@ def setup(K, Kinv, R, t, p, u, v, W, H, cull, lowpass, cutoff, eps_radii, eps_ab
         v0 = R[0, 0] * v[n, 0] + R[0, 1] * v[n, 1] + R[0, 2] * v[n, 2]
         v1 = R[1, 0] * v[n, 0] + R[1, 1] * v[n, 1] + R[1, 2] * v[n, 2]
         v2 = R[2, 0] * v[n, 0] + R[2, 1] * v[n, 1] + R[2, 2] * v[n, 2]
-        # unnormalized normal n = u x v; det [uc vc pc] = pc . n
+        # unnormalized normal u x v; det [uc vc pc] = pc . (u x v)
         n0 = u1 * v2 - u2 * v1
         n1 = u2 * v0 - u0 * v2
         n2 = u0 * v1 - u1 * v0
@@ -95,31 +108,17 @@ def setup(K, Kinv, R, t, p, u, v, W, H, cull, lowpass, cutoff, eps_radii, eps_ab
         lp = np.sqrt(pc0 * pc0 + pc1 * pc1 + pc2 * pc2)
         if not (abs(det) > DEGENERATE_REL * lu * lv * lp):
             continue
-        # the whole disk (to the cutoff) must lie in front of the camera
+        # the whole support (to the cutoff) must lie in front of the camera
         if pc2 - cutoff * np.sqrt(u2 * u2 + v2 * v2) <= NEAR_REL * lp:
             continue
-        # M^-1 rows: (v x p, p x u, u x v) / det
-        a0 = (v1 * pc2 - v2 * pc1) / det
-        a1 = (v2 * pc0 - v0 * pc2) / det
-        a2 = (v0 * pc1 - v1 * pc0) / det
-        b0 = (pc1 * u2 - pc2 * u1) / det
-        b1 = (pc2 * u0 - pc0 * u2) / det
-        b2 = (pc0 * u1 - pc1 * u0) / det
-        g0 = n0 / det
-        g1 = n1 / det
-        g2 = n2 / det
-        for c in range(3):
-            Hi[n, c] = a0 * Kinv[0, c] + a1 * Kinv[1, c] + a2 * Kinv[2, c]
-            Hi[n, 3 + c] = b0 * Kinv[0, c] + b1 * Kinv[1, c] + b2 * Kinv[2, c]
-            Hi[n, 6 + c] = g0 * Kinv[0, c] + g1 * Kinv[1, c] + g2 * Kinv[2, c]
-        # H = K [uc vc pc]; rows hx, hy, hw
+        # H = K [uc vc pc]; rows hx, hy (the third row is (u2, v2, pc2))
         hx0 = K[0, 0] * u0 + K[0, 1] * u1 + K[0, 2] * u2
         hx1 = K[0, 0] * v0 + K[0, 1] * v1 + K[0, 2] * v2
         hx2 = K[0, 0] * pc0 + K[0, 1] * pc1 + K[0, 2] * pc2
         hy0 = K[1, 1] * u1 + K[1, 2] * u2
         hy1 = K[1, 1] * v1 + K[1, 2] * v2
         hy2 = K[1, 1] * pc1 + K[1, 2] * pc2
-        # dual conic of the disk s^2 + t^2 <= c^2: C* = H diag(1, 1, -1/c^2) H^T
+        # dual conic of the support s^2 + t^2 <= c^2: C* = H diag(1, 1, -1/c^2) H^T -> bounds
         cxx = hx0 * hx0 + hx1 * hx1 - hx2 * hx2 / c2
         cyy = hy0 * hy0 + hy1 * hy1 - hy2 * hy2 / c2
         cxw = hx0 * u2 + hx1 * v2 - hx2 * pc2 / c2
@@ -152,23 +151,40 @@ def setup(K, Kinv, R, t, p, u, v, W, H, cull, lowpass, cutoff, eps_radii, eps_ab
         i1 = min(int(np.floor(y1 - 0.5)), H - 1)
         if j0 > j1 or i0 > i1:
             continue
+        # Hi = M^-1 K^-1, M^-1 rows (v x p, p x u, u x v) / det; only its 2 x 3 linear part
+        # (the constant column, applied to the center, is (0, 0, 1/cz))
+        a0 = (v1 * pc2 - v2 * pc1) / det
+        a1 = (v2 * pc0 - v0 * pc2) / det
+        a2 = (v0 * pc1 - v1 * pc0) / det
+        b0 = (pc1 * u2 - pc2 * u1) / det
+        b1 = (pc2 * u0 - pc0 * u2) / det
+        b2 = (pc0 * u1 - pc1 * u0) / det
+        g0 = n0 / det
+        g1 = n1 / det
+        g2 = n2 / det
+        for c in range(2):
+            rec[n, c] = a0 * Kinv[0, c] + a1 * Kinv[1, c] + a2 * Kinv[2, c]
+            rec[n, 2 + c] = b0 * Kinv[0, c] + b1 * Kinv[1, c] + b2 * Kinv[2, c]
+            rec[n, 4 + c] = g0 * Kinv[0, c] + g1 * Kinv[1, c] + g2 * Kinv[2, c]
         if eps_abs >= 0.0:
             e = eps_abs
         else:
             e = eps_radii * max(lu, lv)
-        ctr[n, 0] = px
-        ctr[n, 1] = py
-        ctr[n, 2] = pc2
-        ctr[n, 3] = e * pc2 / lp  # along the ray to the center -> camera-z
+        rec[n, 6] = px - (j0 + 0.5)
+        rec[n, 7] = py - (i0 + 0.5)
+        rec[n, 8] = pc2
+        rec[n, 9] = e * pc2 / lp  # along the ray to the center -> camera-z
+        rec[n, 10] = color[n, 0]
+        rec[n, 11] = color[n, 1]
+        rec[n, 12] = color[n, 2]
         box[n, 0] = j0
         box[n, 1] = j1
         box[n, 2] = i0
         box[n, 3] = i1
-        live[n] = True
 
 
-def setup_ref(K, Kinv, R, t, p, u, v, W, H, cull, lowpass, cutoff, eps_radii, eps_abs):
-    """NumPy twin of :func:`setup`; returns (Hi, ctr, box, live) instead of filling them."""
+def setup_ref(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_radii, eps_abs):
+    """NumPy twin of :func:`setup`; returns (rec (N, 16) f4, box (N, 4) i4)."""
     p = np.asarray(p, np.float64)
     u = np.asarray(u, np.float64)
     v = np.asarray(v, np.float64)
@@ -185,10 +201,7 @@ def setup_ref(K, Kinv, R, t, p, u, v, W, H, cull, lowpass, cutoff, eps_radii, ep
     if cull:
         ok &= det < 0
     ok &= pc[:, 2] - cutoff * np.hypot(uc[:, 2], vc[:, 2]) > NEAR_REL * lp
-    dsafe = np.where(ok, det, 1.0)[:, None]
-    Minv = np.stack([np.cross(vc, pc), np.cross(pc, uc), nrm], axis=1) / dsafe[:, :, None]
-    Hi = (Minv @ Kinv).reshape(N, 9)
-    Hm = np.einsum("ij,njk->nik", K, np.stack([uc, vc, pc], axis=2))  # (N, 3, 3) rows hx, hy, hw
+    Hm = np.einsum("ij,njk->nik", K, np.stack([uc, vc, pc], axis=2))  # rows hx, hy, hw
     D = np.diag([1.0, 1.0, -1.0 / cutoff**2])
     C = np.einsum("nij,jk,nlk->nil", Hm, D, Hm)
     cww = np.where(ok, C[:, 2, 2], -1.0)
@@ -210,13 +223,23 @@ def setup_ref(K, Kinv, R, t, p, u, v, W, H, cull, lowpass, cutoff, eps_radii, ep
         i0 = np.maximum(np.ceil(np.where(ok, y0, 0) - 0.5), 0).astype(np.int64)
         i1 = np.minimum(np.floor(np.where(ok, y1, 0) - 0.5), H - 1).astype(np.int64)
     ok &= (j0 <= j1) & (i0 <= i1)
-    e = np.full(N, eps_abs) if eps_abs >= 0 else eps_radii * np.maximum(lu, lv)
-    ctr = np.stack([px, py, pc[:, 2], e * pc[:, 2] / np.where(ok, lp, 1.0)], axis=1)
+    dsafe = np.where(ok, det, 1.0)[:, None, None]
+    Minv = np.stack([np.cross(vc, pc), np.cross(pc, uc), nrm], axis=1) / dsafe
+    Hi = Minv @ Kinv  # (N, 3, 3)
+    e = np.full(N, float(eps_abs)) if eps_abs >= 0 else eps_radii * np.maximum(lu, lv)
+    rec = np.zeros((N, REC), np.float32)
+    rec[:, 0:2] = Hi[:, 0, :2]
+    rec[:, 2:4] = Hi[:, 1, :2]
+    rec[:, 4:6] = Hi[:, 2, :2]
+    rec[:, 6] = px - (j0 + 0.5)
+    rec[:, 7] = py - (i0 + 0.5)
+    rec[:, 8] = pc[:, 2]
+    rec[:, 9] = e * pc[:, 2] / np.where(ok, lp, 1.0)
+    rec[:, 10:13] = color
     box = np.stack([j0, j1, i0, i1], axis=1).astype(np.int32)
-    Hi[~ok] = 0.0
-    ctr[~ok] = 0.0
+    rec[~ok] = 0.0
     box[~ok] = (0, -1, 0, -1)
-    return Hi, ctr, box, ok
+    return rec, box
 
 
 # --------------------------------------------------------------------------------------------
@@ -224,17 +247,18 @@ def setup_ref(K, Kinv, R, t, p, u, v, W, H, cull, lowpass, cutoff, eps_radii, ep
 
 
 @numba.njit(cache=True, parallel=True, fastmath=False)
-def bin_tiles(box, live, T, ntx, nty, nchunks):
-    """Counting sort of the (tile, splat) pairs of the live splats' boxes (tiles T x T, ntx x nty
-    of them, row-major). Returns offsets (ntiles + 1,) i8 and splat ids (P,) i4, ascending within
-    each tile. Splats are cut into ``nchunks`` contiguous chunks counted and filled in parallel."""
+def bin_tiles(box, T, ntx, nty, nchunks):
+    """Counting sort of the (tile, splat) pairs of the splats' boxes (tiles T x T, ntx x nty of
+    them, row-major; empty boxes skipped). Returns offsets (ntiles + 1,) i8 and splat ids (P,) i4,
+    ascending within each tile. Splats are cut into ``nchunks`` contiguous chunks that are
+    counted and filled in parallel."""
     N = box.shape[0]
     ntiles = ntx * nty
     step = (N + nchunks - 1) // nchunks
     counts = np.zeros((nchunks, ntiles), np.int64)
     for c in numba.prange(nchunks):
         for n in range(c * step, min(N, (c + 1) * step)):
-            if live[n]:
+            if box[n, 0] <= box[n, 1]:
                 for ty in range(box[n, 2] // T, box[n, 3] // T + 1):
                     for tx in range(box[n, 0] // T, box[n, 1] // T + 1):
                         counts[c, ty * ntx + tx] += 1
@@ -250,7 +274,7 @@ def bin_tiles(box, live, T, ntx, nty, nchunks):
     ids = np.empty(acc, np.int32)
     for c in numba.prange(nchunks):
         for n in range(c * step, min(N, (c + 1) * step)):
-            if live[n]:
+            if box[n, 0] <= box[n, 1]:
                 for ty in range(box[n, 2] // T, box[n, 3] // T + 1):
                     for tx in range(box[n, 0] // T, box[n, 1] // T + 1):
                         k = ty * ntx + tx
@@ -259,9 +283,9 @@ def bin_tiles(box, live, T, ntx, nty, nchunks):
     return off, ids
 
 
-def bin_tiles_ref(box, live, T, ntx, nty):
+def bin_tiles_ref(box, T, ntx, nty):
     """NumPy twin of :func:`bin_tiles`: (offsets (ntiles + 1,) i8, ids (P,) i4)."""
-    idx = np.flatnonzero(live)
+    idx = np.flatnonzero(box[:, 0] <= box[:, 1])
     b = box[idx].astype(np.int64) // T
     nx = b[:, 1] - b[:, 0] + 1
     ny = b[:, 3] - b[:, 2] + 1
@@ -282,39 +306,69 @@ def bin_tiles_ref(box, live, T, ntx, nty):
 
 
 @numba.njit(cache=True, inline="always", fastmath=False)
-def _eval(Hi, ctr, n, x, y, inv_sig2, lp_inv2):
-    """(q, z) of splat n at pixel center (x, y): kernel argument and camera-z."""
-    qw = Hi[n, 6] * x + Hi[n, 7] * y + Hi[n, 8]
+def _row_span(A, B, C, D, E, F, G, dy, qcs, rr2, lim):
+    """Range [lo, hi] of dx on a row at offset dy from the center that can hold the support:
+    the span of the ellipse s^2 + t^2 < qcs (sigma^2 qc = cutoff^2) on the row, united with the
+    screen disk dx^2 + dy^2 < rr2 (rr2 = 0: no low-pass). lo > hi when empty."""
+    a0 = B * dy
+    b0 = D * dy
+    g0 = F * dy + G
+    # (A dx + a0)^2 + (C dx + b0)^2 - qcs (E dx + g0)^2 < 0
+    al = A * A + C * C - qcs * E * E
+    be = 2.0 * (A * a0 + C * b0 - qcs * E * g0)
+    ga = a0 * a0 + b0 * b0 - qcs * g0 * g0
+    lo = lim
+    hi = -lim
+    if al > 0.0:
+        disc = be * be - 4.0 * al * ga
+        if disc > 0.0:
+            r = np.sqrt(disc)
+            lo = (-be - r) / (2.0 * al)
+            hi = (-be + r) / (2.0 * al)
+    else:  # not an ellipse on this row (rounding): let the per-pixel test decide
+        lo = -lim
+        hi = lim
+    if rr2 > dy * dy:
+        h = np.sqrt(rr2 - dy * dy)
+        lo = min(lo, -h)
+        hi = max(hi, h)
+    return max(lo - SPAN_MARGIN, -lim), min(hi + SPAN_MARGIN, lim)
+
+
+@numba.njit(cache=True, inline="always", fastmath=False)
+def _q_z(A, B, C, D, E, F, G, cz, dx, dy, inv_sig2, lp_inv2):
+    """Kernel argument q and camera-z of a splat at offset (dx, dy) px from its center."""
+    qw = E * dx + F * dy + G
     q = np.inf
     z = np.inf
-    if qw > 0.0:  # ray meets the plane in front of the camera
-        s = (Hi[n, 0] * x + Hi[n, 1] * y + Hi[n, 2]) / qw
-        tt = (Hi[n, 3] * x + Hi[n, 4] * y + Hi[n, 5]) / qw
-        q = (s * s + tt * tt) * inv_sig2
+    if qw > 0.0:  # the ray meets the plane in front of the camera
+        qx = A * dx + B * dy
+        qy = C * dx + D * dy
         z = 1.0 / qw
+        q = (qx * qx + qy * qy) * (z * z) * inv_sig2
     if lp_inv2 > 0.0:
-        dx = x - ctr[n, 0]
-        dy = y - ctr[n, 1]
         qs = (dx * dx + dy * dy) * lp_inv2
         if qs < q:
             q = qs
-            z = ctr[n, 2]
+            z = cz
     return q, z
 
 
 @numba.njit(cache=True, parallel=True, fastmath=False)
-def raster(Hi, ctr, box, color, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc,
-           out_rgb, out_w, out_z):
+def raster(rec, box, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb, out_w, out_z):
     """Two-pass fuzzy-depth splatting, one tile per task.
 
-    Hi (N, 9) f8, ctr (N, 4) f8, box (N, 4) i4 from :func:`setup`; color (N, 3) f4; off, ids
-    from :func:`bin_tiles`; inv_sig2 = 1 / sigma^2; lp_inv2 = 1 / (lowpass sigma)^2 (0: no
-    low-pass); qc the cutoff of q. Writes out_rgb (H, W, 3) f4 = sum w c / sum w (0 where
-    uncovered), out_w (H, W) f4 = sum w, out_z (H, W) f4 front camera-z (inf where uncovered).
+    rec (N, 16) f4, box (N, 4) i4 from :func:`setup`; off, ids from :func:`bin_tiles`;
+    inv_sig2 = 1 / sigma^2; lp_inv2 = 1 / (lowpass sigma)^2 (0: no low-pass); qc the cutoff of
+    q. Writes out_rgb (H, W, 3) f4 = sum w c / sum w (0 where uncovered), out_w (H, W) f4 =
+    sum w, out_z (H, W) f4 front camera-z (inf where uncovered).
     """
     ntiles = ntx * nty
     ec = np.exp(-0.5 * qc)
     norm = 1.0 / (1.0 - ec)
+    qcs = qc / inv_sig2
+    rr2 = qc / lp_inv2 if lp_inv2 > 0.0 else 0.0
+    lim = 2.0 * (W + H) + 4.0
     # static scheduling hands out contiguous ranges of k: a multiplicative permutation of the
     # tiles spreads busy (object) and empty (background) tiles over the threads
     stride = 1
@@ -333,114 +387,119 @@ def raster(Hi, ctr, box, color, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, 
         tj0 = tx * T
         th = min(T, H - ti0)
         tw = min(T, W - tj0)
-        zmin = np.full((th, tw), np.inf)
-        thr = np.full((th, tw), np.inf)
-        for m in range(off[tile], off[tile + 1]):
-            n = ids[m]
-            i0 = max(box[n, 2], ti0)
-            i1 = min(box[n, 3], ti0 + th - 1)
-            j0 = max(box[n, 0], tj0)
-            j1 = min(box[n, 1], tj0 + tw - 1)
-            e = ctr[n, 3]
-            for i in range(i0, i1 + 1):
-                y = i + 0.5
-                for j in range(j0, j1 + 1):
-                    q, z = _eval(Hi, ctr, n, j + 0.5, y, inv_sig2, lp_inv2)
-                    if q < qc:
-                        a = i - ti0
-                        b = j - tj0
-                        if z < zmin[a, b]:
-                            zmin[a, b] = z
-                        if z + e < thr[a, b]:
-                            thr[a, b] = z + e
-        acc = np.zeros((th, tw, 3))
-        ws = np.zeros((th, tw))
-        for m in range(off[tile], off[tile + 1]):
-            n = ids[m]
-            i0 = max(box[n, 2], ti0)
-            i1 = min(box[n, 3], ti0 + th - 1)
-            j0 = max(box[n, 0], tj0)
-            j1 = min(box[n, 1], tj0 + tw - 1)
-            c0 = color[n, 0]
-            c1 = color[n, 1]
-            c2 = color[n, 2]
-            for i in range(i0, i1 + 1):
-                y = i + 0.5
-                for j in range(j0, j1 + 1):
-                    q, z = _eval(Hi, ctr, n, j + 0.5, y, inv_sig2, lp_inv2)
-                    a = i - ti0
-                    b = j - tj0
-                    if q < qc and z <= thr[a, b]:
-                        w = (np.exp(-0.5 * q) - ec) * norm
-                        ws[a, b] += w
-                        acc[a, b, 0] += w * c0
-                        acc[a, b, 1] += w * c1
-                        acc[a, b, 2] += w * c2
+        zmin = np.full(th * tw, np.inf)
+        thr = np.full(th * tw, np.inf)
+        acc = np.zeros((th * tw, 3))
+        ws = np.zeros(th * tw)
+        for pas in range(2):
+            for m in range(off[tile], off[tile + 1]):
+                n = ids[m]
+                A = np.float64(rec[n, 0])
+                B = np.float64(rec[n, 1])
+                C = np.float64(rec[n, 2])
+                D = np.float64(rec[n, 3])
+                E = np.float64(rec[n, 4])
+                F = np.float64(rec[n, 5])
+                ox = np.float64(rec[n, 6])
+                oy = np.float64(rec[n, 7])
+                cz = np.float64(rec[n, 8])
+                e = np.float64(rec[n, 9])
+                G = 1.0 / cz
+                bj0 = box[n, 0]
+                bi0 = box[n, 2]
+                j0 = max(bj0, tj0)
+                j1 = min(box[n, 1], tj0 + tw - 1)
+                i0 = max(bi0, ti0)
+                i1 = min(box[n, 3], ti0 + th - 1)
+                for i in range(i0, i1 + 1):
+                    dy = (i - bi0) - oy
+                    lo, hi = _row_span(A, B, C, D, E, F, G, dy, qcs, rr2, lim)
+                    if lo > hi:
+                        continue
+                    # j - bj0 = dx + ox
+                    ja = max(j0, bj0 + int(np.ceil(lo + ox)))
+                    jb = min(j1, bj0 + int(np.floor(hi + ox)))
+                    row = (i - ti0) * tw - tj0
+                    for j in range(ja, jb + 1):
+                        dx = (j - bj0) - ox
+                        q, z = _q_z(A, B, C, D, E, F, G, cz, dx, dy, inv_sig2, lp_inv2)
+                        if q < qc:
+                            a = row + j
+                            if pas == 0:
+                                if z < zmin[a]:
+                                    zmin[a] = z
+                                if z + e < thr[a]:
+                                    thr[a] = z + e
+                            elif z <= thr[a]:
+                                w = (np.exp(-0.5 * q) - ec) * norm
+                                ws[a] += w
+                                acc[a, 0] += w * rec[n, 10]
+                                acc[a, 1] += w * rec[n, 11]
+                                acc[a, 2] += w * rec[n, 12]
         for a in range(th):
             for b in range(tw):
-                wab = ws[a, b]
+                idx = a * tw + b
+                wab = ws[idx]
                 out_w[ti0 + a, tj0 + b] = wab
-                out_z[ti0 + a, tj0 + b] = zmin[a, b]
-                if wab > 0.0:
-                    for c in range(3):
-                        out_rgb[ti0 + a, tj0 + b, c] = acc[a, b, c] / wab
-                else:
-                    for c in range(3):
-                        out_rgb[ti0 + a, tj0 + b, c] = 0.0
+                out_z[ti0 + a, tj0 + b] = zmin[idx]
+                for c in range(3):
+                    out_rgb[ti0 + a, tj0 + b, c] = acc[idx, c] / wab if wab > 0.0 else 0.0
 
 
 # --------------------------------------------------------------------------------------------
 # raster, NumPy twin
 
 
-def eval_ref(Hi, ctr, n, x, y, inv_sig2, lp_inv2):
-    """NumPy twin of the per-pixel evaluation: arrays n, x, y (P,) -> q, z (P,) f8."""
-    h = Hi[n]
-    qw = h[:, 6] * x + h[:, 7] * y + h[:, 8]
-    front = qw > 0
-    qws = np.where(front, qw, 1.0)
-    s = (h[:, 0] * x + h[:, 1] * y + h[:, 2]) / qws
-    t = (h[:, 3] * x + h[:, 4] * y + h[:, 5]) / qws
-    q = np.where(front, (s * s + t * t) * inv_sig2, np.inf)
-    z = np.where(front, 1.0 / qws, np.inf)
+def q_z_ref(rec, n, dx, dy, inv_sig2, lp_inv2):
+    """NumPy twin of the per-pixel evaluation: splats n (P,) at offsets dx, dy (P,) f8 from their
+    centers -> q, z (P,) f8 (same expressions, same order as the kernel)."""
+    r = rec[n].astype(np.float64)
+    A, B, C, D, E, F, cz = r[:, 0], r[:, 1], r[:, 2], r[:, 3], r[:, 4], r[:, 5], r[:, 8]
+    G = 1.0 / cz
+    qw = E * dx + F * dy + G
+    front = qw > 0.0
+    qx = A * dx + B * dy
+    qy = C * dx + D * dy
+    z = 1.0 / np.where(front, qw, 1.0)
+    q = np.where(front, (qx * qx + qy * qy) * (z * z) * inv_sig2, np.inf)
+    z = np.where(front, z, np.inf)
     if lp_inv2 > 0:
-        dx = x - ctr[n, 0]
-        dy = y - ctr[n, 1]
         qs = (dx * dx + dy * dy) * lp_inv2
         scr = qs < q
         q = np.where(scr, qs, q)
-        z = np.where(scr, ctr[n, 2], z)
+        z = np.where(scr, cz, z)
     return q, z
 
 
-def raster_ref(Hi, ctr, box, live, color, W, H, inv_sig2, lp_inv2, qc):
-    """NumPy twin of :func:`raster` over all (splat, pixel-in-box) pairs at once (no tiles).
-    Returns (rgb (H, W, 3) f4, weight (H, W) f4, depth (H, W) f4)."""
-    idx = np.flatnonzero(live)
+def raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc):
+    """NumPy twin of :func:`raster` over all (splat, pixel-in-box) pairs at once (no tiles, no
+    row spans). Returns (rgb (H, W, 3) f4, weight (H, W) f4, depth (H, W) f4)."""
+    idx = np.flatnonzero(box[:, 0] <= box[:, 1])
     b = box[idx].astype(np.int64)
     nx = b[:, 1] - b[:, 0] + 1
     ny = b[:, 3] - b[:, 2] + 1
     cnt = nx * ny
     rep = np.repeat(np.arange(idx.size), cnt)
     k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    j = b[rep, 0] + k % nx[rep]
-    i = b[rep, 2] + k // nx[rep]
+    dj = k % nx[rep]
+    di = k // nx[rep]
     n = idx[rep]
-    q, z = eval_ref(Hi, ctr, n, j + 0.5, i + 0.5, inv_sig2, lp_inv2)
-    pix = i * W + j
+    dx = dj - rec[n, 6].astype(np.float64)
+    dy = di - rec[n, 7].astype(np.float64)
+    q, z = q_z_ref(rec, n, dx, dy, inv_sig2, lp_inv2)
+    pix = (b[rep, 2] + di) * W + (b[rep, 0] + dj)
     inside = q < qc
     zmin = np.full(H * W, np.inf)
     thr = np.full(H * W, np.inf)
     np.minimum.at(zmin, pix[inside], z[inside])
-    np.minimum.at(thr, pix[inside], z[inside] + ctr[n[inside], 3])
+    np.minimum.at(thr, pix[inside], z[inside] + rec[n[inside], 9].astype(np.float64))
     acc = inside & (z <= thr[pix])
     ec = np.exp(-0.5 * qc)
-    w = (np.exp(-0.5 * q[acc]) - ec) / (1.0 - ec)
+    w = (np.exp(-0.5 * q[acc]) - ec) * (1.0 / (1.0 - ec))
     pa = pix[acc]
     ws = np.bincount(pa, weights=w, minlength=H * W)
-    rgb = np.stack(
-        [np.bincount(pa, weights=w * color[n[acc], c].astype(np.float64), minlength=H * W)
-         for c in range(3)], axis=1)
+    col = rec[n[acc], 10:13].astype(np.float64)
+    rgb = np.stack([np.bincount(pa, weights=w * col[:, c], minlength=H * W) for c in range(3)], 1)
     rgb = np.where(ws[:, None] > 0, rgb / np.where(ws > 0, ws, 1.0)[:, None], 0.0)
     return (rgb.reshape(H, W, 3).astype(np.float32), ws.reshape(H, W).astype(np.float32),
             zmin.reshape(H, W).astype(np.float32))

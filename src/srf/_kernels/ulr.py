@@ -129,17 +129,38 @@ def _chunk_min(key, S, cm):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _select_cameras(key, cm, n, use_vis, vis, P, width, height, margin, px, py, pz,
+def _kth_smallest(a, kk, buf):
+    """The kk-th smallest value of a (+inf when a has fewer); buf (>= kk,) scratch."""
+    m = 0
+    worst = np.inf
+    for j in range(a.shape[0]):
+        x = a[j]
+        if not x < worst:
+            continue
+        i = m if m < kk else kk - 1
+        while i > 0 and buf[i - 1] > x:
+            buf[i] = buf[i - 1]
+            i -= 1
+        buf[i] = x
+        if m < kk:
+            m += 1
+        if m == kk:
+            worst = buf[kk - 1]
+    return worst
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _select_cameras(key, cm, bound, n, use_vis, vis, P, width, height, margin, px, py, pz,
                     sk, sc, sx, sy):
-    """Pass 2: the (up to len(sk)) valid cameras of smallest (key, index), in that order, and
-    their projections (sx, sy). Chunks whose minimum key cannot enter are skipped. Returns how
-    many were found."""
+    """Pass 2: the (up to len(sk)) valid cameras of smallest (key, index) among those with key
+    <= bound, in that order, and their projections (sx, sy). Chunks whose minimum key cannot
+    enter are skipped. Returns how many were found."""
     S = cm.shape[0]
     V = P.shape[0]
     kk = sk.shape[0]
     m = 0
-    worst = np.inf
-    wid = -1  # index of the current worst entry (-1: list not full, nothing ties with inf)
+    worst = bound
+    wid = V  # index of the current worst entry (V: list not full, keys equal to bound enter)
     for j in range(S):
         if not cm[j] <= worst:
             continue
@@ -188,6 +209,29 @@ def _angle(vx, vy, vz, dx, dy, dz):
     return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), vx * dx + vy * dy + vz * dz)
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _keys_angle(C, px, py, pz, vx, vy, vz, key):
+    """key[c] = -cos|cos| of the angle between v and C_c - p times |v|^2 (monotone in the
+    angle; no sqrt, no trig), for C (3, V)."""
+    for c in range(C.shape[1]):
+        dx = C[0, c] - px
+        dy = C[1, c] - py
+        dz = C[2, c] - pz
+        dot = vx * dx + vy * dy + vz * dz
+        key[c] = -(dot * abs(dot)) / (dx * dx + dy * dy + dz * dz)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _keys_res(C, px, py, pz, vx, vy, vz, eye, res_w, key):
+    """key[c] = the full penalty angle + res_w max(0, |C_c - p| - eye)."""
+    for c in range(C.shape[1]):
+        dx = C[0, c] - px
+        dy = C[1, c] - py
+        dz = C[2, c] - pz
+        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+        key[c] = _angle(vx, vy, vz, dx, dy, dz) + res_w * max(0.0, dist - eye)
+
+
 @numba.njit(cache=True, parallel=True, error_model="numpy")
 def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
     """The k best cameras per query, their ULR weights and the query's projections.
@@ -227,28 +271,23 @@ def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
             vx, vy, vz = v[n, 0], v[n, 1], v[n, 2]
             # pass 1: ranking key of every camera
             if use_res:
-                en = eye[n]
-                for c in range(V):
-                    dx = C[0, c] - px
-                    dy = C[1, c] - py
-                    dz = C[2, c] - pz
-                    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    key[c] = _angle(vx, vy, vz, dx, dy, dz) + res_w * max(0.0, dist - en)
+                _keys_res(C, px, py, pz, vx, vy, vz, eye[n], res_w, key)
             else:
-                for c in range(V):
-                    dx = C[0, c] - px
-                    dy = C[1, c] - py
-                    dz = C[2, c] - pz
-                    dot = vx * dx + vy * dy + vz * dz
-                    key[c] = -(dot * abs(dot)) / (dx * dx + dy * dy + dz * dz)
+                _keys_angle(C, px, py, pz, vx, vy, vz, key)
             _chunk_min(key, S, cm)
-            # pass 2: the k + 1 best candidates
-            m = _select_cameras(key, cm, n, True, vis, P, width, height, margin, px, py, pz,
+            # pass 2: the k + 1 best candidates. First among keys <= t0, the (k+1)-th smallest
+            # chunk minimum (at least k + 1 cameras lie below it); when enough of those are
+            # valid the result is exact, otherwise sweep everything.
+            t0 = _kth_smallest(cm, kk, sk)
+            m = _select_cameras(key, cm, t0, n, True, vis, P, width, height, margin, px, py, pz,
                                 sk, sc, sx, sy)
+            if m < kk:
+                m = _select_cameras(key, cm, np.inf, n, True, vis, P, width, height, margin,
+                                    px, py, pz, sk, sc, sx, sy)
             if m == 0:
                 fb[n] = True
-                m = _select_cameras(key, cm, n, False, vis, P, width, height, margin, px, py, pz,
-                                    sk, sc, sx, sy)
+                m = _select_cameras(key, cm, np.inf, n, False, vis, P, width, height, margin,
+                                    px, py, pz, sk, sc, sx, sy)
             # exact penalties of the selected few
             for i in range(m):
                 c = sc[i]
