@@ -175,3 +175,19 @@ def test_killed_acquisition_process_resumes(tmp_path, tiny_store):
     assert np.array_equal(a.masks(), b.masks())
     for v in range(0, 24, 5):
         assert np.array_equal(a.images(v), b.images(v))
+
+
+def test_build_makes_codes_from_raw_and_resumes(tmp_path, tiny_store):
+    out = tmp_path / "raw.srf"
+    acquire(out, scene="doll", preset="tiny", keep_raw=True, encode=False)
+    with pytest.raises(StoreError, match="stage 'codes' is not complete"):
+        SrfStore.open(out, require=("acquire", "codes"))
+    build(str(out), max_views=5)  # interrupted part-way through the codes stage
+    s = SrfStore.open(out)
+    assert not (s.stage("codes") or {}).get("complete")
+    res = build(str(out))
+    assert res.stages_run == ["codes", "impostor"]
+    a, b = SrfStore.open(out, require=("acquire", "codes", "impostor")), SrfStore.open(tiny_store)
+    for v in (0, 4, 5, 23):
+        assert np.array_equal(a.code(v).coef, b.code(v).coef)
+        assert np.array_equal(a.code(v).basis, b.code(v).basis)

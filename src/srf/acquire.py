@@ -75,13 +75,18 @@ def acquire(
     overwrite: bool = False,
     progress: ProgressFn | None = None,
     max_views: int | None = None,
+    encode: bool = True,
 ) -> AcquireResult:
     """Acquire ``scene`` with ``rig`` (or the preset's rig) into the store ``out``.
+
+    ``encode=False`` (needs ``keep_raw``) leaves compression to ``srf build``.
 
     ``max_views`` stops after rendering that many views (leaving a resumable partial store);
     tests use it to simulate an interruption.
     """
     out = Path(out)
+    if not encode and not keep_raw:
+        raise StoreError("acquiring without codes needs --keep-raw (build makes the codes from it)")
     p = get_preset(preset) if preset is not None else None
     if rig is None:
         if p is None:
@@ -110,6 +115,7 @@ def acquire(
             and _same_rig(store.rig, rig)
             and {k: store.settings.get(k) for k in settings.as_attrs()} == settings.as_attrs()
             and bool(store.settings.get("keep_raw")) == keep_raw
+            and bool(store.settings.get("encode", True)) == encode
         )
         if not ok:
             raise StoreError(
@@ -121,7 +127,7 @@ def acquire(
         remove(part)
         out.parent.mkdir(parents=True, exist_ok=True)
         store = SrfStore.create(part, rig, scene=scene_attrs, preset=preset,
-                                settings=settings.as_attrs(), keep_raw=keep_raw,
+                                settings={**settings.as_attrs(), "encode": encode}, keep_raw=keep_raw,
                                 tile=settings.tile)
 
     done = store.views_done()
@@ -141,9 +147,11 @@ def acquire(
         # primary rays for every subsample, one shadow ray per hit subsample and light
         S = settings.spp * settings.spp
         rays += rig.width * rig.height * S + int(round(float(img.mask.sum()) * S)) * rig.n_lights
-        code = codec.encode_view(img.images, img.mask, tile=settings.codec_tile,
-                                 k_max=settings.k_max, target_psnr_db=settings.target_psnr_db)
-        store.write_view(int(v), img.mask, img.images if keep_raw else None, code)
+        # the codes are made from the float16 raw a store keeps, so `srf build` reproduces them
+        raw = img.images.astype(np.float16)
+        code = codec.encode_view(raw.astype(np.float32), img.mask, tile=settings.codec_tile,
+                                 k_max=settings.k_max, target_psnr_db=settings.target_psnr_db) if encode else None
+        store.write_view(int(v), img.mask, raw if keep_raw else None, code)
         rendered += 1
         if progress:
             progress(int(done.sum()) + rendered, rig.n_views)
@@ -158,6 +166,7 @@ def acquire(
         "complete": True, "seconds": total_seconds, "rays": total_rays,
         "rays_per_second": total_rays / total_seconds if total_seconds > 0 else 0.0,
     })
-    store.set_stage("codes", {"complete": True, "target_psnr_db": settings.target_psnr_db})
+    if encode:
+        store.set_stage("codes", {"complete": True, "target_psnr_db": settings.target_psnr_db})
     commit(part, out)
     return AcquireResult(out, rig.n_views, rendered, seconds, rays, resumed)

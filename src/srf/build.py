@@ -32,11 +32,12 @@ class BuildResult:
 
 def build(path: str, force: bool = False, progress: ProgressFn | None = None,
           evaluate: bool = True, spacing_px: float | None = None,
-          hull_resolution: int | None = None) -> BuildResult:
+          hull_resolution: int | None = None, max_views: int | None = None) -> BuildResult:
     """Run the missing build stages of the store at ``path`` (all of them with ``force``).
 
     ``spacing_px`` (surfel spacing in acquisition pixels) and ``hull_resolution`` override the
-    store's settings; giving either rebuilds the impostor.
+    store's settings; giving either rebuilds the impostor. ``max_views`` stops the codes stage
+    after coding that many views (tests use it to simulate an interruption).
     """
     store = SrfStore.open(path, mode="r+", require=("acquire",))
     if spacing_px is not None or hull_resolution is not None:
@@ -58,16 +59,20 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
     st = store.settings
 
     codes = store.stage("codes") or {}
-    if force or not codes.get("complete"):
+    if (force and store.has("images")) or not codes.get("complete"):
         if not store.has("images"):
             raise StoreError(f"{path}: no codes and no raw images to make them from")
         t0 = time.perf_counter()
         cg_done = store.group.attrs.get("codes_done", [])
         done = set(int(v) for v in cg_done) if not force else set()
         V = store.n_views
+        coded = 0
         for v in range(V):
             if v in done:
                 continue
+            if max_views is not None and coded >= max_views:
+                return BuildResult(run, secs)
+            coded += 1
             code = codec.encode_view(store.images(v), store.mask(v),
                                      tile=int(st.get("codec_tile", codec.DEFAULT_TILE)),
                                      k_max=int(st.get("k_max", 32)),

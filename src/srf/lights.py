@@ -517,8 +517,8 @@ class EnvironmentMap:
         return np.broadcast_to(_band_solid_angles(H, W)[:, None], (H, W)).copy()
 
     def integral(self) -> np.ndarray:
-        """``sum data * solid angle`` (3,) f8: the map's total radiance integral over the sphere
-        (the irradiance a white surface facing every way at once would collect)."""
+        """``sum data * solid angle`` (3,) f8: the map's radiance integrated over the sphere,
+        which the intensities of :meth:`to_directional` and :meth:`project_onto` sum to."""
         w = _band_solid_angles(*self.shape)
         return np.einsum("h,hwc->c", w, self.data.astype(np.float64))
 
@@ -538,8 +538,6 @@ class EnvironmentMap:
         s = self._supersampling()
         Hs, Ws = H * s, W * s
         band = _band_solid_angles(Hs, Ws)  # per sub-pixel, by sub-row
-        data = self.data.astype(np.float64)
-        luma = data @ _LUMA
         rgb = np.zeros((n, 3))
         omega = np.zeros(n)
         wdir = np.zeros((n, 3)) if centroids else None
@@ -552,7 +550,8 @@ class EnvironmentMap:
             d = self.direction((rr.ravel() + 0.5) / s, (cc.ravel() + 0.5) / s)
             dw = band[rr.ravel()]
             pix_r, pix_c = rr.ravel() // s, cc.ravel() // s
-            Ld = data[pix_r, pix_c] * dw[:, None]
+            Lpix = self.data[pix_r, pix_c].astype(np.float64)
+            Ld = Lpix * dw[:, None]
             if soft_k > 0:
                 dist, idx = tree.query(d, k=min(soft_k + 1, n))
                 w = _ulr_weights(dist, soft_k)
@@ -566,7 +565,7 @@ class EnvironmentMap:
                 rgb[:, c] += np.bincount(idx, Ld[:, c], minlength=n)
             omega += np.bincount(idx, dw, minlength=n)
             if centroids:
-                lw = luma[pix_r, pix_c] * dw
+                lw = (Lpix @ _LUMA) * dw
                 for c in range(3):
                     wdir[:, c] += np.bincount(idx, lw * d[:, c], minlength=n)
                     gdir[:, c] += np.bincount(idx, dw * d[:, c], minlength=n)

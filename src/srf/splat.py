@@ -6,21 +6,21 @@ its (possibly skewed, stretched) tangent axes after deformation, |u| and |v| its
 Per pixel of a splat's exact screen bounding box, the pixel ray is intersected with the splat
 plane exactly (the homography from (s, t) to the screen, as in 2D Gaussian splatting), giving
 (s, t) and the camera depth. The reconstruction kernel is a Gaussian in (s, t) of standard
-deviation ``SIGMA`` (disk radii), tapered to zero at ``cutoff`` (default: the disk's edge), peak
-1. It is combined with a screen-space low-pass filter, the same profile over a disk of radius
-``lowpass_px`` pixels about the projected center, by taking the smaller of the two normalized
-distances (so minified splats still cover about a pixel and do not alias).
+deviation ``SIGMA`` (disk radii), tapered to zero at ``cutoff`` (default: a little beyond the
+disk), peak 1. It is combined with a screen-space low-pass filter about the projected center,
+the same profile with ``lowpass_px`` pixels in place of the disk radius, by taking the smaller of
+the two normalized distances (so minified splats still cover about a pixel and do not alias).
 
 Visibility is a fuzzy z-buffer in two passes, so the result does not depend on the surfels'
 order: (1) per pixel, the front depth ``z_f = min z_i`` and the threshold ``min (z_i + eps_i)``
 over the splats covering it; (2) the splats with ``z_i <= threshold`` accumulate ``sum w c`` and
 ``sum w``. A splat clearly in front of another thus replaces it, one clearly behind is discarded,
-and splats of one surface (within eps_i, about a radius along the view ray) blend.
+and splats of one surface (within eps_i, 1.5 radii along the view ray) blend.
 
 Outputs: ``rgb = sum w c / sum w`` where covered (0 elsewhere) and coverage
-``alpha = min(1, sum w / full_weight)``. With the default ``full_weight`` (half the kernel's peak)
-alpha is 1 inside any surface whose surfels overlap as the impostor's do (radius about 1.25
-spacing, Poisson-disk positions) and falls off smoothly over about a splat radius at silhouettes.
+``alpha = min(1, sum w / full_weight)``. With the defaults alpha is 1 inside any surface whose
+surfels overlap as the impostor's do (radius 1.25 spacing h, Poisson-disk positions) and falls
+off smoothly over about one spacing at silhouettes.
 """
 
 from __future__ import annotations
@@ -36,14 +36,20 @@ from srf.errors import InputError
 from srf.rig import Camera
 
 SIGMA = 0.5
-"""Standard deviation of the Gaussian kernel in (s, t), disk radii (the disk's edge is 2 sigma;
-neighbours at spacing 0.8 radius blend with < 4 % ripple of ``sum w``)."""
-DEFAULT_CUTOFF = 1.0
-"""Kernel support in disk radii: ``s^2 + t^2 < cutoff^2``."""
+"""Standard deviation of the Gaussian kernel in (s, t), disk radii (the disk's edge is 2 sigma).
+The screen-space filter has the same profile scaled by ``lowpass_px``: sigma = lowpass_px / 2 px."""
+DEFAULT_CUTOFF = 1.2
+"""Kernel support, disk radii: ``s^2 + t^2 < cutoff^2`` (and a screen disk of radius
+``cutoff * lowpass_px``). A little beyond the disk: the impostor's Poisson-disk surfels (radius
+1.25 h) leave gaps up to ~1.2 h from the nearest center, right at the disks' edges; there the
+taper of a kernel cut at the disk would leave holes in the coverage. Neighbours at spacing 0.8
+radius blend with ~1 % ripple of ``sum w``."""
 DEPTH_EPS_RADII = 1.5
 """Default fuzzy-depth tolerance: this many times a splat's larger radius, along the view ray."""
-FULL_WEIGHT = 0.5
-"""Default ``sum w`` that counts as full coverage (alpha = 1)."""
+FULL_WEIGHT = 0.3
+"""Default ``sum w`` that counts as full coverage (alpha = 1); the kernel's peak is 1 and a
+surface of impostor surfels accumulates ~1.9 on average and at least 0.37 (the minimum over 12
+seeds of the impostor's sampler on a square); a lone splat is opaque out to 0.74 radius."""
 TILE = 16
 """Side of the square pixel tiles the Numba rasterizer works on."""
 
@@ -94,7 +100,8 @@ def _check_camera(camera) -> None:
     if not isinstance(camera, Camera):
         raise InputError(f"splat needs a srf.rig.Camera, got {type(camera).__name__}")
     if camera.width < 1 or camera.height < 1:
-        raise InputError(f"camera image size must be positive, got {camera.width} x {camera.height}")
+        raise InputError(
+            f"camera image size must be positive, got {camera.width} x {camera.height}")
 
 
 def _as_n3(name: str, a, N: int | None) -> np.ndarray:
@@ -172,7 +179,8 @@ def splat(
     p (N, 3) centers, u, v (N, 3) tangent axes (lengths = splat radii, skew allowed), all world
     frame; color (N, 3) linear HDR. Splats whose normal ``u x v`` faces away from the camera are
     culled when ``cull_backfaces``; splats whose disk reaches the camera plane are dropped.
-    lowpass_px: radius of the screen-space low-pass filter in pixels (0 turns it off).
+    lowpass_px: size of the screen-space low-pass filter: the screen analogue of the disk
+    radius, pixels (standard deviation SIGMA * lowpass_px; 0 turns it off).
     depth_eps: fuzzy-depth tolerance in scene units along the view ray; None: DEPTH_EPS_RADII
     times each splat's larger radius. cutoff: kernel support in disk radii. full_weight: the
     ``sum w`` at which alpha reaches 1.
@@ -187,12 +195,12 @@ def splat(
              float(cutoff), DEPTH_EPS_RADII, eps_abs, rec, box)
     ntx, nty = -(-W // TILE), -(-H // TILE)
     nchunks = max(1, min(4 * numba.get_num_threads(), N // 2048))
-    off, ids = _k.bin_tiles(box, TILE, ntx, nty, nchunks)
+    off, _, trec, tbox = _k.bin_tiles(rec, box, TILE, ntx, nty, nchunks)
     inv_sig2, lp_inv2, qc = _consts(lowpass_px, cutoff)
     rgb = np.empty((H, W, 3), np.float32)
     w = np.empty((H, W), np.float32)
     z = np.empty((H, W), np.float32)
-    _k.raster(rec, box, off, ids, TILE, ntx, nty, W, H, inv_sig2, lp_inv2, qc, rgb, w, z)
+    _k.raster(trec, tbox, off, TILE, ntx, nty, W, H, inv_sig2, lp_inv2, qc, rgb, w, z)
     return _finish(rgb, w, z, full_weight)
 
 

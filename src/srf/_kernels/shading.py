@@ -389,56 +389,71 @@ def plan_batches_ref(slot, access, miss, n_slots, max_reads):
 # --------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True)
+def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp, q, F):
+    """Decode chunk b into slot slots[b]; q (Ke,) and F (3, Ke, 3) f4 are scratch."""
+    T = coef.shape[1]
+    nc = basis.shape[1]
+    L = basis.shape[4]
+    Ke = Zp.shape[3]
+    t = T // nc
+    s = slots[b]
+    cb = coef[b]
+    for cy in range(nc):
+        for cx in range(nc):
+            R = max(rank[b, cy, cx, 0], rank[b, cy, cx, 1], rank[b, cy, cx, 2])
+            Rp[s, cy, cx] = R
+            for k in range(Ke):
+                for l in range(L):
+                    Bp[s, cy, cx, k, l] = np.float32(basis[b, cy, cx, k, l]) if k < R else np.float32(0.0)
+            # F[c', k, c] = color[c', c] scale[c', k] on the rows c' uses
+            for cc in range(3):
+                for k in range(Ke):
+                    live = k < rank[b, cy, cx, cc]
+                    for c in range(3):
+                        F[cc, k, c] = color[b, cy, cx, cc, c] * scale[b, cy, cx, cc, k] if live else 0.0
+            for i in range(cy * t, cy * t + t):
+                for j in range(cx * t, cx * t + t):
+                    Mp[s, i, j] = mask[b, i, j]
+                    for k in range(Ke):
+                        Zp[s, i, j, k, 0] = 0.0
+                        Zp[s, i, j, k, 1] = 0.0
+                        Zp[s, i, j, k, 2] = 0.0
+                    for cc in range(3):
+                        r = rank[b, cy, cx, cc]
+                        if r == 0:
+                            continue
+                        _row_coefs(cb, i, j, cc, r, wide[b, cy, cx, cc], q)
+                        for k in range(r):
+                            Zp[s, i, j, k, 0] += F[cc, k, 0] * q[k]
+                            Zp[s, i, j, k, 1] += F[cc, k, 1] * q[k]
+                            Zp[s, i, j, k, 2] += F[cc, k, 2] * q[k]
+
+
 @numba.njit(cache=True, parallel=True)
 def decode_chunks(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp):
-    """Decode n chunks into their cache slots (layout in the module docstring).
+    """Decode n chunks into their cache slots (layout in the module docstring), in parallel.
 
     coef (n, T, T, 3, Kc) i1, basis (n, nc, nc, Kc, L) i1, scale (n, nc, nc, 3, Kc) f4, color
     (n, nc, nc, 3, 3) f4, rank / wide (n, nc, nc, 3) u1, mask (n, T, T) f4, with Kc = Ke slots
     (the store's slots beyond its largest rank are empty, so readers trim them); slots (n,) i4.
     """
-    n, T = coef.shape[0], coef.shape[1]
-    nc = basis.shape[1]
-    L = basis.shape[4]
     Ke = Zp.shape[3]
-    t = T // nc
-    for b in prange(n):
-        s = slots[b]
-        cb = coef[b]
+    for b in prange(coef.shape[0]):
         q = np.zeros(Ke, np.float32)
         F = np.zeros((3, Ke, 3), np.float32)
-        for cy in range(nc):
-            for cx in range(nc):
-                r0 = rank[b, cy, cx, 0]
-                r1 = rank[b, cy, cx, 1]
-                r2 = rank[b, cy, cx, 2]
-                R = max(r0, r1, r2)
-                Rp[s, cy, cx] = R
-                for k in range(Ke):
-                    for l in range(L):
-                        Bp[s, cy, cx, k, l] = np.float32(basis[b, cy, cx, k, l]) if k < R else np.float32(0.0)
-                # F[c', k, c] = color[c', c] scale[c', k] on the rows c' uses
-                for cc in range(3):
-                    for k in range(Ke):
-                        live = k < rank[b, cy, cx, cc]
-                        for c in range(3):
-                            F[cc, k, c] = color[b, cy, cx, cc, c] * scale[b, cy, cx, cc, k] if live else 0.0
-                for i in range(cy * t, cy * t + t):
-                    for j in range(cx * t, cx * t + t):
-                        Mp[s, i, j] = mask[b, i, j]
-                        for k in range(Ke):
-                            Zp[s, i, j, k, 0] = 0.0
-                            Zp[s, i, j, k, 1] = 0.0
-                            Zp[s, i, j, k, 2] = 0.0
-                        for cc in range(3):
-                            r = rank[b, cy, cx, cc]
-                            if r == 0:
-                                continue
-                            _row_coefs(cb, i, j, cc, r, wide[b, cy, cx, cc], q)
-                            for k in range(r):
-                                Zp[s, i, j, k, 0] += F[cc, k, 0] * q[k]
-                                Zp[s, i, j, k, 1] += F[cc, k, 1] * q[k]
-                                Zp[s, i, j, k, 2] += F[cc, k, 2] * q[k]
+        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp, q, F)
+
+
+@numba.njit(cache=True)
+def decode_chunks_serial(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp):
+    """:func:`decode_chunks` on one thread (the same per-chunk code), for a batch too small to
+    pay a parallel launch."""
+    Ke = Zp.shape[3]
+    q = np.zeros(Ke, np.float32)
+    F = np.zeros((3, Ke, 3), np.float32)
+    for b in range(coef.shape[0]):
+        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp, q, F)
 
 
 def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp):
@@ -471,90 +486,108 @@ def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp
 # --------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True)
+def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
+                ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den, P):
+    """Execute the fragments at sorted positions a0 <= p < a1; P (Ke, 3) f8 is scratch."""
+    T = Zp.shape[1]
+    nc = Bp.shape[1]
+    t = T // nc
+    for p in range(a0, a1):
+        f = pos_frag[p]
+        s = pos_slot[p]
+        m = frag_op[f]
+        msk = frag_mask[f]
+        ch = frag_chunk[f]
+        oy = ((ch // ntx) % nty) * T
+        ox = (ch % ntx) * T
+        i0, j0, fy, fx = _corner_base(op_x[m], op_y[m])
+        d = 0.0
+        n0 = 0.0
+        n1 = 0.0
+        n2 = 0.0
+        done = 0
+        for q in range(4):
+            if not (msk >> q) & 1:
+                continue
+            d += _corner_weight(q, fy, fx) * Mp[s, i0 + (q >> 1) - oy, j0 + (q & 1) - ox]
+            if (done >> q) & 1:
+                continue
+            li = i0 + (q >> 1) - oy
+            lj = j0 + (q & 1) - ox
+            ty = li // t
+            tx = lj // t
+            R = Rp[s, ty, tx]
+            if R == 0:
+                continue
+            # the light sum of this codec tile, P[k, c] = sum_e B[k, l_e] w[e, c]
+            for k in range(R):
+                P[k, 0] = 0.0
+                P[k, 1] = 0.0
+                P[k, 2] = 0.0
+            for e in range(ent_start[m], ent_start[m + 1]):
+                lt = ent_light[e]
+                w0 = ent_w[e, 0]
+                w1 = ent_w[e, 1]
+                w2 = ent_w[e, 2]
+                for k in range(R):
+                    bl = Bp[s, ty, tx, k, lt]
+                    P[k, 0] += bl * w0
+                    P[k, 1] += bl * w1
+                    P[k, 2] += bl * w2
+            # this corner and every later one of the fragment in the same codec tile use P
+            for q2 in range(q, 4):
+                if not (msk >> q2) & 1 or (done >> q2) & 1:
+                    continue
+                li2 = i0 + (q2 >> 1) - oy
+                lj2 = j0 + (q2 & 1) - ox
+                if li2 // t != ty:
+                    continue
+                done |= 1 << q2
+                b = _corner_weight(q2, fy, fx)
+                z0 = 0.0
+                z1 = 0.0
+                z2 = 0.0
+                for k in range(R):
+                    z0 += Zp[s, li2, lj2, k, 0] * P[k, 0]
+                    z1 += Zp[s, li2, lj2, k, 1] * P[k, 1]
+                    z2 += Zp[s, li2, lj2, k, 2] * P[k, 2]
+                n0 += b * z0
+                n1 += b * z1
+                n2 += b * z2
+        num[f, 0] = n0
+        num[f, 1] = n1
+        num[f, 2] = n2
+        den[f] = d
+
+
 @numba.njit(cache=True, parallel=True)
 def exec_fragments(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
                    ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
-    """Execute the fragments at sorted positions p0 <= p < p1 (their chunks resident).
+    """Execute the fragments at sorted positions p0 <= p < p1 (their chunks resident), in
+    n_blocks parallel blocks.
 
     pos_frag (F,) fragment at each position, pos_slot (F,) the slot of its chunk; frag_op,
     frag_chunk (F,), frag_mask (F,) u1; op_x, op_y (G,) f4; entries as in the module docstring.
     Writes num[f] (F, 3) f8 and den[f] (F,) f8 of every executed fragment f. Corners of one
     fragment in one codec tile share the light sum ``P[k, c] = sum_e B[k, l_e] w[e, c]``.
     """
-    T = Zp.shape[1]
     Ke = Zp.shape[3]
-    nc = Bp.shape[1]
-    t = T // nc
     total = p1 - p0
     for blk in prange(n_blocks):
-        a0 = p0 + total * blk // n_blocks
-        a1 = p0 + total * (blk + 1) // n_blocks
         P = np.empty((Ke, 3), np.float64)
-        for p in range(a0, a1):
-            f = pos_frag[p]
-            s = pos_slot[p]
-            m = frag_op[f]
-            msk = frag_mask[f]
-            ch = frag_chunk[f]
-            oy = ((ch // ntx) % nty) * T
-            ox = (ch % ntx) * T
-            i0, j0, fy, fx = _corner_base(op_x[m], op_y[m])
-            d = 0.0
-            n0 = 0.0
-            n1 = 0.0
-            n2 = 0.0
-            done = 0
-            for q in range(4):
-                if not (msk >> q) & 1:
-                    continue
-                d += _corner_weight(q, fy, fx) * Mp[s, i0 + (q >> 1) - oy, j0 + (q & 1) - ox]
-                if (done >> q) & 1:
-                    continue
-                li = i0 + (q >> 1) - oy
-                lj = j0 + (q & 1) - ox
-                ty = li // t
-                tx = lj // t
-                R = Rp[s, ty, tx]
-                if R == 0:
-                    continue
-                for k in range(R):
-                    P[k, 0] = 0.0
-                    P[k, 1] = 0.0
-                    P[k, 2] = 0.0
-                for e in range(ent_start[m], ent_start[m + 1]):
-                    lt = ent_light[e]
-                    w0 = ent_w[e, 0]
-                    w1 = ent_w[e, 1]
-                    w2 = ent_w[e, 2]
-                    for k in range(R):
-                        bl = Bp[s, ty, tx, k, lt]
-                        P[k, 0] += bl * w0
-                        P[k, 1] += bl * w1
-                        P[k, 2] += bl * w2
-                # every later corner of this fragment in the same codec tile uses P too
-                for q2 in range(q, 4):
-                    if not (msk >> q2) & 1 or (done >> q2) & 1:
-                        continue
-                    li2 = i0 + (q2 >> 1) - oy
-                    lj2 = j0 + (q2 & 1) - ox
-                    if li2 // t != ty or lj2 // t != tx:
-                        continue
-                    done |= 1 << q2
-                    b = _corner_weight(q2, fy, fx)
-                    z0 = 0.0
-                    z1 = 0.0
-                    z2 = 0.0
-                    for k in range(R):
-                        z0 += Zp[s, li2, lj2, k, 0] * P[k, 0]
-                        z1 += Zp[s, li2, lj2, k, 1] * P[k, 1]
-                        z2 += Zp[s, li2, lj2, k, 2] * P[k, 2]
-                    n0 += b * z0
-                    n1 += b * z1
-                    n2 += b * z2
-            num[f, 0] = n0
-            num[f, 1] = n1
-            num[f, 2] = n2
-            den[f] = d
+        _exec_range(p0 + total * blk // n_blocks, p0 + total * (blk + 1) // n_blocks, pos_frag, pos_slot,
+                    frag_op, frag_chunk, frag_mask, op_x, op_y, ent_start, ent_light, ent_w,
+                    Zp, Bp, Mp, Rp, nty, ntx, num, den, P)
+
+
+@numba.njit(cache=True)
+def exec_fragments_serial(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
+                          ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
+    """:func:`exec_fragments` on one thread (the same per-fragment code; n_blocks is ignored)."""
+    P = np.empty((Zp.shape[3], 3), np.float64)
+    _exec_range(p0, p1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
+                ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den, P)
 
 
 def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,

@@ -6,11 +6,14 @@ Three stages, all in the camera's pixel grid (pixel (i, j) has its center at (j 
             the projected center, its camera-z, the depth tolerance and the exact pixel bounding
             box of the kernel's support; or the splat is dropped (back-facing, reaching the
             camera plane, degenerate, off-screen) by an empty box.
-``bin``     a counting sort of (tile, splat) pairs, splats in ascending order within a tile.
-``raster``  per tile, two passes over its splats: (1) the front depth and the depth threshold of
-            every pixel, (2) the accumulation of ``sum w c`` and ``sum w`` of the splats within
-            the threshold. Each tile belongs to one thread: no races, and the result does not
-            depend on the thread count.
+``bin``     a counting sort of (tile, splat) pairs, splats in ascending order within a tile,
+            with a copy of each pair's record in pair order (the rasterizer then reads memory
+            in order; surfels come in any order, the impostor's in random order).
+``raster``  per tile, two passes: (1) every (splat, pixel) of the tile is evaluated once; the
+            fragments inside the support are kept, with the front depth and the depth
+            threshold of every pixel; (2) the fragments within the threshold accumulate
+            ``sum w c`` and ``sum w``. Each tile belongs to one thread: no races, and the result
+            does not depend on the thread count.
 
 The homography (2D Gaussian splatting style). With camera-frame axes ``uc = R u``, ``vc = R v``
 and center ``pc = R p + t``, the splat point ``pc + s uc + t vc`` projects through
@@ -36,7 +39,7 @@ order, not memory order)::
 
     0..5  A, B, C, D, E, F         the homography above (per pixel)
     6, 7  ox, oy                   cx - (j0 + 0.5), cy - (i0 + 0.5): the center relative to the
-                                   box corner (small numbers: float32 keeps 1e-7 px)
+                                   box corner (small numbers, so float32 keeps them to ~1e-6 px)
     8     cz                       camera-z of p
     9     eps                      depth tolerance, camera-z
     10..12 r, g, b                 color
@@ -57,9 +60,6 @@ import numpy as np
 NEAR_REL = 1e-6
 # |det [uc vc pc]| below this fraction of |uc| |vc| |pc|: the plane passes through the eye.
 DEGENERATE_REL = 1e-9
-# Row spans are widened by this many pixels: roots of the span quadratic carry rounding error,
-# and the per-pixel test decides anyway.
-SPAN_MARGIN = 1e-3
 REC = 16
 
 
@@ -78,7 +78,7 @@ def setup(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_radii,
     else ``eps_radii`` times the splat's larger radius. Fills rec (N, 16) f4, box (N, 4) i4.
     """
     N = p.shape[0]
-    c2 = cutoff * cutoff
+    ic2 = 1.0 / (cutoff * cutoff)
     for n in numba.prange(N):
         for k in range(REC):
             rec[n, k] = 0.0
@@ -119,22 +119,22 @@ def setup(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_radii,
         hy1 = K[1, 1] * v1 + K[1, 2] * v2
         hy2 = K[1, 1] * pc1 + K[1, 2] * pc2
         # dual conic of the support s^2 + t^2 <= c^2: C* = H diag(1, 1, -1/c^2) H^T -> bounds
-        cxx = hx0 * hx0 + hx1 * hx1 - hx2 * hx2 / c2
-        cyy = hy0 * hy0 + hy1 * hy1 - hy2 * hy2 / c2
-        cxw = hx0 * u2 + hx1 * v2 - hx2 * pc2 / c2
-        cyw = hy0 * u2 + hy1 * v2 - hy2 * pc2 / c2
-        cww = u2 * u2 + v2 * v2 - pc2 * pc2 / c2  # < 0: checked above
-        mx = cxw / cww
-        my = cyw / cww
-        hxr = np.sqrt(max(0.0, mx * mx - cxx / cww))
-        hyr = np.sqrt(max(0.0, my * my - cyy / cww))
+        cxx = hx0 * hx0 + hx1 * hx1 - hx2 * hx2 * ic2
+        cyy = hy0 * hy0 + hy1 * hy1 - hy2 * hy2 * ic2
+        cxw = hx0 * u2 + hx1 * v2 - hx2 * pc2 * ic2
+        cyw = hy0 * u2 + hy1 * v2 - hy2 * pc2 * ic2
+        icww = 1.0 / (u2 * u2 + v2 * v2 - pc2 * pc2 * ic2)  # < 0: checked above
+        mx = cxw * icww
+        my = cyw * icww
+        hxr = np.sqrt(max(0.0, mx * mx - cxx * icww))
+        hyr = np.sqrt(max(0.0, my * my - cyy * icww))
         x0 = mx - hxr
         x1 = mx + hxr
         y0 = my - hyr
         y1 = my + hyr
         px = hx2 / pc2
         py = hy2 / pc2
-        if lowpass > 0.0:
+        if lowpass > 0.0:  # the screen filter's disk about the center
             rr = lowpass * cutoff
             x0 = min(x0, px - rr)
             x1 = max(x1, px + rr)
@@ -153,15 +153,16 @@ def setup(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_radii,
             continue
         # Hi = M^-1 K^-1, M^-1 rows (v x p, p x u, u x v) / det; only its 2 x 3 linear part
         # (the constant column, applied to the center, is (0, 0, 1/cz))
-        a0 = (v1 * pc2 - v2 * pc1) / det
-        a1 = (v2 * pc0 - v0 * pc2) / det
-        a2 = (v0 * pc1 - v1 * pc0) / det
-        b0 = (pc1 * u2 - pc2 * u1) / det
-        b1 = (pc2 * u0 - pc0 * u2) / det
-        b2 = (pc0 * u1 - pc1 * u0) / det
-        g0 = n0 / det
-        g1 = n1 / det
-        g2 = n2 / det
+        idet = 1.0 / det
+        a0 = (v1 * pc2 - v2 * pc1) * idet
+        a1 = (v2 * pc0 - v0 * pc2) * idet
+        a2 = (v0 * pc1 - v1 * pc0) * idet
+        b0 = (pc1 * u2 - pc2 * u1) * idet
+        b1 = (pc2 * u0 - pc0 * u2) * idet
+        b2 = (pc0 * u1 - pc1 * u0) * idet
+        g0 = n0 * idet
+        g1 = n1 * idet
+        g2 = n2 * idet
         for c in range(2):
             rec[n, c] = a0 * Kinv[0, c] + a1 * Kinv[1, c] + a2 * Kinv[2, c]
             rec[n, 2 + c] = b0 * Kinv[0, c] + b1 * Kinv[1, c] + b2 * Kinv[2, c]
@@ -247,11 +248,15 @@ def setup_ref(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_ra
 
 
 @numba.njit(cache=True, parallel=True, fastmath=False)
-def bin_tiles(box, T, ntx, nty, nchunks):
+def bin_tiles(rec, box, T, ntx, nty, nchunks):
     """Counting sort of the (tile, splat) pairs of the splats' boxes (tiles T x T, ntx x nty of
-    them, row-major; empty boxes skipped). Returns offsets (ntiles + 1,) i8 and splat ids (P,) i4,
-    ascending within each tile. Splats are cut into ``nchunks`` contiguous chunks that are
-    counted and filled in parallel."""
+    them, row-major; empty boxes skipped).
+
+    Returns offsets (ntiles + 1,) i8 (the pairs of tile k are off[k]:off[k + 1]), the pairs'
+    splat ids (P,) i4 (ascending within each tile) and copies of their records (P, 16) f4 and
+    boxes (P, 4) i4 in pair order, so the rasterizer reads memory in order. Splats are cut into
+    ``nchunks`` contiguous chunks that are counted and filled in parallel.
+    """
     N = box.shape[0]
     ntiles = ntx * nty
     step = (N + nchunks - 1) // nchunks
@@ -272,19 +277,27 @@ def bin_tiles(box, T, ntx, nty, nchunks):
             acc += counts[c, k]
     off[ntiles] = acc
     ids = np.empty(acc, np.int32)
+    trec = np.empty((acc, rec.shape[1]), np.float32)
+    tbox = np.empty((acc, 4), np.int32)
     for c in numba.prange(nchunks):
         for n in range(c * step, min(N, (c + 1) * step)):
             if box[n, 0] <= box[n, 1]:
                 for ty in range(box[n, 2] // T, box[n, 3] // T + 1):
                     for tx in range(box[n, 0] // T, box[n, 1] // T + 1):
                         k = ty * ntx + tx
-                        ids[pos[c, k]] = n
-                        pos[c, k] += 1
-    return off, ids
+                        m = pos[c, k]
+                        ids[m] = n
+                        for r in range(rec.shape[1]):
+                            trec[m, r] = rec[n, r]
+                        for r in range(4):
+                            tbox[m, r] = box[n, r]
+                        pos[c, k] = m + 1
+    return off, ids, trec, tbox
 
 
 def bin_tiles_ref(box, T, ntx, nty):
-    """NumPy twin of :func:`bin_tiles`: (offsets (ntiles + 1,) i8, ids (P,) i4)."""
+    """NumPy twin of :func:`bin_tiles`: (offsets (ntiles + 1,) i8, ids (P,) i4); the records
+    and boxes in pair order are ``rec[ids]``, ``box[ids]``."""
     idx = np.flatnonzero(box[:, 0] <= box[:, 1])
     b = box[idx].astype(np.int64) // T
     nx = b[:, 1] - b[:, 0] + 1
@@ -303,36 +316,6 @@ def bin_tiles_ref(box, T, ntx, nty):
 
 # --------------------------------------------------------------------------------------------
 # raster, Numba
-
-
-@numba.njit(cache=True, inline="always", fastmath=False)
-def _row_span(A, B, C, D, E, F, G, dy, qcs, rr2, lim):
-    """Range [lo, hi] of dx on a row at offset dy from the center that can hold the support:
-    the span of the ellipse s^2 + t^2 < qcs (sigma^2 qc = cutoff^2) on the row, united with the
-    screen disk dx^2 + dy^2 < rr2 (rr2 = 0: no low-pass). lo > hi when empty."""
-    a0 = B * dy
-    b0 = D * dy
-    g0 = F * dy + G
-    # (A dx + a0)^2 + (C dx + b0)^2 - qcs (E dx + g0)^2 < 0
-    al = A * A + C * C - qcs * E * E
-    be = 2.0 * (A * a0 + C * b0 - qcs * E * g0)
-    ga = a0 * a0 + b0 * b0 - qcs * g0 * g0
-    lo = lim
-    hi = -lim
-    if al > 0.0:
-        disc = be * be - 4.0 * al * ga
-        if disc > 0.0:
-            r = np.sqrt(disc)
-            lo = (-be - r) / (2.0 * al)
-            hi = (-be + r) / (2.0 * al)
-    else:  # not an ellipse on this row (rounding): let the per-pixel test decide
-        lo = -lim
-        hi = lim
-    if rr2 > dy * dy:
-        h = np.sqrt(rr2 - dy * dy)
-        lo = min(lo, -h)
-        hi = max(hi, h)
-    return max(lo - SPAN_MARGIN, -lim), min(hi + SPAN_MARGIN, lim)
 
 
 @numba.njit(cache=True, inline="always", fastmath=False)
@@ -355,20 +338,22 @@ def _q_z(A, B, C, D, E, F, G, cz, dx, dy, inv_sig2, lp_inv2):
 
 
 @numba.njit(cache=True, parallel=True, fastmath=False)
-def raster(rec, box, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb, out_w, out_z):
+def raster(trec, tbox, off, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb, out_w, out_z):
     """Two-pass fuzzy-depth splatting, one tile per task.
 
-    rec (N, 16) f4, box (N, 4) i4 from :func:`setup`; off, ids from :func:`bin_tiles`;
+    trec (P, 16) f4, tbox (P, 4) i4, off (ntiles + 1,): the records and boxes of the
+    (tile, splat) pairs in tile order, from :func:`bin_tiles`;
     inv_sig2 = 1 / sigma^2; lp_inv2 = 1 / (lowpass sigma)^2 (0: no low-pass); qc the cutoff of
     q. Writes out_rgb (H, W, 3) f4 = sum w c / sum w (0 where uncovered), out_w (H, W) f4 =
     sum w, out_z (H, W) f4 front camera-z (inf where uncovered).
+
+    Pass 1 evaluates every (splat, pixel) of the tile once, keeps the fragments inside the
+    support (pixel, q, z, splat) and the per-pixel front depth and threshold; pass 2 accumulates
+    the fragments within the threshold.
     """
     ntiles = ntx * nty
     ec = np.exp(-0.5 * qc)
     norm = 1.0 / (1.0 - ec)
-    qcs = qc / inv_sig2
-    rr2 = qc / lp_inv2 if lp_inv2 > 0.0 else 0.0
-    lim = 2.0 * (W + H) + 4.0
     # static scheduling hands out contiguous ranges of k: a multiplicative permutation of the
     # tiles spreads busy (object) and empty (background) tiles over the threads
     stride = 1
@@ -387,55 +372,63 @@ def raster(rec, box, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb
         tj0 = tx * T
         th = min(T, H - ti0)
         tw = min(T, W - tj0)
+        # fragment capacity: the boxes' areas within the tile
+        cap = 0
+        for n in range(off[tile], off[tile + 1]):
+            nj = min(tbox[n, 1], tj0 + tw - 1) - max(tbox[n, 0], tj0) + 1
+            ni = min(tbox[n, 3], ti0 + th - 1) - max(tbox[n, 2], ti0) + 1
+            cap += nj * ni
+        fa = np.empty(cap, np.int32)  # fragments: pixel in tile, pair, q, z
+        fn = np.empty(cap, np.int64)
+        fq = np.empty(cap)
+        fz = np.empty(cap)
         zmin = np.full(th * tw, np.inf)
         thr = np.full(th * tw, np.inf)
+        nf = 0
+        for n in range(off[tile], off[tile + 1]):  # n: pair index
+            A = np.float64(trec[n, 0])
+            B = np.float64(trec[n, 1])
+            C = np.float64(trec[n, 2])
+            D = np.float64(trec[n, 3])
+            E = np.float64(trec[n, 4])
+            F = np.float64(trec[n, 5])
+            ox = np.float64(trec[n, 6])
+            oy = np.float64(trec[n, 7])
+            cz = np.float64(trec[n, 8])
+            e = np.float64(trec[n, 9])
+            G = 1.0 / cz
+            bj0 = tbox[n, 0]
+            bi0 = tbox[n, 2]
+            j0 = max(bj0, tj0)
+            j1 = min(tbox[n, 1], tj0 + tw - 1)
+            i0 = max(bi0, ti0)
+            i1 = min(tbox[n, 3], ti0 + th - 1)
+            for i in range(i0, i1 + 1):
+                dy = (i - bi0) - oy
+                row = (i - ti0) * tw - tj0
+                for j in range(j0, j1 + 1):
+                    dx = (j - bj0) - ox
+                    q, z = _q_z(A, B, C, D, E, F, G, cz, dx, dy, inv_sig2, lp_inv2)
+                    if q < qc:
+                        a = row + j
+                        zmin[a] = min(zmin[a], z)
+                        thr[a] = min(thr[a], z + e)
+                        fa[nf] = a
+                        fn[nf] = n
+                        fq[nf] = q
+                        fz[nf] = z
+                        nf += 1
         acc = np.zeros((th * tw, 3))
         ws = np.zeros(th * tw)
-        for pas in range(2):
-            for m in range(off[tile], off[tile + 1]):
-                n = ids[m]
-                A = np.float64(rec[n, 0])
-                B = np.float64(rec[n, 1])
-                C = np.float64(rec[n, 2])
-                D = np.float64(rec[n, 3])
-                E = np.float64(rec[n, 4])
-                F = np.float64(rec[n, 5])
-                ox = np.float64(rec[n, 6])
-                oy = np.float64(rec[n, 7])
-                cz = np.float64(rec[n, 8])
-                e = np.float64(rec[n, 9])
-                G = 1.0 / cz
-                bj0 = box[n, 0]
-                bi0 = box[n, 2]
-                j0 = max(bj0, tj0)
-                j1 = min(box[n, 1], tj0 + tw - 1)
-                i0 = max(bi0, ti0)
-                i1 = min(box[n, 3], ti0 + th - 1)
-                for i in range(i0, i1 + 1):
-                    dy = (i - bi0) - oy
-                    lo, hi = _row_span(A, B, C, D, E, F, G, dy, qcs, rr2, lim)
-                    if lo > hi:
-                        continue
-                    # j - bj0 = dx + ox
-                    ja = max(j0, bj0 + int(np.ceil(lo + ox)))
-                    jb = min(j1, bj0 + int(np.floor(hi + ox)))
-                    row = (i - ti0) * tw - tj0
-                    for j in range(ja, jb + 1):
-                        dx = (j - bj0) - ox
-                        q, z = _q_z(A, B, C, D, E, F, G, cz, dx, dy, inv_sig2, lp_inv2)
-                        if q < qc:
-                            a = row + j
-                            if pas == 0:
-                                if z < zmin[a]:
-                                    zmin[a] = z
-                                if z + e < thr[a]:
-                                    thr[a] = z + e
-                            elif z <= thr[a]:
-                                w = (np.exp(-0.5 * q) - ec) * norm
-                                ws[a] += w
-                                acc[a, 0] += w * rec[n, 10]
-                                acc[a, 1] += w * rec[n, 11]
-                                acc[a, 2] += w * rec[n, 12]
+        for f in range(nf):
+            a = fa[f]
+            if fz[f] <= thr[a]:
+                n = fn[f]
+                w = (np.exp(-0.5 * fq[f]) - ec) * norm
+                ws[a] += w
+                acc[a, 0] += w * trec[n, 10]
+                acc[a, 1] += w * trec[n, 11]
+                acc[a, 2] += w * trec[n, 12]
         for a in range(th):
             for b in range(tw):
                 idx = a * tw + b
@@ -472,8 +465,9 @@ def q_z_ref(rec, n, dx, dy, inv_sig2, lp_inv2):
 
 
 def raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc):
-    """NumPy twin of :func:`raster` over all (splat, pixel-in-box) pairs at once (no tiles, no
-    row spans). Returns (rgb (H, W, 3) f4, weight (H, W) f4, depth (H, W) f4)."""
+    """NumPy twin of :func:`raster` over all (splat, pixel-in-box) pairs at once (no tiles),
+    from the per-splat rec, box of :func:`setup`. Returns (rgb (H, W, 3) f4, weight (H, W) f4,
+    depth (H, W) f4)."""
     idx = np.flatnonzero(box[:, 0] <= box[:, 1])
     b = box[idx].astype(np.int64)
     nx = b[:, 1] - b[:, 0] + 1

@@ -72,7 +72,7 @@ def blend_weights(pen, m, k, out):
             r = 1.0 - pen[i] / thr
             if r < 0.0:
                 r = 0.0
-            wi = r / max(pen[i], PEN_EPS)
+            wi = r
             out[i] = wi
             s += wi
     if s > 0.0:
@@ -115,14 +115,85 @@ def blend_weights_ref(pen, m, k):
 # --------------------------------------------------------------------------------------------
 
 
+# Ranking keys are float32 (8 SIMD lanes); padding and invisible cameras get +inf. Entries with
+# a key above KEY_MAX (i.e. +inf) never enter a selection.
+KEY_MAX = np.float32(np.finfo(np.float32).max)
+
+# _EXPAND64[b]: the 8 bits of byte b as 8 bytes of 0/1, in camera order (c & 7), read as one
+# native uint64 so a packed visibility row expands with one store per byte.
+_EXPAND64 = np.ascontiguousarray(
+    np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1, bitorder="little")
+).view(np.uint64).ravel()
+
+# Abramowitz & Stegun 4.4.46: acos(x) = sqrt(1 - x) * sum_i a_i x^i on [0, 1], |error| <= 2e-8
+_ACOS = np.array([1.5707963050, -0.2145988016, 0.0889789874, -0.0501743046, 0.0308918810,
+                  -0.0170881256, 0.0066700901, -0.0012624911], np.float32)
+
+
 @numba.njit(cache=True, error_model="numpy")
-def _chunk_min(key, S, cm):
-    """cm[j] = min over i of key[i * S + j], i < 8 (key padded to 8 S with +inf). Vertical, so
-    it vectorizes without reassociation."""
+def _acos32(x, a):
+    """acos of float32 x in [-1, 1] (clamped) by the A&S polynomial a (8,) f4; branch-free so
+    a loop over cameras vectorizes (the f32 rounding of x dominates the error)."""
+    ax = min(abs(x), np.float32(1.0))
+    r = ((((((a[7] * ax + a[6]) * ax + a[5]) * ax + a[4]) * ax + a[3]) * ax + a[2]) * ax
+         + a[1]) * ax + a[0]
+    r = math.sqrt(np.float32(1.0) - ax) * r
+    return r if x >= np.float32(0.0) else np.float32(math.pi) - r
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _camera_keys(C32, p, v, eye, res_w, visrow, use_vis, mask, key):
+    """Pass 1, float32: the ranking key of every camera into key (8 B,), +inf where the vis bit
+    is clear (use_vis). Angle only (res_w = 0): ``-cos |cos| |v|^2`` of the angle between v and
+    C_c - p (monotone in the angle; no sqrt, no trig). With the resolution term: the penalty
+    ``acos32(cos) + res_w max(0, |C_c - p| - eye)`` with v normalized first."""
+    V = C32.shape[1]
+    px = np.float32(p[0])
+    py = np.float32(p[1])
+    pz = np.float32(p[2])
+    if use_vis:
+        m64 = mask.view(np.uint64)
+        for b in range(visrow.shape[0]):
+            m64[b] = _EXPAND64[visrow[b]]
+    else:
+        for c in range(V):
+            mask[c] = 1
+    if res_w > 0.0:
+        inv = 1.0 / math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        vx = np.float32(v[0] * inv)
+        vy = np.float32(v[1] * inv)
+        vz = np.float32(v[2] * inv)
+        rw = np.float32(res_w)
+        e = np.float32(eye)
+        for c in range(V):
+            dx = C32[0, c] - px
+            dy = C32[1, c] - py
+            dz = C32[2, c] - pz
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+            kc = _acos32((vx * dx + vy * dy + vz * dz) / dist, _ACOS) + rw * max(np.float32(0.0), dist - e)
+            key[c] = kc if mask[c] != 0 else np.float32(np.inf)
+    else:
+        vx = np.float32(v[0])
+        vy = np.float32(v[1])
+        vz = np.float32(v[2])
+        for c in range(V):
+            dx = C32[0, c] - px
+            dy = C32[1, c] - py
+            dz = C32[2, c] - pz
+            dot = vx * dx + vy * dy + vz * dz
+            kc = -(dot * abs(dot)) / (dx * dx + dy * dy + dz * dz)
+            key[c] = kc if mask[c] != 0 else np.float32(np.inf)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _chunk_min(key, cm):
+    """cm[j] = min over q < 8 of key[q * S + j], S = len(cm) (key (8 S,)). Interleaved chunks:
+    the min is vertical, so it vectorizes without reassociation."""
+    S = cm.shape[0]
     for j in range(S):
         cm[j] = key[j]
-    for i in range(1, 8):
-        o = i * S
+    for q in range(1, 8):
+        o = q * S
         for j in range(S):
             a = key[o + j]
             cm[j] = a if a < cm[j] else cm[j]
@@ -132,7 +203,7 @@ def _chunk_min(key, S, cm):
 def _kth_smallest(a, kk, buf):
     """The kk-th smallest value of a (+inf when a has fewer); buf (>= kk,) scratch."""
     m = 0
-    worst = np.inf
+    worst = np.float32(np.inf)
     for j in range(a.shape[0]):
         x = a[j]
         if not x < worst:
@@ -150,54 +221,76 @@ def _kth_smallest(a, kk, buf):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _select_cameras(key, cm, bound, n, use_vis, vis, P, width, height, margin, px, py, pz,
-                    sk, sc, sx, sy):
-    """Pass 2: the (up to len(sk)) valid cameras of smallest (key, index) among those with key
-    <= bound, in that order, and their projections (sx, sy). Chunks whose minimum key cannot
-    enter are skipped. Returns how many were found."""
+def _top_keys(key, cm, hi, sk, sc):
+    """Pass 2: the (up to len(sk)) cameras of smallest (key, index) with key <= hi, in that
+    order, into sk (keys) and sc (cameras). Chunks whose minimum cannot enter are skipped.
+    Returns how many were found."""
     S = cm.shape[0]
-    V = P.shape[0]
     kk = sk.shape[0]
     m = 0
-    worst = bound
-    wid = V  # index of the current worst entry (V: list not full, keys equal to bound enter)
+    worst = hi
+    wid = 8 * S  # index of the worst entry; while not full, keys equal to hi enter
     for j in range(S):
         if not cm[j] <= worst:
             continue
         for q in range(8):
             c = q * S + j
-            if c >= V:
-                break
             kc = key[c]
             if not (kc < worst or (kc == worst and c < wid)):
                 continue
-            if use_vis and ((vis[n, c >> 3] >> (c & 7)) & 1) == 0:
-                continue
-            z = P[c, 2, 0] * px + P[c, 2, 1] * py + P[c, 2, 2] * pz + P[c, 2, 3]
-            if not z > 0.0:
-                continue
-            x = (P[c, 0, 0] * px + P[c, 0, 1] * py + P[c, 0, 2] * pz + P[c, 0, 3]) / z
-            y = (P[c, 1, 0] * px + P[c, 1, 1] * py + P[c, 1, 2] * pz + P[c, 1, 3]) / z
-            if not (x >= margin and x <= width - margin and y >= margin and y <= height - margin):
-                continue
-            # insertion by (key, index); a full list drops its last entry
             i = m if m < kk else kk - 1
             while i > 0 and (sk[i - 1] > kc or (sk[i - 1] == kc and sc[i - 1] > c)):
                 sk[i] = sk[i - 1]
                 sc[i] = sc[i - 1]
-                sx[i] = sx[i - 1]
-                sy[i] = sy[i - 1]
                 i -= 1
             sk[i] = kc
             sc[i] = c
-            sx[i] = x
-            sy[i] = y
             if m < kk:
                 m += 1
             if m == kk:
                 worst = sk[kk - 1]
                 wid = sc[kk - 1]
     return m
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _project(P, c, px, py, pz, width, height, margin):
+    """(ok, x, y): projection of p in camera c, ok when in front and inside the image with the
+    margin."""
+    z = P[c, 2, 0] * px + P[c, 2, 1] * py + P[c, 2, 2] * pz + P[c, 2, 3]
+    if not z > 0.0:
+        return False, 0.0, 0.0
+    x = (P[c, 0, 0] * px + P[c, 0, 1] * py + P[c, 0, 2] * pz + P[c, 0, 3]) / z
+    y = (P[c, 1, 0] * px + P[c, 1, 1] * py + P[c, 1, 2] * pz + P[c, 1, 3]) / z
+    ok = x >= margin and x <= width - margin and y >= margin and y <= height - margin
+    return ok, x, y
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _select_valid(key, cm, kbuf, P, p, width, height, margin, sk, sc, sx, sy):
+    """The (up to len(sk)) cameras of smallest (key, index) whose projection is valid, with
+    their projections. First among keys <= the (k+1)-th smallest chunk minimum (at least k + 1
+    cameras lie there); a selected camera that fails the projection test gets key +inf and the
+    selection is redone over all keys (cm stays a valid lower bound). Returns the count."""
+    kk = sk.shape[0]
+    hi = _kth_smallest(cm, kk, kbuf)
+    if hi > KEY_MAX:
+        hi = KEY_MAX
+    px, py, pz = p[0], p[1], p[2]
+    while True:
+        m = _top_keys(key, cm, hi, sk, sc)
+        bad = False
+        for i in range(m):
+            ok, x, y = _project(P, sc[i], px, py, pz, width, height, margin)
+            if ok:
+                sx[i] = x
+                sy[i] = y
+            else:
+                key[sc[i]] = np.float32(np.inf)
+                bad = True
+        if not bad:
+            return m
+        hi = KEY_MAX
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -209,86 +302,57 @@ def _angle(vx, vy, vz, dx, dy, dz):
     return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), vx * dx + vy * dy + vz * dz)
 
 
-@numba.njit(cache=True, error_model="numpy")
-def _keys_angle(C, px, py, pz, vx, vy, vz, key):
-    """key[c] = -cos|cos| of the angle between v and C_c - p times |v|^2 (monotone in the
-    angle; no sqrt, no trig), for C (3, V)."""
-    for c in range(C.shape[1]):
-        dx = C[0, c] - px
-        dy = C[1, c] - py
-        dz = C[2, c] - pz
-        dot = vx * dx + vy * dy + vz * dz
-        key[c] = -(dot * abs(dot)) / (dx * dx + dy * dy + dz * dz)
-
-
-@numba.njit(cache=True, error_model="numpy")
-def _keys_res(C, px, py, pz, vx, vy, vz, eye, res_w, key):
-    """key[c] = the full penalty angle + res_w max(0, |C_c - p| - eye)."""
-    for c in range(C.shape[1]):
-        dx = C[0, c] - px
-        dy = C[1, c] - py
-        dz = C[2, c] - pz
-        dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-        key[c] = _angle(vx, vy, vz, dx, dy, dz) + res_w * max(0.0, dist - eye)
-
-
 @numba.njit(cache=True, parallel=True, error_model="numpy")
 def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
     """The k best cameras per query, their ULR weights and the query's projections.
 
     p (N, 3) f8 query points, v (N, 3) f8 desired view directions (nonzero; need not be unit),
-    acquisition frame; C (3, V) f8 camera centers (rows x, y, z: contiguous for SIMD); P (V, 3, 4)
-    f8 projection matrices ``K [R | t]``; width, height the image size; margin (px) the in-image
-    test is ``margin <= x <= width - margin`` (same for y) with z > 0; vis (N, ceil(V/8)) u1
-    packed visibility bits; eye (N,) f8 distances |eye - p*| and res_w >= 0 the weight of the
-    resolution term ``max(0, |C - p| - eye)`` (res_w = 0: angle only).
+    acquisition frame; C (3, V) f8 camera centers (rows x, y, z); P (V, 3, 4) f8 projection
+    matrices ``K [R | t]``; width, height the image size; margin (px): valid when z > 0 and
+    ``margin <= x <= width - margin`` (same for y); vis (N, ceil(V/8)) u1 packed visibility
+    bits; eye (N,) f8 distances |eye - p*| and res_w >= 0 the weight of the resolution term
+    ``max(0, |C - p| - eye)`` (res_w = 0: angle only).
 
+    Candidates are ranked by float32 keys (see :func:`_camera_keys`); the k + 1 selected are
+    re-sorted by their exact float64 penalties, which give the weights.
     Returns cam (N, k) i4 (-1 padding), w (N, k) f4 (sum 1 over valid entries), xy (N, k, 2) f4
-    (0 at padding), fallback (N,) bool (no visible in-image camera: in-image cameras were
-    ranked without the visibility test).
+    (0 at padding), fallback (N,) bool (no visible valid camera: valid cameras were ranked
+    without the visibility test).
     """
     N = p.shape[0]
     V = C.shape[1]
+    B = vis.shape[1]
     kk = k + 1
+    C32 = C.astype(np.float32)
     cam = np.full((N, k), -1, np.int32)
     w = np.zeros((N, k), np.float32)
     xy = np.zeros((N, k, 2), np.float32)
     fb = np.zeros(N, np.bool_)
     use_res = res_w > 0.0
     nblk = (N + _BLOCK - 1) // _BLOCK
-    S = (V + 7) // 8
     for b in prange(nblk):
-        key = np.full(8 * S, np.inf)  # padding never enters
-        cm = np.empty(S)
-        sk = np.empty(kk)
+        key = np.full(8 * B, np.inf, np.float32)  # padding stays +inf
+        mask = np.zeros(8 * B, np.uint8)
+        cm = np.empty(B, np.float32)
+        kbuf = np.empty(kk, np.float32)
+        sk = np.empty(kk, np.float32)
         sc = np.empty(kk, np.int64)
         sx = np.empty(kk)
         sy = np.empty(kk)
         pen = np.empty(kk)
         wb = np.empty(k)
         for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
+            _camera_keys(C32, p[n], v[n], eye[n], res_w, vis[n], True, mask, key)
+            _chunk_min(key, cm)
+            m = _select_valid(key, cm, kbuf, P, p[n], width, height, margin, sk, sc, sx, sy)
+            if m == 0:  # view extrapolation: rank without the visibility test
+                fb[n] = True
+                _camera_keys(C32, p[n], v[n], eye[n], res_w, vis[n], False, mask, key)
+                _chunk_min(key, cm)
+                m = _select_valid(key, cm, kbuf, P, p[n], width, height, margin, sk, sc, sx, sy)
+            # exact penalties of the selected few, then re-sort by them (stable)
             px, py, pz = p[n, 0], p[n, 1], p[n, 2]
             vx, vy, vz = v[n, 0], v[n, 1], v[n, 2]
-            # pass 1: ranking key of every camera
-            if use_res:
-                _keys_res(C, px, py, pz, vx, vy, vz, eye[n], res_w, key)
-            else:
-                _keys_angle(C, px, py, pz, vx, vy, vz, key)
-            _chunk_min(key, S, cm)
-            # pass 2: the k + 1 best candidates. First among keys <= t0, the (k+1)-th smallest
-            # chunk minimum (at least k + 1 cameras lie below it); when enough of those are
-            # valid the result is exact, otherwise sweep everything.
-            t0 = _kth_smallest(cm, kk, sk)
-            m = _select_cameras(key, cm, t0, n, True, vis, P, width, height, margin, px, py, pz,
-                                sk, sc, sx, sy)
-            if m < kk:
-                m = _select_cameras(key, cm, np.inf, n, True, vis, P, width, height, margin,
-                                    px, py, pz, sk, sc, sx, sy)
-            if m == 0:
-                fb[n] = True
-                m = _select_cameras(key, cm, np.inf, n, False, vis, P, width, height, margin,
-                                    px, py, pz, sk, sc, sx, sy)
-            # exact penalties of the selected few
             for i in range(m):
                 c = sc[i]
                 dx = C[0, c] - px
@@ -297,7 +361,18 @@ def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
                 pi = _angle(vx, vy, vz, dx, dy, dz)
                 if use_res:
                     pi += res_w * max(0.0, math.sqrt(dx * dx + dy * dy + dz * dz) - eye[n])
-                pen[i] = pi
+                ci, xi, yi = sc[i], sx[i], sy[i]
+                j = i
+                while j > 0 and pen[j - 1] > pi:
+                    pen[j] = pen[j - 1]
+                    sc[j] = sc[j - 1]
+                    sx[j] = sx[j - 1]
+                    sy[j] = sy[j - 1]
+                    j -= 1
+                pen[j] = pi
+                sc[j] = ci
+                sx[j] = xi
+                sy[j] = yi
             blend_weights(pen, m, k, wb)
             for i in range(min(m, k)):
                 cam[n, i] = sc[i]
@@ -316,31 +391,40 @@ def _angle_ref(v, d):
     return np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), dot)
 
 
-def _take_ranked(key, valid, kk):
-    """Stable ranking of valid entries by key: (N, kk) column ids (padded with 0) and counts."""
-    N, V = key.shape
-    kv = np.where(valid, key, np.inf)
-    order = np.argsort(kv, axis=1, kind="stable")[:, :kk]
-    if order.shape[1] < kk:
-        order = np.concatenate([order, np.zeros((N, kk - order.shape[1]), order.dtype)], axis=1)
-    m = np.minimum(valid.sum(axis=1), kk)
-    return order, m
+def _acos32_ref(x):
+    a = _ACOS
+    ax = np.minimum(np.abs(x), np.float32(1.0))
+    r = ((((((a[7] * ax + a[6]) * ax + a[5]) * ax + a[4]) * ax + a[3]) * ax + a[2]) * ax
+         + a[1]) * ax + a[0]
+    r = np.sqrt(np.float32(1.0) - ax) * r
+    return np.where(x >= 0, r, np.float32(np.pi) - r)
+
+
+def _camera_keys_ref(C, p, v, eye, res_w):
+    """(N, V) f4 ranking keys of :func:`_camera_keys` (without the visibility mask)."""
+    C32 = C.astype(np.float32)
+    p32 = p.astype(np.float32)
+    d = [C32[i][None, :] - p32[:, i : i + 1] for i in range(3)]
+    if res_w > 0:
+        inv = 1.0 / np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
+        vn = (v * inv[:, None]).astype(np.float32)
+        dist = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        cos = (vn[:, 0:1] * d[0] + vn[:, 1:2] * d[1] + vn[:, 2:3] * d[2]) / dist
+        res = np.float32(res_w) * np.maximum(np.float32(0.0), dist - eye.astype(np.float32)[:, None])
+        return _acos32_ref(cos) + res
+    v32 = v.astype(np.float32)
+    dot = v32[:, 0:1] * d[0] + v32[:, 1:2] * d[1] + v32[:, 2:3] * d[2]
+    return -(dot * np.abs(dot)) / (d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
 
 
 def camera_select_ref(p, v, C, P, width, height, margin, vis, k, eye, res_w):
-    """NumPy twin of :func:`camera_select` (same arguments and results), dense over (N, V)."""
+    """NumPy twin of :func:`camera_select` (same arguments and results), dense over (N, V):
+    keys, validity, a stable argsort, then a stable re-sort of the k + 1 by exact penalty."""
     p = np.asarray(p, np.float64)
     v = np.asarray(v, np.float64)
     N, V = p.shape[0], C.shape[1]
     kk = k + 1
-    d = C.T[None, :, :] - p[:, None, :]  # (N, V, 3)
-    vb = v[:, None, :]
-    if res_w > 0:
-        dist = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
-        key = _angle_ref(vb, d) + res_w * np.maximum(0.0, dist - eye[:, None])
-    else:
-        dot = vb[..., 0] * d[..., 0] + vb[..., 1] * d[..., 1] + vb[..., 2] * d[..., 2]
-        key = -(dot * np.abs(dot)) / (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+    key = _camera_keys_ref(C, p, v, eye, res_w)
     X, Y, Z = p[:, 0:1], p[:, 1:2], p[:, 2:3]
 
     def row(r):
@@ -355,18 +439,26 @@ def camera_select_ref(p, v, C, P, width, height, margin, vis, k, eye, res_w):
     valid = bits & inimg
     fb = ~valid.any(axis=1)
     valid[fb] = inimg[fb]
-    order, m = _take_ranked(key, valid, kk)
+    kv = np.where(valid, key, np.inf)
+    order = np.argsort(kv, axis=1, kind="stable")[:, :kk]
+    if order.shape[1] < kk:
+        order = np.concatenate([order, np.zeros((N, kk - order.shape[1]), order.dtype)], axis=1)
+    m = np.minimum(valid.sum(axis=1), kk)
     rows = np.arange(N)[:, None]
-    ds = d[rows, order]
-    pen = _angle_ref(vb, ds)
+    live = np.arange(kk)[None, :] < m[:, None]
+    d = C.T[order] - p[:, None, :]  # (N, kk, 3)
+    pen = _angle_ref(v[:, None, :], d)
     if res_w > 0:
-        dist_s = np.sqrt(ds[..., 0] ** 2 + ds[..., 1] ** 2 + ds[..., 2] ** 2)
-        pen = pen + res_w * np.maximum(0.0, dist_s - eye[:, None])
+        dist = np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2])
+        pen = pen + res_w * np.maximum(0.0, dist - eye[:, None])
+    resort = np.argsort(np.where(live, pen, np.inf), axis=1, kind="stable")
+    order = order[rows, resort]
+    pen = pen[rows, resort]
     wgt = blend_weights_ref(pen, m, k)
-    live = np.arange(k)[None, :] < np.minimum(m, k)[:, None]
-    cam = np.where(live, order[:, :k], -1).astype(np.int32)
+    sel = live[:, :k]
+    cam = np.where(sel, order[:, :k], -1).astype(np.int32)
     xy = np.stack([x[rows, order[:, :k]], y[rows, order[:, :k]]], axis=-1)
-    xy = np.where(live[..., None], xy, 0.0).astype(np.float32)
+    xy = np.where(sel[..., None], xy, 0.0).astype(np.float32)
     return cam, wgt.astype(np.float32), xy, fb
 
 
@@ -433,6 +525,15 @@ def light_select(l, D, sets, k):
     return light, w
 
 
+def _take_ranked(key, kk):
+    """Stable ranking by key of each row: (N, kk) column ids (padded with 0) and counts."""
+    N, L = key.shape
+    order = np.argsort(key, axis=1, kind="stable")[:, :kk]
+    if order.shape[1] < kk:
+        order = np.concatenate([order, np.zeros((N, kk - order.shape[1]), order.dtype)], axis=1)
+    return order, np.full(N, min(L, kk))
+
+
 def light_select_ref(l, D, sets, k):
     """NumPy twin of :func:`light_select` (same arguments and results), dense over (N, kc, L)."""
     l = np.asarray(l, np.float64)
@@ -444,7 +545,7 @@ def light_select_ref(l, D, sets, k):
     lb = l[:, None, None, :]
     key = -(lb[..., 0] * Ds[..., 0] + lb[..., 1] * Ds[..., 1] + lb[..., 2] * Ds[..., 2])
     key = key.reshape(N * kc, L)
-    order, m = _take_ranked(key, np.ones_like(key, bool), kk)
+    order, m = _take_ranked(key, kk)
     dsel = Ds.reshape(N * kc, L, 3)[np.arange(N * kc)[:, None], order]
     pen = _angle_ref(np.repeat(l, kc, axis=0)[:, None, :], dsel)
     wgt = blend_weights_ref(pen, m, k)

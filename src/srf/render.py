@@ -1,0 +1,235 @@
+"""One frame: composes the stages; holds no mathematics of its own (DESIGN section 1).
+
+    deformed surfels (p*, u, v)           identity until a warp is given (deformation issue)
+      -> cull back faces / off-screen
+      -> look-up L: object-space directions -> acquisition space (identity when undeformed)
+      -> ULR camera weights (view direction, visibility bits), light weights per new light
+      -> shading operations (surfel, camera, acquisition light, pixel, RGB weight)
+      -> deferred execution against the chunk cache -> per-surfel radiance
+      -> EWA splatting -> HDR image, alpha, depth
+
+Every reflectance query goes through the surfel's acquisition-space position p0 and
+acquisition-space directions, so deformation only changes the first two steps.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from srf import lookup, shading, splat, ulr
+from srf.errors import InputError
+from srf.lights import DirectionalLight, EnvironmentMap, PointLight
+from srf.rig import Camera
+from srf.store import SrfStore
+
+
+@dataclass
+class RenderOptions:
+    """Knobs of the renderer.
+
+    k_cameras, k_lights: ULR neighbours. cache_mb: chunk cache budget. lowpass_px: screen-space
+    low-pass radius of the splats. env_samples: directional lights an environment map is sampled
+    into (the general path). env_path: "auto" (project onto the acquisition lights when the object
+    is undeformed, else sample), "project" or "sample". order: "sorted" (deferred, cache-ordered)
+    or "naive" (the baseline).
+    """
+
+    k_cameras: int = 4
+    k_lights: int = 3
+    cache_mb: float = 256.0
+    lowpass_px: float = 1.0
+    env_samples: int = 512
+    env_path: str = "auto"
+    order: str = "sorted"
+
+    def check(self) -> None:
+        if not (1 <= self.k_cameras <= 16 and 1 <= self.k_lights <= 16):
+            raise InputError("k_cameras and k_lights must be between 1 and 16")
+        if self.env_path not in ("auto", "project", "sample"):
+            raise InputError(f"env_path must be auto, project or sample, got {self.env_path!r}")
+        if self.order not in ("sorted", "naive"):
+            raise InputError(f"order must be sorted or naive, got {self.order!r}")
+        if not self.cache_mb > 0:
+            raise InputError("cache_mb must be positive")
+
+
+@dataclass
+class Frame:
+    """A rendered frame: rgb (H, W, 3) f32 linear HDR, alpha (H, W) f32, depth (H, W) f32
+    (camera z, inf where empty), and the frame statistics (counts and per-stage milliseconds)."""
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+    depth: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+
+Light = PointLight | DirectionalLight
+
+
+class Renderer:
+    """Renders a built store. Keeps the surfels and a warm chunk cache across frames."""
+
+    def __init__(self, store: SrfStore, options: RenderOptions | None = None):
+        self.store = store
+        self.options = options or RenderOptions()
+        self.options.check()
+        self.rig = store.rig
+        self.surfels = store.surfels()
+        self.source = shading.CodeChunkSource(store)
+        self.cache = shading.ChunkCache(self.source.geometry, int(self.options.cache_mb * 2**20))
+
+    # ------------------------------------------------------------------ pieces
+    def _active(self, camera: Camera, p, u, v) -> np.ndarray:
+        """Indices of surfels facing the camera and projecting near its image."""
+        n = np.cross(u, v)
+        to_eye = camera.center[None, :] - p
+        front = np.einsum("ij,ij->i", n, to_eye) > 0
+        xy, z = camera.project(p)
+        r = np.maximum(np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1))
+        margin = 2.0 + camera.K[0, 0] * r / np.maximum(z, 1e-9)
+        inside = ((z > 1e-6) & (xy[:, 0] > -margin) & (xy[:, 0] < camera.width + margin)
+                  & (xy[:, 1] > -margin) & (xy[:, 1] < camera.height + margin))
+        return np.flatnonzero(front & inside)
+
+    def _light_dense(self, a, p, L, lights, env_dirs, env_rgb, stats):
+        """Per-surfel weights over the (shared) acquisition lights, (n, L, 3) f32: the sum over
+        all new lights of (A * I) times their ULR light weights."""
+        n = len(a)
+        Lr = self.rig.n_lights
+        dense = np.zeros((n * Lr, 3), np.float64)
+        t0 = time.perf_counter()
+        dirs_rgb = []
+        for light in lights:
+            l_obj, rgb = light.directions_at(p)
+            dirs_rgb.append((l_obj, rgb))
+        if env_dirs is not None:
+            for d, c in zip(env_dirs, env_rgb):
+                dirs_rgb.append((np.broadcast_to(d, p.shape), np.broadcast_to(c, p.shape)))
+        for l_obj, rgb in dirs_rgb:
+            l_acq = lookup.apply(L, l_obj) if L is not None else l_obj
+            lb = ulr.light_weights(l_acq, self.rig, k=self.options.k_lights)
+            valid = lb.light >= 0
+            rows = np.repeat(np.arange(n), lb.light.shape[1]).reshape(lb.light.shape)
+            flat = (rows * Lr + np.where(valid, lb.light, 0))[valid]
+            wv = (lb.w[..., None] * np.asarray(rgb, np.float64)[:, None, :])[valid]
+            for ch in range(3):
+                dense[:, ch] += np.bincount(flat, weights=wv[:, ch], minlength=n * Lr)
+        stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
+        return dense.reshape(n, Lr, 3).astype(np.float32)
+
+    # ------------------------------------------------------------------ frame
+    def render(self, camera: Camera, lights: list[Light] = (), env: EnvironmentMap | None = None,
+               deformed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Frame:
+        """Render ``camera``'s view under ``lights`` (point/directional) and ``env``.
+
+        deformed: optional (p, u, v) (N, 3) deformed surfel positions and tangent axes (object
+        space); None renders the undeformed object.
+        """
+        opt = self.options
+        if not lights and env is None:
+            raise InputError("nothing lights the scene: give at least one light or an environment map")
+        stats: dict = {}
+        t_all = time.perf_counter()
+        sf = self.surfels
+        t0 = time.perf_counter()
+        if deformed is None:
+            p, u, v = sf.p0, sf.u0, sf.v0
+        else:
+            p, u, v = (np.asarray(x, np.float32) for x in deformed)
+        a = self._active(camera, p, u, v)
+        pa, ua, va = p[a], u[a], v[a]
+        stats["surfels"] = len(p)
+        stats["surfels_active"] = len(a)
+        stats["ms_cull"] = 1e3 * (time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        L = None if deformed is None else lookup.lookup_rotation(sf.u0[a], sf.v0[a], ua, va)
+        v_obj = camera.center[None, :] - pa
+        v_obj /= np.linalg.norm(v_obj, axis=1, keepdims=True)
+        v_acq = lookup.apply(L, v_obj) if L is not None else v_obj
+        stats["ms_lookup"] = 1e3 * (time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        cb = ulr.camera_weights(sf.p0[a], v_acq, self.rig, sf.vis[a], k=opt.k_cameras)
+        stats["ms_camera_weights"] = 1e3 * (time.perf_counter() - t0)
+        stats["surfels_fallback"] = cb.n_fallback
+        stats["surfels_no_camera"] = cb.n_empty
+
+        env_dirs = env_rgb = None
+        project_env = None
+        if env is not None:
+            path = opt.env_path
+            if path == "auto":
+                path = "project" if deformed is None else "sample"
+            if path == "project":
+                if not self.rig.shared_lights:
+                    raise InputError("env_path 'project' needs one light set shared by all views")
+                project_env = env.project_onto(self.rig.light_dir[0])
+            else:
+                env_dirs, env_rgb = env.to_directional(opt.env_samples)
+            stats["env_path"] = path
+
+        t0 = time.perf_counter()
+        if self.rig.shared_lights:
+            dense = self._light_dense(a, pa, L, list(lights), env_dirs, env_rgb, stats)
+            if project_env is not None:
+                dense += np.asarray(project_env, np.float32)[None]
+            ops = self._ops_dense(cb, dense)
+        else:
+            ops = self._ops_per_camera(a, pa, L, list(lights), env_dirs, env_rgb, cb, stats)
+        stats["ms_ops"] = 1e3 * (time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        radiance, es = shading.execute(ops, self.source, len(a), order=opt.order, cache=self.cache)
+        stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
+        stats.update({f"exec_{k}": v for k, v in es.as_dict().items()} if hasattr(es, "as_dict") else {})
+
+        t0 = time.perf_counter()
+        img = splat.splat(camera, pa, ua, va, radiance, lowpass_px=opt.lowpass_px)
+        stats["ms_splat"] = 1e3 * (time.perf_counter() - t0)
+        stats["ms_total"] = 1e3 * (time.perf_counter() - t_all)
+        return Frame(rgb=img.rgb, alpha=img.alpha, depth=img.depth, stats=stats)
+
+    def _ops_dense(self, cb: ulr.CameraBlend, dense: np.ndarray) -> shading.ShadingOps:
+        """Operations from per-surfel dense light weights (n, L, 3) and camera blends."""
+        n, kc = cb.cam.shape
+        Lr = dense.shape[1]
+        nz_s, nz_j = np.nonzero(np.abs(dense).max(axis=2) > 0)
+        # for every nonzero (surfel, light) pair, one op per selected camera
+        cams = cb.cam[nz_s]                      # (P, kc)
+        valid = cams >= 0
+        s_rep = np.repeat(nz_s, kc).reshape(-1, kc)[valid]
+        j_rep = np.repeat(nz_j, kc).reshape(-1, kc)[valid]
+        slot = np.broadcast_to(np.arange(kc), cams.shape)[valid]
+        w = cb.w[s_rep, slot]
+        keep = w > 0
+        s_rep, j_rep, slot, w = s_rep[keep], j_rep[keep], slot[keep], w[keep]
+        xy = cb.xy[s_rep, slot]
+        rgb = dense[s_rep, j_rep] * w[:, None]
+        del Lr
+        return shading.ShadingOps(
+            surfel=s_rep.astype(np.int32), cam=cb.cam[s_rep, slot].astype(np.int32),
+            light=j_rep.astype(np.int32), x=xy[:, 0].astype(np.float32),
+            y=xy[:, 1].astype(np.float32), rgb=rgb.astype(np.float32))
+
+    def _ops_per_camera(self, a, pa, L, lights, env_dirs, env_rgb, cb, stats):
+        """Operations where every view has its own light set: light weights per camera slot."""
+        t0 = time.perf_counter()
+        parts = []
+        sources = [light.directions_at(pa) for light in lights]
+        if env_dirs is not None:
+            sources += [(np.broadcast_to(d, pa.shape), np.broadcast_to(c, pa.shape))
+                        for d, c in zip(env_dirs, env_rgb)]
+        idx = np.arange(len(a), dtype=np.int32)
+        for l_obj, rgb in sources:
+            l_acq = lookup.apply(L, l_obj) if L is not None else l_obj
+            lb = ulr.light_weights(l_acq, self.rig, cams=cb.cam, k=self.options.k_lights)
+            li, lw = lb.for_cameras(cb.cam.shape[1])
+            parts.append(shading.collect_ops(idx, cb.cam, cb.w, cb.xy, li, lw,
+                                             np.asarray(rgb, np.float32)))
+        stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
+        return shading.ShadingOps.concat(parts)
