@@ -339,7 +339,16 @@ def test_projection_of_sampled_lights_matches_projection_of_the_map():
     _, near = cKDTree(acq).query(dirs)
     w_lights = np.stack([np.bincount(near, rgb[:, c], minlength=30) for c in range(3)], axis=1)
     w_map = env.project_onto(acq)
-    np.testing.assert_allclose(w_lights, w_map, rtol=0.05, atol=0.005 * w_map.sum(0).max())
+    np.testing.assert_allclose(w_lights, w_map, rtol=0.05, atol=0.002 * w_map.sum(0).max())
+    # the same with ULR light interpolation (what a renderer does with each of the M lights)
+    dist, idx = cKDTree(acq).query(dirs, k=4)
+    a = _ulr_weights(dist, 3)
+    w_lights = np.stack(
+        [np.bincount(idx[:, :3].ravel(), (a * rgb[:, c, None]).ravel(), minlength=30) for c in range(3)],
+        axis=1,
+    )
+    w_map = env.project_onto(acq, soft="ulr", k=3)
+    np.testing.assert_allclose(w_lights, w_map, rtol=0.02, atol=0.002 * w_map.sum(0).max())
 
 
 def test_ulr_weights_are_a_partition_of_unity():

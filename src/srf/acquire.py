@@ -144,9 +144,7 @@ def acquire(
         cam = rig.camera(int(v))
         lights = DirectionalLights(rig.light_dir[v], rig.light_rgb[v])
         img = stage.render(cam, lights)
-        # primary rays for every subsample, one shadow ray per hit subsample and light
-        S = settings.spp * settings.spp
-        rays += rig.width * rig.height * S + int(round(float(img.mask.sum()) * S)) * rig.n_lights
+        rays += int(img.stats.get("primary_rays", 0)) + int(img.stats.get("shadow_rays", 0))
         # the codes are made from the float16 raw a store keeps, so `srf build` reproduces them
         raw = img.images.astype(np.float16)
         code = codec.encode_view(raw.astype(np.float32), img.mask, tile=settings.codec_tile,

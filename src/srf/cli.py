@@ -175,6 +175,85 @@ def sheet(
     out.print(f"wrote {output}", highlight=False)
 
 
+def _parse_size(size: Optional[str]) -> Optional[tuple[int, int]]:
+    from srf.errors import InputError
+
+    if size is None:
+        return None
+    w, sep, h = size.lower().partition("x")
+    try:
+        W, H = int(w), int(h)
+    except ValueError:
+        raise InputError(f"bad --size {size!r}: expected WxH, e.g. 512x512") from None
+    if not sep or not (8 <= W <= 16384 and 8 <= H <= 16384):
+        raise InputError(f"bad --size {size!r}: expected WxH with sides in [8, 16384]")
+    return W, H
+
+
+@app.command()
+@user_errors
+def render(
+    store: str = typer.Argument(..., help="Built SRF store."),
+    output: Path = typer.Option(..., "-o", "--output", help="Image to write: .exr (linear HDR + alpha + depth) or .png."),
+    camera: Optional[str] = typer.Option(None, "--camera", help="orbit:az=..,el=..,dist=..,fov=..  |  view:N  |  camera.json"),
+    light: list[str] = typer.Option([], "--light", help="point:pos=x,y,z:rgb=r,g,b[:atten=c,l,q]  |  dir:dir=x,y,z:rgb=r,g,b (repeatable)"),
+    env: Optional[str] = typer.Option(None, "--env", help="Lat-long HDR environment map (EXR), or a builtin: studio, sunset."),
+    env_rotate: float = typer.Option(0.0, "--env-rotate", help="Turn the map about +Z (degrees)."),
+    env_scale: float = typer.Option(1.0, "--env-scale", help="Multiply the map's radiance."),
+    env_path: str = typer.Option("auto", "--env-path", help="auto | project | sample"),
+    size: Optional[str] = typer.Option(None, "--size", help="WxH (default: the acquisition size)."),
+    exposure: Optional[float] = typer.Option(None, "--exposure", help="PNG exposure in stops (default: automatic)."),
+    filmic: bool = typer.Option(False, "--filmic", help="PNG: filmic shoulder instead of clipping."),
+    lowpass: float = typer.Option(1.0, "--lowpass", help="Screen-space low-pass radius of the splats (pixels)."),
+    cache_mb: float = typer.Option(256.0, "--cache-mb", help="Chunk cache budget (MB)."),
+    stats: bool = typer.Option(False, "--stats", help="Print the frame statistics and stage times."),
+):
+    """Render a stored reflectance field from a new viewpoint under new light."""
+    from srf.errors import InputError
+    from srf.lights import EnvironmentMap, parse_light
+    from srf.render import Renderer, RenderOptions
+    from srf.rig import camera_from_spec
+    from srf.store import SrfStore
+    from srf.viz import auto_exposure, tonemap, write_exr, write_png
+
+    suffix = output.suffix.lower()
+    if suffix not in (".exr", ".png"):
+        raise InputError(f"output must end in .exr or .png, got {output.name!r}")
+    lights = [parse_light(s) for s in light]
+    envmap = None
+    if env is not None:
+        if env in ("studio", "sunset"):
+            envmap = EnvironmentMap.builtin(env, rotate_deg=env_rotate, scale=env_scale)
+        else:
+            envmap = EnvironmentMap.from_exr(env, rotate_deg=env_rotate, scale=env_scale)
+    s = SrfStore.open(store, require=("acquire", "codes", "impostor"))
+    cam = camera_from_spec(camera, s.rig, _parse_size(size))
+    if not lights and envmap is None:
+        lights = [parse_light("dir:dir=0.5,-0.6,0.62:rgb=1,1,1")]
+    r = Renderer(s, RenderOptions(lowpass_px=lowpass, cache_mb=cache_mb, env_path=env_path))
+    r.check_camera(cam)
+    frame = r.render(cam, lights, env=envmap)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    if suffix == ".exr":
+        write_exr(output, frame.rgb, frame.alpha, frame.depth)
+    else:
+        import numpy as np
+
+        if exposure is None:
+            k = auto_exposure(frame.rgb, np.repeat((frame.alpha > 0.5)[..., None], 3, -1), 99.0)
+            ev = float(np.log2(k))
+        else:
+            ev = exposure
+        write_png(output, tonemap(frame.rgb, ev, "filmic" if filmic else "clip"), frame.alpha)
+    if stats:
+        t = Table(title="frame statistics", show_header=False, box=None)
+        for k, v in frame.stats.items():
+            t.add_row(k, f"{v:.2f}" if isinstance(v, float) else str(v))
+        out.print(t)
+    out.print(f"wrote {output} ({cam.width}x{cam.height}, {frame.stats.get('ms_total', 0):.0f} ms)",
+              highlight=False)
+
+
 @app.command("rig")
 @user_errors
 def rig_cmd(

@@ -613,7 +613,9 @@ class EnvironmentMap:
         it is shared among its ``k`` nearest lights with the ULR light weights of DESIGN
         section 10 (``1 - angle / angle_(k+1)``, normalized), the same interpolation the
         renderer applies to a directional light, so the two environment paths agree in the
-        renderer as well.
+        renderer as well. Measured on the doll under the vendored maps: with the demo rig's 30
+        lights "ulr" is 1 to 2 dB closer to the M-light image and halves the mean bias; with
+        hundreds of lights "voronoi" is closer (ULR's sharing then only blurs the map).
         """
         d = _unit_dirs(light_dirs, "light directions")
         mode = ("ulr" if soft else "voronoi") if isinstance(soft, bool) else soft

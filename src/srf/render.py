@@ -82,6 +82,18 @@ class Renderer:
         self.source = shading.CodeChunkSource(store)
         self.cache = shading.ChunkCache(self.source.geometry, int(self.options.cache_mb * 2**20))
 
+    def check_camera(self, camera: Camera) -> None:
+        """InputError for a camera inside the object or one that does not see it at all."""
+        p = self.surfels.p0
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        C = camera.center
+        if np.all(C > lo) and np.all(C < hi):
+            raise InputError(f"camera at {np.round(C, 3).tolist()} is inside the object's bounding box")
+        xy, z = camera.project(p)
+        seen = (z > 0) & (xy[:, 0] >= 0) & (xy[:, 0] < camera.width) & (xy[:, 1] >= 0) & (xy[:, 1] < camera.height)
+        if not seen.any():
+            raise InputError("camera looks away from the object: no surfel projects into its image")
+
     # ------------------------------------------------------------------ pieces
     def _active(self, camera: Camera, p, u, v) -> np.ndarray:
         """Indices of surfels facing the camera and projecting near its image."""
@@ -188,6 +200,9 @@ class Renderer:
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
         stats.update({f"exec_{k}": v for k, v in es.as_dict().items()} if hasattr(es, "as_dict") else {})
 
+        if not np.all(np.isfinite(radiance)):
+            bad = int(np.count_nonzero(~np.isfinite(radiance).all(axis=1)))
+            raise InputError(f"the store's reflectance data is not finite: {bad} surfels got NaN or inf")
         t0 = time.perf_counter()
         img = splat.splat(camera, pa, ua, va, radiance, lowpass_px=opt.lowpass_px)
         stats["ms_splat"] = 1e3 * (time.perf_counter() - t0)

@@ -522,3 +522,73 @@ def get_preset(name: str) -> Preset:
         return PRESETS[name]
     except KeyError:
         raise RigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# Render cameras from the command line
+# --------------------------------------------------------------------------------------------
+
+
+def _scaled(cam: Camera, size: tuple[int, int] | None) -> Camera:
+    """The same camera at another image size (intrinsics scaled with the image)."""
+    if size is None or (size[0] == cam.width and size[1] == cam.height):
+        return cam
+    sx, sy = size[0] / cam.width, size[1] / cam.height
+    K = cam.K.copy()
+    K[0] *= sx
+    K[1] *= sy
+    return Camera(K=K, R=cam.R.copy(), t=cam.t.copy(), width=int(size[0]), height=int(size[1]))
+
+
+def camera_from_spec(spec: str | None, rig: Rig, size: tuple[int, int] | None = None) -> Camera:
+    """A render camera from a command-line spec.
+
+    - ``orbit:az=DEG,el=DEG,dist=D,fov=DEG`` (any subset; defaults az=20, el=15, the rig's
+      distance and field of view): a camera on a sphere around the origin looking at it;
+    - ``view:N``: acquisition camera N of the rig;
+    - a path to a camera JSON ``{"K": 3x3, "R": 3x3, "t": 3, "width": W, "height": H}``.
+    ``size`` (width, height) overrides the image size (intrinsics scale with it).
+    """
+    tt = rig.meta.get("turntable", {})
+    C = rig.centers
+    dist0 = float(tt.get("distance", np.median(np.linalg.norm(C, axis=1))))
+    fov0 = float(tt.get("fov_deg", np.degrees(2 * np.arctan(0.5 * rig.width / rig.K[0, 0, 0]))))
+    W, H = size if size is not None else (rig.width, rig.height)
+    if spec is None or spec.startswith("orbit"):
+        params = {"az": 20.0, "el": 15.0, "dist": dist0, "fov": fov0}
+        body = "" if spec is None else spec[len("orbit"):].lstrip(":")
+        if body:
+            for item in body.split(","):
+                key, sep, val = item.partition("=")
+                key = key.strip()
+                if not sep or key not in params:
+                    raise RigError(f"bad camera spec {spec!r}: expected orbit:az=..,el=..,dist=..,fov=..")
+                try:
+                    params[key] = float(val)
+                except ValueError:
+                    raise RigError(f"bad camera spec {spec!r}: {key} must be a number") from None
+        if not all(np.isfinite(list(params.values()))):
+            raise RigError(f"bad camera spec {spec!r}: values must be finite")
+        if abs(params["el"]) >= 90:
+            raise RigError("orbit elevation must lie strictly between -90 and 90 degrees")
+        if params["dist"] <= 0:
+            raise RigError("orbit distance must be positive")
+        return Camera.orbit(params["az"], params["el"], params["dist"], params["fov"], W, H)
+    if spec.startswith("view:"):
+        try:
+            v = int(spec[5:])
+        except ValueError:
+            raise RigError(f"bad camera spec {spec!r}: expected view:N") from None
+        return _scaled(rig.camera(v), size)
+    p = Path(spec)
+    if not p.is_file():
+        raise RigError(f"bad camera spec {spec!r}: not orbit:..., view:N or an existing camera JSON")
+    try:
+        d = json.loads(p.read_text())
+        cam = Camera(K=np.array(d["K"], np.float64), R=np.array(d["R"], np.float64),
+                     t=np.array(d["t"], np.float64), width=int(d["width"]), height=int(d["height"]))
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise RigError(f"camera file {p}: {type(e).__name__}: {e}") from None
+    Rig(K=cam.K[None], R=cam.R[None], t=cam.t[None], size=[[cam.width, cam.height]],
+        light_dir=[[[0.0, 0.0, 1.0]]], light_rgb=[[[1.0, 1.0, 1.0]]])  # validates K and R
+    return _scaled(cam, size)

@@ -422,14 +422,17 @@ def _rectangles(cy: np.ndarray, cx: np.ndarray, idx: np.ndarray):
 
 class ChunkCache:
     """Decoded chunks in ``n_slots`` fixed-size slots (``geometry.slot_bytes`` each) with LRU
-    eviction. ``cache_bytes=None`` gives a slot for every chunk of the store (an unlimited
-    cache; slots are allocated lazily by the OS, so untouched ones cost nothing). A cache can be
-    kept across frames: chunks resident from the last frame are hits."""
+    eviction, for a byte budget ``cache_bytes``. ``cache_bytes=None`` makes an unlimited cache:
+    it starts small and :func:`execute` grows it to hold every chunk a frame needs, so nothing
+    is ever evicted. A cache can be kept across frames: chunks resident from the last frame are
+    hits."""
 
     def __init__(self, geometry: ChunkGeometry, cache_bytes: int | None = DEFAULT_CACHE_BYTES):
         g = geometry
-        if cache_bytes is None:
-            S = g.n_chunks
+        self.geometry = g
+        self.unlimited = cache_bytes is None
+        if self.unlimited:
+            S = min(g.n_chunks, 64)
         else:
             if isinstance(cache_bytes, bool) or not isinstance(cache_bytes, (int, np.integer)):
                 raise InputError(f"cache_bytes must be an integer or None, got {cache_bytes!r}")
@@ -437,7 +440,6 @@ class ChunkCache:
             if S < 1:
                 raise InputError(f"cache_bytes={cache_bytes} holds no decoded chunk "
                                  f"(one takes {g.slot_bytes} bytes)")
-        self.geometry = g
         self.n_slots = S
         T, nc, Ke, L = g.tile, g.nc, g.k_eff, g.n_lights
         self.Z = np.zeros((S, T, T, Ke, 3), np.float32)
@@ -445,6 +447,31 @@ class ChunkCache:
         self.M = np.zeros((S, T, T), np.float32)
         self.R = np.zeros((S, nc, nc), np.int32)
         self.clear()
+
+    def grow(self, n_slots: int) -> None:
+        """Make room for n_slots chunks (an unlimited cache only), keeping what is resident; the
+        new empty slots go to the LRU end, so they fill before anything is evicted."""
+        S, S2 = self.n_slots, min(int(n_slots), self.geometry.n_chunks)
+        if S2 <= S:
+            return
+        if not self.unlimited:
+            raise InputError("ChunkCache.grow: a cache with a byte budget has a fixed size")
+        S2 = min(max(S2, 2 * S), self.geometry.n_chunks)
+        for name in ("Z", "B", "M", "R"):
+            a = getattr(self, name)
+            b = np.zeros((S2,) + a.shape[1:], a.dtype)
+            b[:S] = a
+            setattr(self, name, b)
+        new = np.arange(S, S2, dtype=np.int32)
+        self.slot_chunk = np.concatenate([self.slot_chunk, np.full(S2 - S, -1, np.int32)])
+        tail = int(self.ends[1])
+        self.next = np.concatenate([self.next, new + 1])
+        self.next[tail] = S
+        self.next[-1] = -1
+        self.prev = np.concatenate([self.prev, new - 1])
+        self.prev[S] = tail
+        self.ends[1] = S2 - 1
+        self.n_slots = S2
 
     @property
     def nbytes(self) -> int:
@@ -581,12 +608,12 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
         raise InputError(f"execute: n_surfels must be a non-negative integer, got {n_surfels!r}")
     kern = _IMPLS[impl]
     geom = source.geometry
+    st = ExecStats(ops=len(ops), slot_bytes=geom.slot_bytes)
     ops.check(int(n_surfels), geom.n_views, geom.n_lights)
     if cache is None:
         cache = ChunkCache(geom, cache_bytes)
     elif cache.geometry != geom:
         raise InputError("execute: the cache was made for another store layout")
-    st = ExecStats(ops=len(ops), cache_slots=cache.n_slots, slot_bytes=geom.slot_bytes)
     calls0 = getattr(getattr(source, "stats", None), "calls", 0)
 
     # 1. operations to execute: merged in code space, or as given
@@ -612,7 +639,11 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     else:
         pos_frag = np.arange(F, dtype=np.int64)
         access, run_start = _runs(frag_chunk)
-    st.chunks_needed = int(len(np.unique(frag_chunk)))
+    needed = access if order == "sorted" else np.unique(frag_chunk)
+    st.chunks_needed = len(needed)
+    if cache.unlimited:
+        cache.grow(cache.resident + int(np.count_nonzero(cache.chunk_slot[needed] < 0)))
+    st.cache_slots = cache.n_slots
 
     # 3. cache traffic: the naive order's (simulated, from the same starting state), then ours
     if order == "sorted" and simulate_naive:

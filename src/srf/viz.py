@@ -94,3 +94,56 @@ def contact_sheet(store, views: int = 4, lights: int = 6, gap: int = 2) -> np.nd
             else:
                 sheet[y:y + H, x:x + W] = masks[r][..., None]
     return sheet
+
+
+def filmic(x: np.ndarray) -> np.ndarray:
+    """A filmic shoulder (Narkowicz's fit of the ACES curve) on linear values >= 0 -> [0, 1]."""
+    x = np.maximum(np.asarray(x, np.float64), 0.0)
+    return np.clip((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14), 0.0, 1.0)
+
+
+def tonemap(hdr: np.ndarray, exposure_ev: float = 0.0, curve: str = "clip") -> np.ndarray:
+    """Linear HDR (..., 3) -> sRGB-encoded LDR in [0, 1]: scale by 2**exposure_ev, then either
+    clip ("clip") or the filmic shoulder ("filmic"), then the sRGB curve."""
+    x = np.asarray(hdr, np.float64) * (2.0 ** exposure_ev)
+    if curve == "filmic":
+        x = filmic(x)
+    elif curve != "clip":
+        raise InputError(f"unknown tone curve {curve!r} (choose clip or filmic)")
+    return srgb_encode(x).astype(np.float32)
+
+
+def write_exr(path: str | Path, rgb: np.ndarray, alpha: np.ndarray | None = None,
+              depth: np.ndarray | None = None) -> None:
+    """Write linear HDR (H, W, 3) (+ alpha, + depth as channel Z) as a float32 ZIP EXR.
+
+    Written to a temporary sibling and renamed, so a failed write leaves no valid-looking file.
+    """
+    import OpenEXR
+
+    path = Path(path)
+    rgb = np.ascontiguousarray(rgb, np.float32)
+    channels: dict[str, np.ndarray] = {}
+    if alpha is not None:
+        channels["RGBA"] = np.ascontiguousarray(np.concatenate([rgb, alpha[..., None]], -1), np.float32)
+    else:
+        channels["RGB"] = rgb
+    if depth is not None:
+        channels["Z"] = np.ascontiguousarray(np.where(np.isfinite(depth), depth, 0.0), np.float32)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with OpenEXR.File(header, channels) as f:
+            f.write(str(tmp))
+        tmp.replace(path)
+    except Exception as e:
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"cannot write {path}: {e}") from None
+
+
+def read_exr(path: str | Path) -> dict[str, np.ndarray]:
+    """Channels of an EXR file by name (e.g. 'RGBA' (H, W, 4), 'Z' (H, W)), float32."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        return {k: np.asarray(v.pixels, np.float32) for k, v in f.channels().items()}

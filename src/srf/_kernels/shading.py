@@ -541,7 +541,7 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
                     continue
                 li2 = i0 + (q2 >> 1) - oy
                 lj2 = j0 + (q2 & 1) - ox
-                if li2 // t != ty:
+                if li2 // t != ty or lj2 // t != tx:
                     continue
                 done |= 1 << q2
                 b = _corner_weight(q2, fy, fx)

@@ -72,7 +72,7 @@ def blend_weights(pen, m, k, out):
             r = 1.0 - pen[i] / thr
             if r < 0.0:
                 r = 0.0
-            wi = r
+            wi = r / max(pen[i], PEN_EPS)
             out[i] = wi
             s += wi
     if s > 0.0:
@@ -262,7 +262,7 @@ def _project(P, c, px, py, pz, width, height, margin):
         return False, 0.0, 0.0
     x = (P[c, 0, 0] * px + P[c, 0, 1] * py + P[c, 0, 2] * pz + P[c, 0, 3]) / z
     y = (P[c, 1, 0] * px + P[c, 1, 1] * py + P[c, 1, 2] * pz + P[c, 1, 3]) / z
-    ok = x >= margin and x <= width - margin and y >= margin and y <= height - margin
+    ok = x >= 0 and x <= width and y >= margin and y <= height - margin
     return ok, x, y
 
 
