@@ -3,6 +3,8 @@
 import json
 import shutil
 
+import numpy as np
+
 import pytest
 from typer.testing import CliRunner
 
@@ -116,3 +118,66 @@ def test_rig_export_round_trip(tmp_path):
     assert run("rig", "--preset", "tiny", "-o", f).exit_code == 0
     d = json.loads(f.read_text())
     assert d["srf_rig"] == 1 and len(d["cameras"]) == 24 and len(d["lights"]["directions"]) == 12
+
+
+# ---------------------------------------------------------------- srf render
+
+
+def test_render_png_and_exr(tiny_store, tmp_path):
+    from PIL import Image
+
+    from srf.viz import read_exr
+
+    png = tmp_path / "a.png"
+    res = run("render", tiny_store, "-o", png, "--camera", "orbit:az=40,el=20", "--size", "48x32",
+              "--light", "point:pos=1.5,-1,1.5:rgb=8,6,5", "--stats")
+    assert res.exit_code == 0, res.output
+    assert "ms_splat" in res.output
+    im = Image.open(png)
+    assert im.size == (48, 32) and im.mode == "RGBA"
+    exr = tmp_path / "a.exr"
+    res = run("render", tiny_store, "-o", exr, "--camera", "view:3", "--env", "studio")
+    assert res.exit_code == 0, res.output
+    ch = read_exr(exr)
+    rgba = ch["RGBA"]
+    assert rgba.shape == (64, 64, 4) and np.isfinite(rgba).all()
+    assert rgba[..., 3].max() == pytest.approx(1.0) and rgba[..., :3].max() > 0
+    assert "Z" in ch
+
+
+@pytest.mark.parametrize("args,fragment", [
+    (["--light", "point:pos=1,2:rgb=1,1,1"], "pos"),
+    (["--light", "spot:pos=1,2,3"], "spot"),
+    (["--camera", "orbit:az=abc"], "az must be a number"),
+    (["--camera", "orbit:zoom=2"], "bad camera spec"),
+    (["--camera", "view:999"], "out of range"),
+    (["--camera", "orbit:dist=0.05"], "inside the object"),
+    (["--camera", "nothing.json"], "bad camera spec"),
+    (["--size", "12by5"], "bad --size"),
+    (["--env", "missing.exr"], "missing.exr"),
+])
+def test_render_bad_input(tiny_store, tmp_path, args, fragment):
+    out = tmp_path / "x.png"
+    assert_user_error(run("render", tiny_store, "-o", out, *args), fragment)
+    assert not out.exists()
+
+
+def test_render_camera_looking_away(tiny_store, tmp_path):
+    cam = {"K": [[80, 0, 32], [0, 80, 32], [0, 0, 1]], "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+           "t": [0, 0, -5.0], "width": 64, "height": 64}  # at (0, 0, 5) looking along +z: away
+    f = tmp_path / "cam.json"
+    f.write_text(json.dumps(cam))
+    assert_user_error(run("render", tiny_store, "-o", tmp_path / "x.png", "--camera", f), "looks away")
+
+
+def test_render_env_not_hdr_or_not_2_to_1(tiny_store, tmp_path):
+    from PIL import Image
+
+    png = tmp_path / "fake.exr"
+    Image.fromarray(np.zeros((8, 16, 3), np.uint8)).save(png, format="PNG")
+    assert_user_error(run("render", tiny_store, "-o", tmp_path / "x.png", "--env", png), "fake.exr")
+    from srf.viz import write_exr
+
+    sq = tmp_path / "square.exr"
+    write_exr(sq, np.ones((16, 16, 3), np.float32))
+    assert_user_error(run("render", tiny_store, "-o", tmp_path / "x.png", "--env", sq), "2:1")

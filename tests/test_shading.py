@@ -247,10 +247,17 @@ def test_naive_order_gives_the_same_radiance_and_its_simulated_reads(store, sour
 def test_warm_cache_reads_nothing(store, source):
     rng = np.random.default_rng(6)
     ops = random_ops(store, rng, 1000)
-    cache = shading.ChunkCache(source.geometry, None)
+    cache = shading.ChunkCache(source.geometry, None)  # unlimited: starts small, grows
+    n0 = cache.n_slots
     r1, s1 = shading.execute(ops, source, 50, cache=cache)
+    assert s1.chunks_needed > n0 and cache.n_slots >= s1.chunks_needed
     r2, s2 = shading.execute(ops, source, 50, cache=cache)
     assert s1.chunk_reads == s1.chunks_needed and s2.chunk_reads == 0 and s2.naive_chunk_reads == 0
+    # growing again keeps the resident chunks
+    more = random_ops(store, np.random.default_rng(60), 1000)
+    r4, s4 = shading.execute(shading.ShadingOps.concat([ops, more]), source, 50, cache=cache)
+    assert 0 < s4.chunk_reads < s4.chunks_needed and s4.chunk_reads == s4.naive_chunk_reads
+    np.testing.assert_allclose(r4, r1 + shading.execute(more, source, 50)[0], rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(r1, r2)
     # a small cache kept across frames: still correct, the resident chunks are hits
     small = shading.ChunkCache(source.geometry, 4 * source.geometry.slot_bytes)
@@ -364,7 +371,7 @@ def test_sort_merge_lru_batch_twins():
 
     n_chunks = 40
     access = rng.integers(0, n_chunks, 3000).astype(np.int32)
-    for S in (1, 2, 7, 40):
+    for S in (1, 2, 7, 40, "grown"):
         cache = _lru_state(S, n_chunks)
         ref = tuple(s.copy() for s in cache)
         sa, ma = kern.lru_access(access, *cache)
@@ -375,6 +382,7 @@ def test_sort_merge_lru_batch_twins():
             np.testing.assert_array_equal(u, w)
         if S == n_chunks:
             assert ma.sum() == len(np.unique(access))
+        S = len(cache[1])
         for max_reads in (1, 5, 1000):
             np.testing.assert_array_equal(kern.plan_batches(sa, access, ma, S, max_reads),
                                           kern.plan_batches_ref(sa, access, ma, S, max_reads))
@@ -383,7 +391,16 @@ def test_sort_merge_lru_batch_twins():
 def _lru_state(S, n_chunks):
     g = shading.ChunkGeometry(n_views=1, height=16, width=16 * n_chunks, tile=16, code_tile=8,
                               n_lights=1, k_max=1, k_eff=1)
-    return shading.ChunkCache(g, S * g.slot_bytes).lru_state()
+    if S != "grown":
+        return shading.ChunkCache(g, S * g.slot_bytes).lru_state()
+    c = shading.ChunkCache(g, None)  # 40 chunks: starts with all 40 slots; shrink it to 3 first
+    c.n_slots = 3
+    c.Z, c.B, c.M, c.R = c.Z[:3], c.B[:3], c.M[:3], c.R[:3]
+    c.clear()
+    kern.lru_access(np.array([5, 9, 5, 11, 2], np.int32), c.chunk_slot, c.slot_chunk, c.prev, c.next, c.ends)
+    c.grow(9)
+    assert c.n_slots == 9 and c.resident == 3
+    return c.lru_state()
 
 
 def test_decode_and_exec_twins(store, source):

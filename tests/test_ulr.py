@@ -58,6 +58,25 @@ def random_queries(rig, n, seed, density=0.5, radius=0.5):
     return p.astype(np.float32), v.astype(np.float32), bits
 
 
+def border_queries(rig, n, seed):
+    """Points on rays of random cameras through image coordinates near the border (inside and
+    outside the margin, and just outside the image), at the object's depth, viewed along that
+    ray: the top-ranked camera's projection decides whether it is a candidate."""
+    rng = np.random.default_rng(seed)
+    c = rng.integers(0, rig.n_views, n)
+    edge = rng.uniform(-0.3, 1.2, n)  # distance inside the border, pixels
+    along = rng.uniform(0.5, rig.width - 0.5, n)
+    side = rng.integers(0, 4, n)
+    x = np.select([side == 0, side == 1, side == 2], [edge, rig.width - edge, along], along)
+    y = np.select([side == 0, side == 1, side == 2], [along, along, edge], rig.height - edge)
+    p, v = np.empty((n, 3)), np.empty((n, 3))
+    for i in range(n):
+        o, d = rig.camera(int(c[i])).rays_through(np.array([x[i]]), np.array([y[i]]))
+        p[i] = o[0] + 3.8 * d[0]
+        v[i] = -d[0]
+    return p.astype(np.float32), v.astype(np.float32)
+
+
 def rotated_light_rig(rig: Rig, deg_per_view: float = 7.0) -> Rig:
     """The rig with view c's light set turned about +Z by c * deg_per_view (lights fixed to a
     turntable camera, as in DiLiGenT-MV): per-view light sets."""
@@ -153,6 +172,7 @@ def test_camera_selection_follows_the_rule(odd_rig, rw):
     for n in range(60):  # rows with 0..5 visible cameras: fewer than k + 1 candidates
         bits[n] = False
         bits[n, rng.choice(rig.n_views, n % 6, replace=False)] = True
+    p[200:], v[200:] = border_queries(rig, 100, seed=9)
     eye = rng.uniform(2.0, 5.0, 300)
     b = camera_weights(p, v, rig, pack_bits(bits), k=k, eye_dist=eye if rw else None,
                        resolution_weight=rw)
@@ -396,6 +416,8 @@ def test_camera_kernel_matches_numpy_twin(rig, odd_rig, which, k, rw):
     bits[::11] = False
     v[5] *= 3.0  # view directions need not be unit
     p[:6] = r.centers[:6] * 0.25  # one point per camera ray, in front of it
+    p[100:300], v[100:300] = border_queries(r, 200, seed=k)
+    p[300:400] *= 2.5  # outside some images
     eye = np.random.default_rng(1).uniform(2, 6, len(p))
     args = _kernel_args(r, p, v, bits, k, eye, rw)
     got = camera_select(*args)

@@ -77,8 +77,8 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722])
 # Sub-pixels are generated and assigned this many at a time (bounds temporary memory).
 _CHUNK = 1 << 18
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
-# ULR threshold margin when there are no more than k lights (DESIGN section 10).
-_ULR_MARGIN = 1.05
+# ULR threshold margin when there are no more than k lights (DESIGN section 10; srf.ulr's too).
+_ULR_MARGIN = 1.1
 
 
 # --------------------------------------------------------------------------------------------
@@ -611,11 +611,13 @@ class EnvironmentMap:
         ``soft="voronoi"`` (or False): each direction's radiance goes to its nearest light
         (the light's spherical Voronoi cell, solid-angle weighted). ``soft="ulr"`` (or True):
         it is shared among its ``k`` nearest lights with the ULR light weights of DESIGN
-        section 10 (``1 - angle / angle_(k+1)``, normalized), the same interpolation the
-        renderer applies to a directional light, so the two environment paths agree in the
-        renderer as well. Measured on the doll under the vendored maps: with the demo rig's 30
-        lights "ulr" is 1 to 2 dB closer to the M-light image and halves the mean bias; with
-        hundreds of lights "voronoi" is closer (ULR's sharing then only blurs the map).
+        section 10 (``1 - angle / angle_(k+1)``, normalized), the interpolation a renderer
+        applies to each of the M lights of :meth:`to_directional`, so both environment paths
+        then agree inside the renderer too (``srf.ulr`` also multiplies by Buehler's
+        ``1 / angle``; measured within 0.15 dB of this). Measured on the doll under the
+        vendored maps: with the demo rig's 30 lights "ulr" is 1 to 2 dB closer to the M-light
+        image and halves the mean bias; with hundreds of lights "voronoi" is closer (ULR's
+        sharing then only blurs the map).
         """
         d = _unit_dirs(light_dirs, "light directions")
         mode = ("ulr" if soft else "voronoi") if isinstance(soft, bool) else soft
