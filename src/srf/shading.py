@@ -52,6 +52,7 @@ __all__ = [
     "CodeChunks",
     "ChunkSource",
     "CodeChunkSource",
+    "SourceStats",
     "ChunkCache",
     "ExecStats",
     "execute",
@@ -590,12 +591,15 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
             min_coverage: float = MIN_COVERAGE, impl: str = "numba") -> tuple[np.ndarray, ExecStats]:
     """Execute shading operations; returns per-surfel radiance (n_surfels, 3) f32 and stats.
 
-    order="sorted" merges operations of one (surfel, camera, position) (``merge``), sorts the
-    fragments by chunk and executes them chunk by chunk; order="naive" executes the operations
-    one by one in the given order (no merging, no sorting): the baseline. cache: a
-    :class:`ChunkCache` to use (and keep warm across frames) instead of a fresh one of
-    ``cache_bytes`` (None: unlimited). simulate_naive: also simulate the naive order's cache
-    traffic for the statistics. impl="ref" runs the reference twins of the kernels (tests).
+    ops: the frame's operations (indices checked against the store); source: where chunks come
+    from (:class:`CodeChunkSource`); n_surfels: length of the radiance array. order="sorted"
+    merges operations of one (surfel, camera, position) (``merge``), sorts the fragments by chunk
+    and executes them chunk by chunk; order="naive" executes the operations in the given order
+    (no merging, no sorting): the baseline. cache: a :class:`ChunkCache` to use (and keep warm
+    across frames) instead of a fresh one of ``cache_bytes`` (None: unlimited). simulate_naive:
+    also simulate the naive order's cache traffic for the statistics (about 50 ms per million
+    operations). min_coverage: see the module docstring. impl="ref" runs the reference twins of
+    the kernels (tests).
     """
     t_start = time.perf_counter()
     if not isinstance(ops, ShadingOps):
@@ -606,6 +610,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
         raise InputError(f"execute: impl must be one of {sorted(_IMPLS)}, got {impl!r}")
     if isinstance(n_surfels, bool) or not isinstance(n_surfels, (int, np.integer)) or n_surfels < 0:
         raise InputError(f"execute: n_surfels must be a non-negative integer, got {n_surfels!r}")
+    if not (np.isfinite(min_coverage) and min_coverage >= 0):
+        raise InputError(f"execute: min_coverage must be finite and >= 0, got {min_coverage!r}")
     kern = _IMPLS[impl]
     geom = source.geometry
     st = ExecStats(ops=len(ops), slot_bytes=geom.slot_bytes)

@@ -13,13 +13,21 @@ factor goes to zero as a camera reaches the threshold, so weights stay continuou
 changes; the ``1 / pen`` factor (Buehler et al.'s epipole consistency) makes a query exactly on
 a camera's ray (pen = 0) take weight 1 on that camera.
 
-Brute force over all cameras (lights) per query: pass 1 computes a cheap, vectorizable ranking
-key for every camera (``-cos |cos|``, monotone in the angle: no sqrt, no trig); pass 2 keeps the
-k + 1 best valid ones by insertion, testing visibility bits and the projection only for keys that
-would enter; exact angles (atan2, accurate near 0) are computed for the selected few only. With
-the resolution term the penalty is not a function of the angle alone, so the key is the penalty.
-The twins compute the same quantities densely over (N, V) and select with a stable argsort (ties
-keep the lower index first, as the kernels' strict comparisons do).
+Brute force over all cameras per query (a direction structure can replace pass 1 later):
+pass 1 computes a float32 ranking key for every camera in one SIMD loop, +inf where the
+visibility bit is clear (the packed row is expanded with a byte table): ``-cos |cos|`` of the
+angle to the camera (monotone in the angle; no sqrt, no trig), or with the resolution term the
+penalty itself with a polynomial acos. Pass 2 takes the minimum key of interleaved chunks of 8
+cameras, bounds the search by the (k+1)-th smallest chunk minimum (at least k + 1 cameras lie
+below it) and keeps the k + 1 smallest (key, index) pairs by insertion; only those are projected
+(a camera outside its image or inside the margin is dropped and the search redone). The k + 1
+are then re-sorted by their exact float64 penalties (atan2, accurate near 0), which give the
+weights; float32 ranking can only swap cameras whose angles differ by less than its rounding.
+Lights: the same over each light set (L is small: one key loop and a scan, float64).
+
+The twins compute the same keys densely over (N, V) (the same float32 operations, so the same
+bits) and select with stable argsorts: ties keep the lower index, as the kernels' (key, index)
+comparisons do.
 """
 
 from __future__ import annotations
@@ -262,7 +270,7 @@ def _project(P, c, px, py, pz, width, height, margin):
         return False, 0.0, 0.0
     x = (P[c, 0, 0] * px + P[c, 0, 1] * py + P[c, 0, 2] * pz + P[c, 0, 3]) / z
     y = (P[c, 1, 0] * px + P[c, 1, 1] * py + P[c, 1, 2] * pz + P[c, 1, 3]) / z
-    ok = x >= 0 and x <= width and y >= margin and y <= height - margin
+    ok = x >= margin and x <= width - margin and y >= margin and y <= height - margin
     return ok, x, y
 
 
