@@ -108,7 +108,7 @@ class LightBlend:
 # --------------------------------------------------------------------------------------------
 
 
-def _directions(a, name: str, N: int | None = None) -> np.ndarray:
+def _vec3(a, name: str, N: int | None = None) -> np.ndarray:
     arr = np.asarray(a)
     if arr.ndim != 2 or arr.shape[1] != 3 or (N is not None and arr.shape[0] != N):
         want = f"({N}, 3)" if N is not None else "(N, 3)"
@@ -120,7 +120,7 @@ def _directions(a, name: str, N: int | None = None) -> np.ndarray:
 
 
 def _nonzero(a: np.ndarray, name: str) -> None:
-    n2 = a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1] + a[:, 2] * a[:, 2]
+    n2 = np.einsum("ij,ij->i", a, a)
     if np.any(n2 < 1e-24):
         raise InputError(f"{name} contains zero-length directions (row {int(np.argmax(n2 < 1e-24))})")
 
@@ -162,9 +162,9 @@ def camera_weights(
     """
     if not isinstance(rig, Rig):
         raise InputError(f"rig must be a srf.rig.Rig, got {type(rig).__name__}")
-    p = _directions(p, "query points p")
+    p = _vec3(p, "query points p")
     N = p.shape[0]
-    v = _directions(v, "view directions v", N)
+    v = _vec3(v, "view directions v", N)
     _nonzero(v, "view directions v")
     k = _count(k, "camera count k")
     V = rig.n_views
@@ -205,7 +205,7 @@ def light_weights(l, rig: Rig, cams=None, k: int = 3) -> LightBlend:
     """
     if not isinstance(rig, Rig):
         raise InputError(f"rig must be a srf.rig.Rig, got {type(rig).__name__}")
-    l = _directions(l, "light directions l")
+    l = _vec3(l, "light directions l")
     _nonzero(l, "light directions l")
     N = l.shape[0]
     k = _count(k, "light count k")
