@@ -276,7 +276,7 @@ class _GroundTruth:
 
     def render(self, cam: Camera, lights):
         img = self.stage.render(cam, lights, combine=True)
-        self._masks[_cam_key(cam)] = img.mask
+        self._masks[_cam_key(cam)] = (img.mask, img.material)
         return img
 
     def mask(self, cam: Camera) -> np.ndarray:
@@ -286,7 +286,12 @@ class _GroundTruth:
         key = _cam_key(cam)
         if key not in self._masks:
             self.render(cam, DirectionalLights(np.array([[0.0, 0.0, 1.0]])))
-        return self._masks[key]
+        return self._masks[key][0]
+
+    def material(self, cam: Camera) -> np.ndarray:
+        """Material index (H, W) of the pixel centers seen by ``cam`` (-1 on background)."""
+        self.mask(cam)
+        return self._masks[_cam_key(cam)][1]
 
 
 def _cam_key(cam: Camera) -> bytes:
@@ -402,15 +407,17 @@ def run_static_suite(store_path, size: tuple[int, int] | None = None, cases=None
         cam = case.cam.camera
         rec: dict = {"case": case.name}
         t0 = time.perf_counter()
+        material = None
         if case.reference is None:
             g = gt.render(cam, _stage_lights(case, seed, env_gt_lights))
-            ref_img, mask = g.images, g.mask
+            ref_img, mask, material = g.images, g.mask, g.material
             gt_stats = {k: _num(v) for k, v in g.stats.items()}
             ref_label = "light stage"
         else:
             rr, ropt = renderer(case.reference)
             rf = rr.render(cam, lights=case.lights, env=case.env)
             ref_img, mask = rf.rgb, gt.mask(cam)
+            material = gt.material(cam)
             gt_stats = {"reference_options": asdict(ropt), "reference_stats": _num_dict(rf.stats)}
             ref_label = f"renderer {case.reference}"
         gt_s = time.perf_counter() - t0
@@ -427,6 +434,7 @@ def run_static_suite(store_path, size: tuple[int, int] | None = None, cases=None
             "scene": scene_name, "store": str(store_path), "reference": ref_label,
             "exposure_k": float(k), "mask_pixels": int(np.count_nonzero(mask > 0.5)),
             "coverage_iou": _iou(frame.alpha, mask),
+            "per_material": _per_material(ref_img, frame.rgb, mask, material, k, scene),
             "camera": case.cam.describe(), "lights": case.light_info,
             "options": asdict(opt),
             "timing": {"gt_s": gt_s, "render_s": render_s, "warmup_s": warmup_s if i == 0 else 0.0},
@@ -450,6 +458,24 @@ def run_static_suite(store_path, size: tuple[int, int] | None = None, cases=None
     if progress:
         progress("done", len(todo), len(todo))
     return records
+
+
+def _per_material(ref, test, mask, material, k, scene) -> dict:
+    """PSNR (protocol LDR) and pixel count per material class over the mask."""
+    from srf.metrics import psnr_masked
+    from srf.viz import to_ldr
+
+    g = to_ldr(ref, k)
+    t = to_ldr(np.nan_to_num(test, nan=0.0, posinf=0.0, neginf=0.0), k)
+    out = {}
+    classes = scene.material_classes
+    for cls in dict.fromkeys(classes):
+        ids = [i for i, c in enumerate(classes) if c == cls]
+        sel = (mask > 0.5) & np.isin(material, ids)
+        n = int(np.count_nonzero(sel))
+        if n:
+            out[cls] = {"psnr_db": _num(psnr_masked(g, t, sel)), "pixels": n}
+    return out
 
 
 def _num_dict(d: dict) -> dict:

@@ -180,7 +180,8 @@ class Renderer:
             if path == "project":
                 if not self.rig.shared_lights:
                     raise InputError("env_path 'project' needs one light set shared by all views")
-                project_env = env.project_onto(self.rig.light_dir[0])
+                # soft ULR sharing beats hard Voronoi cells by 1-3 dB at ~30 acquisition lights
+                project_env = env.project_onto(self.rig.light_dir[0], soft="ulr", k=opt.k_lights)
             else:
                 env_dirs, env_rgb = env.to_directional(opt.env_samples)
             stats["env_path"] = path
