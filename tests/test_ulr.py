@@ -19,7 +19,7 @@ from srf._kernels.ulr import (
 )
 from srf.errors import InputError
 from srf.impostor.surfels import pack_bits, unpack_bits
-from srf.rig import PRESETS, Rig, TurntableSpec, direction_from_angles
+from srf.rig import PRESETS, Camera, Rig, TurntableSpec
 from srf.ulr import (
     IMAGE_MARGIN_PX,
     CameraBlend,
@@ -199,8 +199,6 @@ def test_resolution_term_vanishes_when_the_eye_is_farther(rig):
 def test_resolution_term_prefers_near_cameras():
     """Two cameras in one direction at distances 3 and 6: the angles tie, so with a resolution
     term and the eye at distance 3 the near camera wins."""
-    from srf.rig import Camera
-
     cams = [Camera.look_at(d * unit([1.0, 0.2 * s, 0.1]), width=64, height=64)
             for d, s in [(6.0, 0.0), (3.0, 0.0), (4.0, 1.0), (4.0, -1.0)]]
     r = Rig(K=[c.K for c in cams], R=[c.R for c in cams], t=[c.t for c in cams],

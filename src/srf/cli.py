@@ -204,7 +204,7 @@ def render(
     size: Optional[str] = typer.Option(None, "--size", help="WxH (default: the acquisition size)."),
     exposure: Optional[float] = typer.Option(None, "--exposure", help="PNG exposure in stops (default: automatic)."),
     filmic: bool = typer.Option(False, "--filmic", help="PNG: filmic shoulder instead of clipping."),
-    lowpass: float = typer.Option(1.0, "--lowpass", help="Screen-space low-pass radius of the splats (pixels)."),
+    lowpass: float = typer.Option(0.3, "--lowpass", help="Screen-space low-pass radius of the splats (pixels)."),
     cache_mb: float = typer.Option(256.0, "--cache-mb", help="Chunk cache budget (MB)."),
     stats: bool = typer.Option(False, "--stats", help="Print the frame statistics and stage times."),
 ):
@@ -252,6 +252,30 @@ def render(
         out.print(t)
     out.print(f"wrote {output} ({cam.width}x{cam.height}, {frame.stats.get('ms_total', 0):.0f} ms)",
               highlight=False)
+
+
+@app.command("eval")
+@user_errors
+def eval_cmd(
+    store: str = typer.Argument(..., help="Built SRF store of a builtin scene."),
+    suite: str = typer.Option("static", "--suite", help="static: new views and lights of the undeformed object."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the records as JSON."),
+    figures: Optional[Path] = typer.Option(None, "--figures", help="Write ground truth | render | error PNGs here."),
+    size: Optional[str] = typer.Option(None, "--size", help="WxH (default: the acquisition size)."),
+    cases: list[str] = typer.Option([], "--case", help="Run only these cases (repeatable)."),
+):
+    """Measure renders against the virtual light stage's ground truth (PSNR, SSIM, FLIP)."""
+    from srf.errors import InputError
+    from srf.evaluate import format_table, run_static_suite, write_report
+
+    if suite != "static":
+        raise InputError(f"unknown suite {suite!r}: this srf has the 'static' suite")
+    with _LazyProgress() as prog:
+        recs = run_static_suite(store, size=_parse_size(size), cases=cases or None,
+                                figure_dir=figures, progress=lambda c, d, t: prog.update("eval", d, t))
+    if json_out is not None:
+        write_report(recs, json_out)
+    out.print(format_table(recs), highlight=False)
 
 
 @app.command("rig")

@@ -266,7 +266,8 @@ def _stage_lights(case: Case, seed: int, env_gt_lights: int):
 
 
 class _GroundTruth:
-    """Light-stage renders, cached per (camera, lights) so cases sharing them render once."""
+    """Light-stage renders of the scene; remembers each camera's coverage and material ids (the
+    reference of ``env_paths`` is a render, but its mask comes from the stage)."""
 
     def __init__(self, scene, spp: int):
         from srf.capture.stage import LightStage
@@ -295,7 +296,8 @@ class _GroundTruth:
 
 
 def _cam_key(cam: Camera) -> bytes:
-    return cam.K.tobytes() + cam.R.tobytes() + cam.t.tobytes() + bytes([cam.width % 256, cam.height % 256])
+    size = np.array([cam.width, cam.height])
+    return cam.K.tobytes() + cam.R.tobytes() + cam.t.tobytes() + size.tobytes()
 
 
 # --------------------------------------------------------------------------------------------
@@ -570,5 +572,6 @@ def format_table(records: list[dict]) -> str:
         extra = ""
         if "mean_radiance_rel_diff" in r:
             extra = f"  (mean radiance {100 * r['mean_radiance_rel_diff']:.2f} %)"
-        lines.append(f"{r['case']:<14} {r['psnr_db']:>8.2f} {r['ssim']:>7.4f} {r['flip']:>7.4f}  {met}{extra}")
+        lines.append(f"{r['case']:<14} {r['psnr_db']:>8.2f} {r['ssim']:>7.4f} {r['flip']:>7.4f}"
+                     f"  {met}{extra}")
     return "\n".join(lines)

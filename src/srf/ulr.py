@@ -96,7 +96,9 @@ class LightBlend:
         camera slots; per-camera weights returned as they are (kc must match)."""
         if self.per_camera:
             if self.light.shape[1] != kc:
-                raise InputError(f"light weights are for {self.light.shape[1]} camera slots, not {kc}")
+                raise InputError(
+                    f"light weights are for {self.light.shape[1]} camera slots, not {kc}"
+                )
             return self.light, self.w
         N, k = self.light.shape
         return (np.broadcast_to(self.light[:, None, :], (N, kc, k)),
@@ -122,7 +124,8 @@ def _vec3(a, name: str, N: int | None = None) -> np.ndarray:
 def _nonzero(a: np.ndarray, name: str) -> None:
     n2 = np.einsum("ij,ij->i", a, a)
     if np.any(n2 < 1e-24):
-        raise InputError(f"{name} contains zero-length directions (row {int(np.argmax(n2 < 1e-24))})")
+        row = int(np.argmax(n2 < 1e-24))
+        raise InputError(f"{name} contains zero-length directions (row {row})")
 
 
 def _count(k, name: str) -> int:
@@ -212,7 +215,9 @@ def light_weights(l, rig: Rig, cams=None, k: int = 3) -> LightBlend:
     if cams is not None:
         cams = np.asarray(cams)
         if cams.ndim != 2 or cams.shape[0] != N or not np.issubdtype(cams.dtype, np.integer):
-            raise InputError(f"cams must be an integer array of shape ({N}, kc), got {cams.shape} {cams.dtype}")
+            raise InputError(
+                f"cams must be an integer array of shape ({N}, kc), got {cams.shape} {cams.dtype}"
+            )
         if cams.size and (cams.min() < -1 or cams.max() >= rig.n_views):
             raise InputError(f"cams must hold camera indices 0..{rig.n_views - 1} or -1")
     if rig.shared_lights:

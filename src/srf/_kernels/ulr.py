@@ -178,7 +178,8 @@ def _camera_keys(C32, p, v, eye, res_w, visrow, use_vis, mask, key):
             dy = C32[1, c] - py
             dz = C32[2, c] - pz
             dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-            kc = _acos32((vx * dx + vy * dy + vz * dz) / dist, _ACOS) + rw * max(np.float32(0.0), dist - e)
+            ang = _acos32((vx * dx + vy * dy + vz * dz) / dist, _ACOS)
+            kc = ang + rw * max(np.float32(0.0), dist - e)
             key[c] = kc if mask[c] != 0 else np.float32(np.inf)
     else:
         vx = np.float32(v[0])
@@ -418,7 +419,8 @@ def _camera_keys_ref(C, p, v, eye, res_w):
         vn = (v * inv[:, None]).astype(np.float32)
         dist = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
         cos = (vn[:, 0:1] * d[0] + vn[:, 1:2] * d[1] + vn[:, 2:3] * d[2]) / dist
-        res = np.float32(res_w) * np.maximum(np.float32(0.0), dist - eye.astype(np.float32)[:, None])
+        e32 = eye.astype(np.float32)[:, None]
+        res = np.float32(res_w) * np.maximum(np.float32(0.0), dist - e32)
         return _acos32_ref(cos) + res
     v32 = v.astype(np.float32)
     dot = v32[:, 0:1] * d[0] + v32[:, 1:2] * d[1] + v32[:, 2:3] * d[2]
