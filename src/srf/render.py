@@ -220,7 +220,9 @@ class Renderer:
         t0 = time.perf_counter()
         radiance, es = shading.execute(ops, self.source, len(a), order=opt.order, cache=self.cache)
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
-        stats.update({f"exec_{k}": v for k, v in es.as_dict().items()} if hasattr(es, "as_dict") else {})
+        for name in ("ops", "merged_ops", "chunks_needed", "chunk_reads", "bytes_read", "cache_hits",
+                     "naive_chunk_reads", "naive_bytes_read"):
+            stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))
 
         if not np.all(np.isfinite(radiance)):
             bad = int(np.count_nonzero(~np.isfinite(radiance).all(axis=1)))
