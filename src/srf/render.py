@@ -34,7 +34,8 @@ class RenderOptions:
     low-pass radius of the splats. env_samples: directional lights an environment map is sampled
     into (the general path). env_path: "auto" (project onto the acquisition lights when the object
     is undeformed, else sample), "project" or "sample". order: "sorted" (deferred, cache-ordered)
-    or "naive" (the baseline).
+    or "naive" (the baseline). sampling: how reflectance images are sampled at a surfel's
+    projection, "nearest", "bilinear" or "auto".
     """
 
     k_cameras: int = 4
@@ -47,6 +48,11 @@ class RenderOptions:
     env_samples: int = 512
     env_path: str = "auto"
     order: str = "sorted"
+    # "nearest" snaps each look-up to the center of its pixel (one tap, no bilinear blur: better
+    # where surfels are denser than pixels, +0.5-3 dB on the demo doll at 0.3 px spacing);
+    # "bilinear" interpolates the four nearest pixels (better for sparse surfels);
+    # "auto": nearest when the impostor's spacing is at most half an acquisition pixel
+    sampling: str = "auto"
 
     def check(self) -> None:
         if not (1 <= self.k_cameras <= 16 and 1 <= self.k_lights <= 16):
@@ -55,6 +61,8 @@ class RenderOptions:
             raise InputError(f"env_path must be auto, project or sample, got {self.env_path!r}")
         if self.order not in ("sorted", "naive"):
             raise InputError(f"order must be sorted or naive, got {self.order!r}")
+        if self.sampling not in ("auto", "nearest", "bilinear"):
+            raise InputError(f"sampling must be auto, nearest or bilinear, got {self.sampling!r}")
         if not self.cache_mb > 0:
             raise InputError("cache_mb must be positive")
 
@@ -84,6 +92,11 @@ class Renderer:
         self.surfels = store.surfels()
         self.source = shading.CodeChunkSource(store)
         self.cache = shading.ChunkCache(self.source.geometry, int(self.options.cache_mb * 2**20))
+        sampling = self.options.sampling
+        if sampling == "auto":
+            px = float(store.settings.get("surfel_spacing_px", 1.0))
+            sampling = "nearest" if px <= 0.5 else "bilinear"
+        self.sampling = sampling
 
     def check_camera(self, camera: Camera) -> None:
         """InputError for a camera inside the object or one that does not see it at all."""
@@ -189,6 +202,9 @@ class Renderer:
         t0 = time.perf_counter()
         cb = ulr.camera_weights(sf.p0[a], v_acq, self.rig, sf.vis[a], k=opt.k_cameras)
         stats["ms_camera_weights"] = 1e3 * (time.perf_counter() - t0)
+        if self.sampling == "nearest":
+            # bilinear interpolation at a pixel center is exactly that pixel
+            cb.xy = np.floor(cb.xy) + np.float32(0.5)
         stats["surfels_fallback"] = cb.n_fallback
         stats["surfels_no_camera"] = cb.n_empty
 

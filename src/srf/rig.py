@@ -503,7 +503,7 @@ PRESETS: dict[str, Preset] = {
             width=128, height=128,
             light_elevations_deg=(-15.0, 20.0, 55.0), light_rotations=10,
         ),
-        spp=2, hull_resolution=128, surfel_spacing_px=0.5, tile=16,
+        spp=2, hull_resolution=128, surfel_spacing_px=0.3, tile=16,
     ),
     "doll": Preset(
         "doll",
