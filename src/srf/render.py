@@ -243,6 +243,9 @@ class Renderer:
         if not np.all(np.isfinite(radiance)):
             bad = int(np.count_nonzero(~np.isfinite(radiance).all(axis=1)))
             raise InputError(f"the store's reflectance data is not finite: {bad} surfels got NaN or inf")
+        # the codec's reconstruction can dip slightly below zero where the data is dark;
+        # radiance cannot
+        np.maximum(radiance, 0.0, out=radiance)
         t0 = time.perf_counter()
         img = splat.splat(camera, pa, ua, va, radiance, lowpass_px=opt.lowpass_px)
         stats["ms_splat"] = 1e3 * (time.perf_counter() - t0)
