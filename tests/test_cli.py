@@ -181,3 +181,17 @@ def test_render_env_not_hdr_or_not_2_to_1(tiny_store, tmp_path):
     sq = tmp_path / "square.exr"
     write_exr(sq, np.ones((16, 16, 3), np.float32))
     assert_user_error(run("render", tiny_store, "-o", tmp_path / "x.png", "--env", sq), "2:1")
+
+
+def test_render_non_finite_store_data(store_copy, tmp_path):
+    import zarr
+
+    g = zarr.open_group(str(store_copy), mode="r+")
+    scale = g["codes/scale"]
+    for v in range(scale.shape[0]):
+        a = scale[v]
+        a[...] = np.nan
+        scale[v] = a
+    out = tmp_path / "x.png"
+    assert_user_error(run("render", store_copy, "-o", out, "--camera", "view:2"), "not finite")
+    assert not out.exists()
