@@ -24,6 +24,12 @@ demo: $(STAMP)
 	$(BIN)/srf build out/demo/doll.srf
 	$(BIN)/srf info out/demo/doll.srf
 	$(BIN)/srf sheet out/demo/doll.srf -o out/demo/contact_sheet.png
+	$(BIN)/srf render out/demo/doll.srf -o out/demo/relit.png --size 512x512 \
+	  --camera orbit:az=35,el=18,dist=3.2 --light point:pos=1.6,-1.2,1.4:rgb=9,7,5 \
+	  --light point:pos=-1.4,1.6,0.8:rgb=2,3,7 --light point:pos=0.2,1.5,-0.6:rgb=3,1,2 --stats
+	$(BIN)/srf render out/demo/doll.srf -o out/demo/relit_studio.exr --size 512x512 \
+	  --camera orbit:az=200,el=15,dist=3.2 --env studio
+	@echo "demo images: out/demo/contact_sheet.png out/demo/relit.png out/demo/relit_studio.exr"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
