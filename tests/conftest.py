@@ -32,7 +32,10 @@ def store_copy(tiny_store, tmp_path) -> Path:
 
 @pytest.fixture(scope="session")
 def demo_store(tmp_path_factory) -> Path:
-    """The doll acquired with the `demo` preset and built (about a minute). Do not modify it."""
+    """The doll acquired with the `demo` preset and built (about a minute). Do not modify it.
+    SRF_TEST_DEMO_STORE=out/demo/doll.srf reuses a built one (faster local iterations)."""
+    if os.environ.get("SRF_TEST_DEMO_STORE"):
+        return Path(os.environ["SRF_TEST_DEMO_STORE"]).resolve()
     from srf.acquire import acquire
     from srf.build import build
 

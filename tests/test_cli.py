@@ -155,6 +155,14 @@ def test_render_png_and_exr(tiny_store, tmp_path):
     (["--camera", "nothing.json"], "bad camera spec"),
     (["--size", "12by5"], "bad --size"),
     (["--env", "missing.exr"], "missing.exr"),
+    (["--warp", "wobble:x=1"], "unknown warp 'wobble'"),
+    (["--warp", "bend:angel=30"], "angel"),
+    (["--warp", "bend:angle=500"], "angle"),
+    (["--warp", "sinusoid:amplitude=0.5,wavelength=1"], "sinusoid"),
+    (["--warp", "scale:sx=-1"], "sx"),
+    (["--warp-file", "nowarp.toml"], "nowarp.toml"),
+    (["--lookup", "sideways", "--warp", "twist:angle=30"], "lookup must be one of"),
+    (["--viz", "heat"], "viz must be one of"),
 ])
 def test_render_bad_input(tiny_store, tmp_path, args, fragment):
     out = tmp_path / "x.png"
@@ -195,3 +203,29 @@ def test_render_non_finite_store_data(store_copy, tmp_path):
     out = tmp_path / "x.png"
     assert_user_error(run("render", store_copy, "-o", out, "--camera", "view:2"), "not finite")
     assert not out.exists()
+
+
+def test_render_warp_lookup_and_viz(tiny_store, tmp_path):
+    for i, extra in enumerate((["--warp", "sinusoid", "--warp", "twist:angle=45", "--time", "0.5"],
+                               ["--warp", "stretch:factor=2,axis=z", "--lookup", "inverse-jacobian"],
+                               ["--viz", "anisotropy", "--warp", "stretch:factor=3,axis=y"],
+                               ["--viz", "blend-cameras"], ["--viz", "blend-lights"])):
+        out = tmp_path / f"w{i}.png"
+        res = run("render", tiny_store, "-o", out, "--camera", "orbit:az=40,el=20,dist=4",
+                  "--size", "48x48", *extra)
+        assert res.exit_code == 0, (extra, res.output)
+        assert out.exists()
+
+
+def test_render_folding_warp_is_refused_or_warned(tiny_store, tmp_path):
+    """A warp that folds part of the object (a bend too strong for the doll's width) is an
+    error naming the warp and the fraction; --allow-degenerate renders with a warning."""
+    out = tmp_path / "fold.png"
+    args = ["render", tiny_store, "-o", out, "--camera", "orbit:az=40,el=20,dist=4", "--size",
+            "32x32", "--warp", "bend:angle=170,z0=-0.2,z1=0.2"]
+    res = run(*args)
+    assert_user_error(res, "bend", "% of surfels")
+    assert not out.exists()
+    res = run(*args, "--allow-degenerate")
+    assert res.exit_code == 0, res.output
+    assert "warning" in res.output and out.exists()

@@ -191,3 +191,23 @@ def test_build_makes_codes_from_raw_and_resumes(tmp_path, tiny_store):
     for v in (0, 4, 5, 23):
         assert np.array_equal(a.code(v).coef, b.code(v).coef)
         assert np.array_equal(a.code(v).basis, b.code(v).basis)
+
+
+def test_build_on_a_two_process_cluster_equals_serial(tmp_path, tiny_store):
+    """`srf build --workers 2`: views compressed on a local Dask cluster, resumed part-way,
+    give the same codes as the serial build."""
+    out = tmp_path / "raw.srf"
+    acquire(out, scene="doll", preset="tiny", keep_raw=True, encode=False)
+    build(str(out), max_views=3)
+    build(str(out), workers=2)
+    a, b = SrfStore.open(out, require=("acquire", "codes", "impostor")), SrfStore.open(tiny_store)
+    for v in range(a.n_views):
+        for name in ("coef", "basis", "scale", "rank"):
+            assert np.array_equal(getattr(a.code(v), name), getattr(b.code(v), name)), (v, name)
+
+
+def test_build_with_an_unreachable_scheduler_is_a_clear_error(store_copy):
+    from srf.errors import InputError
+
+    with pytest.raises(InputError, match="127.0.0.1:9"):
+        build(str(store_copy), force=True, scheduler="tcp://127.0.0.1:9")

@@ -32,12 +32,15 @@ class BuildResult:
 
 def build(path: str, force: bool = False, progress: ProgressFn | None = None,
           evaluate: bool = True, spacing_px: float | None = None,
-          hull_resolution: int | None = None, max_views: int | None = None) -> BuildResult:
+          hull_resolution: int | None = None, max_views: int | None = None,
+          scheduler: str | None = None, workers: int | None = None) -> BuildResult:
     """Run the missing build stages of the store at ``path`` (all of them with ``force``).
 
     ``spacing_px`` (surfel spacing in acquisition pixels) and ``hull_resolution`` override the
     store's settings; giving either rebuilds the impostor. ``max_views`` stops the codes stage
-    after coding that many views (tests use it to simulate an interruption).
+    after coding that many views (tests use it to simulate an interruption). ``scheduler`` /
+    ``workers``: compress the views on a Dask cluster (srf.cluster; each worker reads its views
+    from the store, this process writes the codes).
     """
     store = SrfStore.open(path, mode="r+", require=("acquire",))
     if spacing_px is not None or hull_resolution is not None:
@@ -66,22 +69,38 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         cg_done = store.group.attrs.get("codes_done", [])
         done = set(int(v) for v in cg_done) if not force else set()
         V = store.n_views
-        coded = 0
-        for v in range(V):
-            if v in done:
-                continue
-            if max_views is not None and coded >= max_views:
-                return BuildResult(run, secs)
-            coded += 1
-            code = codec.encode_view(store.images(v), store.mask(v),
-                                     tile=int(st.get("codec_tile", codec.DEFAULT_TILE)),
-                                     k_max=int(st.get("k_max", 32)),
-                                     target_psnr_db=float(st.get("target_psnr_db", 40.5)))
+        todo = [v for v in range(V) if v not in done]
+        stop = max_views is not None and len(todo) > max_views
+        if max_views is not None:
+            todo = todo[:max_views]
+        opts = (int(st.get("codec_tile", codec.DEFAULT_TILE)), int(st.get("k_max", 32)),
+                float(st.get("target_psnr_db", 40.5)))
+
+        def wrote(v, code):
             store.write_code(v, code)
             done.add(v)
             store.group.attrs["codes_done"] = sorted(done)
             if progress:
                 progress("codes", len(done), V)
+
+        if scheduler is None and workers is None:
+            for v in todo:
+                wrote(v, _encode_view(store, v, *opts))
+        elif todo:
+            from distributed import as_completed
+
+            from srf.cluster import close, dask_client
+
+            client, cluster = dask_client(scheduler, workers)
+            try:
+                futs = {client.submit(_encode_stored_view, str(store.path), v, *opts, pure=False): v
+                        for v in todo}
+                for fut in as_completed(futs):
+                    wrote(futs[fut], fut.result())
+            finally:
+                close(client, cluster)
+        if stop:
+            return BuildResult(run, secs)
         store.set_stage("codes", {"complete": True,
                                   "target_psnr_db": float(st.get("target_psnr_db", 40.5))})
         secs["codes"] = time.perf_counter() - t0
@@ -111,6 +130,16 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         secs["impostor"] = info["seconds"]
         run.append("impostor")
     return BuildResult(run, secs)
+
+
+def _encode_view(store: SrfStore, v: int, tile: int, k_max: int, target_psnr_db: float):
+    return codec.encode_view(store.images(v), store.mask(v), tile=tile, k_max=k_max,
+                             target_psnr_db=target_psnr_db)
+
+
+def _encode_stored_view(path: str, v: int, tile: int, k_max: int, target_psnr_db: float):
+    """A worker's task: open the store read-only and encode view v."""
+    return _encode_view(SrfStore.open(path, require=("acquire",)), v, tile, k_max, target_psnr_db)
 
 
 def evaluate_impostor(store: SrfStore, surfels) -> dict:

@@ -114,15 +114,21 @@ def build(
     no_eval: bool = typer.Option(False, "--no-eval", help="Skip measuring the hull against the true mesh."),
     spacing_px: Optional[float] = typer.Option(None, "--spacing-px", help="Surfel spacing in acquisition pixels (default: the preset's)."),
     hull_resolution: Optional[int] = typer.Option(None, "--hull-resolution", help="Voxels along the longest side of the carving grid."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address: compress views on that cluster."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Compress views on a local Dask cluster of N processes."),
 ):
     """Build the impostor (visual hull surfels with visibility) and the codes of a store."""
     from srf.build import build as run
+    from srf.errors import InputError
+
+    if scheduler is not None and workers is not None:
+        raise InputError("give --scheduler or --workers, not both")
 
     with _LazyProgress() as prog:
         cb = prog.update
 
         res = run(store, force=force, progress=cb, evaluate=not no_eval, spacing_px=spacing_px,
-                  hull_resolution=hull_resolution)
+                  hull_resolution=hull_resolution, scheduler=scheduler, workers=workers)
     if res.stages_run:
         out.print("built " + ", ".join(f"{s} ({res.seconds[s]:.1f} s)" for s in res.stages_run),
                   highlight=False)
@@ -207,8 +213,14 @@ def render(
     lowpass: float = typer.Option(0.3, "--lowpass", help="Screen-space low-pass radius of the splats (pixels)."),
     cache_mb: float = typer.Option(256.0, "--cache-mb", help="Chunk cache budget (MB)."),
     stats: bool = typer.Option(False, "--stats", help="Print the frame statistics and stage times."),
+    warp: list[str] = typer.Option([], "--warp", help="name:key=value,... (repeatable, applied in order; see docs/warps.md)."),
+    warp_file: Optional[Path] = typer.Option(None, "--warp-file", help="Warp stack as a JSON or TOML file (applied after --warp)."),
+    time_: float = typer.Option(0.0, "--time", help="Time t at which keyframed warp parameters are evaluated."),
+    lookup: str = typer.Option("rotation", "--lookup", help="rotation | none | inverse-jacobian | fitted-brdf"),
+    viz: Optional[str] = typer.Option(None, "--viz", help="blend-cameras | blend-lights | anisotropy"),
+    allow_degenerate: bool = typer.Option(False, "--allow-degenerate", help="Warn (and skip those surfels) instead of failing where the warp's Jacobian is singular or flips orientation."),
 ):
-    """Render a stored reflectance field from a new viewpoint under new light."""
+    """Render a stored reflectance field from a new viewpoint under new light, optionally deformed."""
     from srf.errors import InputError
     from srf.lights import EnvironmentMap, parse_light
     from srf.render import Renderer, RenderOptions
@@ -230,10 +242,19 @@ def render(
     cam = camera_from_spec(camera, s.rig, _parse_size(size))
     if not lights and envmap is None:
         lights = [parse_light("dir:dir=0.5,-0.6,0.62:rgb=1,1,1")]
-    r = Renderer(s, RenderOptions(lowpass_px=lowpass, cache_mb=cache_mb, env_path=env_path))
-    r.check_camera(cam)
-    frame = r.render(cam, lights, env=envmap)
+    warp_obj = _warp_stack(warp, warp_file)
+    r = Renderer(s, RenderOptions(lowpass_px=lowpass, cache_mb=cache_mb, env_path=env_path,
+                                  lookup=lookup, viz=viz))
+    deformed = None
+    if warp_obj is not None:
+        deformed = r.deform(warp_obj, time_, allow_degenerate=allow_degenerate,
+                            warn=lambda m: err.print(f"[yellow]warning:[/] {m}", highlight=False))
+    r.check_camera(cam, deformed)
+    frame = r.render(cam, lights, env=envmap, deformed=deformed)
     output.parent.mkdir(parents=True, exist_ok=True)
+    if viz is not None:
+        # visualizations are colors in [0, 1]: no exposure, no tone curve
+        exposure, filmic = 0.0, False
     if suffix == ".exr":
         write_exr(output, frame.rgb, frame.alpha, frame.depth)
     else:
@@ -254,28 +275,84 @@ def render(
               highlight=False)
 
 
+def _warp_stack(specs: list[str], path: Optional[Path]):
+    """The warp of --warp specs then --warp-file, composed in order; None when none is given."""
+    if not specs and path is None:
+        return None
+    from srf import warps
+
+    stack = [warps.parse_warp(spec) for spec in specs]
+    if path is not None:
+        stack.append(warps.load_warps(path))
+    return stack[0] if len(stack) == 1 else warps.Compose(stack)
+
+
 @app.command("eval")
 @user_errors
 def eval_cmd(
-    store: str = typer.Argument(..., help="Built SRF store of a builtin scene."),
-    suite: str = typer.Option("static", "--suite", help="static: new views and lights of the undeformed object."),
+    stores: list[str] = typer.Argument(..., help="Built SRF store(s) of builtin scenes (the deform suite takes several)."),
+    suite: str = typer.Option("static", "--suite", help="static: new views and lights of the undeformed object; deform: warps against the deformed ground truth."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the records as JSON."),
-    figures: Optional[Path] = typer.Option(None, "--figures", help="Write ground truth | render | error PNGs here."),
+    figures: Optional[Path] = typer.Option(None, "--figures", help="Write ground truth | render | error PNGs here (deform: also deform.md)."),
+    markdown: Optional[Path] = typer.Option(None, "--markdown", help="deform: write the results table as markdown here."),
     size: Optional[str] = typer.Option(None, "--size", help="WxH (default: the acquisition size)."),
-    cases: list[str] = typer.Option([], "--case", help="Run only these cases (repeatable)."),
+    cases: list[str] = typer.Option([], "--case", help="Run only these cases (static) or warps (deform) (repeatable)."),
 ):
     """Measure renders against the virtual light stage's ground truth (PSNR, SSIM, FLIP)."""
     from srf.errors import InputError
-    from srf.evaluate import format_table, run_static_suite, write_report
 
-    if suite != "static":
-        raise InputError(f"unknown suite {suite!r}: this srf has the 'static' suite")
+    if suite == "static":
+        from srf.evaluate import format_table, run_static_suite, write_report
+
+        if len(stores) != 1:
+            raise InputError(f"the static suite takes one store, got {len(stores)}")
+        with _LazyProgress() as prog:
+            recs = run_static_suite(stores[0], size=_parse_size(size), cases=cases or None,
+                                    figure_dir=figures, progress=lambda c, d, t: prog.update("eval", d, t))
+        if json_out is not None:
+            write_report(recs, json_out)
+        out.print(format_table(recs), highlight=False)
+    elif suite == "deform":
+        from srf import evaluate_deform as ed
+
+        with _LazyProgress() as prog:
+            recs = ed.run_deform_suite(stores, size=_parse_size(size), warps=cases or None,
+                                       figure_dir=figures,
+                                       progress=lambda c, d, t: prog.update("eval deform", d, t))
+        if markdown is None and figures is not None:
+            markdown = figures / "deform.md"
+        ed.write_report(recs, json_out, markdown)
+        out.print(ed.format_table(recs), highlight=False)
+    else:
+        raise InputError(f"unknown suite {suite!r}: choose static or deform")
+
+
+@app.command()
+@user_errors
+def animate(
+    scene: Path = typer.Argument(..., help="Scene file (TOML, see docs/scene-files.md)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Output folder (frames/, the video, the contact sheet)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://host:8786): render frames on that cluster."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Start a local Dask cluster of N worker processes."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace frames of another scene in the output folder."),
+):
+    """Render an animation: every frame of a scene file, then the video (resumes where it stopped)."""
+    from srf.animate import animate as run
+    from srf.errors import InputError
+
+    if scheduler is not None and workers is not None:
+        raise InputError("give --scheduler or --workers, not both")
     with _LazyProgress() as prog:
-        recs = run_static_suite(store, size=_parse_size(size), cases=cases or None,
-                                figure_dir=figures, progress=lambda c, d, t: prog.update("eval", d, t))
-    if json_out is not None:
-        write_report(recs, json_out)
-    out.print(format_table(recs), highlight=False)
+        res = run(scene, output, scheduler=scheduler, workers=workers, overwrite=overwrite,
+                  progress=lambda d, t: prog.update("frames", d, t))
+    ms = sorted(res.frame_ms)
+    med = f", median {ms[len(ms) // 2]:.0f} ms per frame" if ms else ""
+    out.print(f"{res.frames} frames ({res.rendered} rendered, {res.skipped} already done{med}) "
+              f"in {res.seconds:.1f} s, exposure {res.exposure_ev:+.2f} EV", highlight=False)
+    for what, p in (("video", res.video), ("contact sheet", res.contact_sheet)):
+        if p is not None:
+            out.print(f"{what}: {p}", highlight=False)
+    out.print(f"frames: {res.out_dir / 'frames'}", highlight=False)
 
 
 @app.command("rig")

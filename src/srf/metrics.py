@@ -41,36 +41,76 @@ def psnr_masked(a: np.ndarray, b: np.ndarray, mask: np.ndarray, peak: float = 1.
     return float("inf") if mse == 0 else float(10.0 * np.log10(peak * peak / mse))
 
 
-def ssim_bbox(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-    from skimage.metrics import structural_similarity
-
+def _bbox(mask: np.ndarray, shape) -> tuple[int, int, int, int]:
     ys, xs = np.nonzero(mask > 0.5)
-    if ys.size == 0:
-        return float("nan")
     y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
     # the Gaussian window needs at least 7 pixels per side
     pad = max(0, 7 - (y1 - y0), 7 - (x1 - x0))
     y0, x0 = max(0, y0 - pad), max(0, x0 - pad)
-    y1, x1 = min(a.shape[0], y1 + pad), min(a.shape[1], x1 + pad)
-    return float(structural_similarity(
+    y1, x1 = min(shape[0], y1 + pad), min(shape[1], x1 + pad)
+    return y0, y1, x0, x1
+
+
+def ssim_map(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> tuple[float, np.ndarray]:
+    """SSIM over the mask's bounding box: (mean over the box, (H, W) per-pixel map, NaN outside
+    the box; the per-pixel values are the mean over channels)."""
+    from skimage.metrics import structural_similarity
+
+    out = np.full(mask.shape, np.nan)
+    if not (mask > 0.5).any():
+        return float("nan"), out
+    y0, y1, x0, x1 = _bbox(mask, a.shape)
+    mean, full = structural_similarity(
         a[y0:y1, x0:x1], b[y0:y1, x0:x1], channel_axis=-1, data_range=1.0,
-        gaussian_weights=True, sigma=1.5, use_sample_covariance=False))
+        gaussian_weights=True, sigma=1.5, use_sample_covariance=False, full=True)
+    out[y0:y1, x0:x1] = full.mean(axis=-1)
+    return float(mean), out
 
 
-def flip_masked(gt_ldr: np.ndarray, test_ldr: np.ndarray, mask: np.ndarray) -> float:
-    """Mean LDR FLIP error over the mask (inputs sRGB-encoded in [0, 1])."""
+def ssim_bbox(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    return ssim_map(a, b, mask)[0]
+
+
+def flip_map(gt_ldr: np.ndarray, test_ldr: np.ndarray) -> np.ndarray:
+    """Per-pixel LDR FLIP error (H, W) (inputs sRGB-encoded in [0, 1])."""
     import flip_evaluator as flip
 
-    m = mask > 0.5
-    if not m.any():
-        return float("nan")
     err, _, _ = flip.evaluate(np.ascontiguousarray(gt_ldr, np.float32),
                               np.ascontiguousarray(test_ldr, np.float32), "LDR",
                               applyMagma=False, computeMeanError=False)
     err = np.asarray(err)
-    if err.ndim == 3:
-        err = err[..., 0]
-    return float(np.mean(err[m]))
+    return err[..., 0] if err.ndim == 3 else err
+
+
+def flip_masked(gt_ldr: np.ndarray, test_ldr: np.ndarray, mask: np.ndarray) -> float:
+    """Mean LDR FLIP error over the mask (inputs sRGB-encoded in [0, 1])."""
+    m = mask > 0.5
+    if not m.any():
+        return float("nan")
+    return float(np.mean(flip_map(gt_ldr, test_ldr)[m]))
+
+
+def compare_regions(gt_hdr: np.ndarray, test_hdr: np.ndarray, mask: np.ndarray,
+                    regions: dict[str, np.ndarray], k: float | None = None) -> dict[str, Scores]:
+    """Scores over the whole mask (key ``"all"``) and over each region (H, W) bool within it,
+    e.g. one per material class. The exposure k and the SSIM/FLIP maps are those of the whole
+    image: PSNR is over the region's pixels, SSIM and FLIP the means of their per-pixel maps
+    there (SSIM's map over the mask's bounding box). Empty regions are left out."""
+    if k is None:
+        k = exposure_of(gt_hdr, mask)
+    g = to_ldr(gt_hdr, k)
+    t = to_ldr(np.nan_to_num(test_hdr, nan=0.0, posinf=0.0, neginf=0.0), k)
+    m = mask > 0.5
+    ssim_all, smap = ssim_map(g, t, mask)
+    fmap = flip_map(g, t)
+    out = {"all": Scores(psnr_db=psnr_masked(g, t, m), ssim=ssim_all,
+                         flip=float(np.mean(fmap[m])) if m.any() else float("nan"))}
+    for name, r in regions.items():
+        sel = m & np.asarray(r, bool)
+        if sel.any():
+            out[name] = Scores(psnr_db=psnr_masked(g, t, sel), ssim=float(np.nanmean(smap[sel])),
+                               flip=float(np.mean(fmap[sel])))
+    return out
 
 
 def compare(gt_hdr: np.ndarray, test_hdr: np.ndarray, mask: np.ndarray,

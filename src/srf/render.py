@@ -25,6 +25,11 @@ from srf.lights import DirectionalLight, EnvironmentMap, PointLight
 from srf.rig import Camera
 from srf.store import SrfStore
 
+#: Look-up methods (``--lookup``): the paper's rotation L, and the evaluation's baselines.
+LOOKUPS = ("rotation", "none", "inverse-jacobian", "fitted-brdf")
+#: Visualizations (``--viz``, paper Figs. 15 and 16).
+VIZ = ("blend-cameras", "blend-lights", "anisotropy")
+
 
 @dataclass
 class RenderOptions:
@@ -53,6 +58,15 @@ class RenderOptions:
     # "bilinear" interpolates the four nearest pixels (better for sparse surfels);
     # "auto": nearest when the impostor's spacing is at most half an acquisition pixel
     sampling: str = "auto"
+    # how deformed object-space directions become acquisition-space ones: "rotation" (the
+    # paper's L, DESIGN 9), "none" (used as if undeformed), "inverse-jacobian" (J^-1 x,
+    # normalized) or "fitted-brdf" (no look-up: a per-surfel parametric BRDF, srf.brdf_fit)
+    lookup: str = "rotation"
+    # None (shade), or a visualization of VIZ: the camera / light blending fields (each
+    # acquisition camera or light a random color, blended by its ULR weights) or the splats'
+    # anisotropy (ratio of principal axes: blue 1:1, green 1:2, red 1:4 and above)
+    viz: str | None = None
+    seed: int = 0
 
     def check(self) -> None:
         if not (1 <= self.k_cameras <= 16 and 1 <= self.k_lights <= 16):
@@ -65,6 +79,10 @@ class RenderOptions:
             raise InputError(f"sampling must be auto, nearest or bilinear, got {self.sampling!r}")
         if not self.cache_mb > 0:
             raise InputError("cache_mb must be positive")
+        if self.lookup not in LOOKUPS:
+            raise InputError(f"lookup must be one of {', '.join(LOOKUPS)}, got {self.lookup!r}")
+        if self.viz is not None and self.viz not in VIZ:
+            raise InputError(f"viz must be one of {', '.join(VIZ)}, got {self.viz!r}")
 
 
 @dataclass
@@ -97,10 +115,12 @@ class Renderer:
             px = float(store.settings.get("surfel_spacing_px", 1.0))
             sampling = "nearest" if px <= 0.5 else "bilinear"
         self.sampling = sampling
+        self._fit = None  # the fitted-brdf baseline's parameters, loaded on first use
 
-    def check_camera(self, camera: Camera) -> None:
-        """InputError for a camera inside the object or one that does not see it at all."""
-        p = self.surfels.p0
+    def check_camera(self, camera: Camera, deformed=None) -> None:
+        """InputError for a camera inside the object or one that does not see it at all (the
+        deformed object when ``deformed`` is given)."""
+        p = self._geometry(deformed)[0]
         lo, hi = p.min(axis=0), p.max(axis=0)
         C = camera.center
         if np.all(C > lo) and np.all(C < hi):
@@ -156,7 +176,7 @@ class Renderer:
                 np.add.at(acc, lb.light[m][ok], lb.w[m][ok, None] * np.asarray(uniform_c[m], np.float64)[None])
             dense += np.tile(acc, (n, 1))
         for l_obj, rgb in dirs_rgb:
-            l_acq = lookup.apply(L, l_obj) if L is not None else l_obj
+            l_acq = self._map(L, np.asarray(l_obj, np.float64))
             lb = ulr.light_weights(l_acq, self.rig, k=self.options.k_lights)
             valid = lb.light >= 0
             rows = np.repeat(np.arange(n), lb.light.shape[1]).reshape(lb.light.shape)
@@ -167,78 +187,116 @@ class Renderer:
         stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
         return dense.reshape(n, Lr, 3).astype(np.float32)
 
+    # ------------------------------------------------------------------ deformation
+    def deform(self, warp, t: float = 0.0, allow_degenerate: bool = False, warn=None):
+        """The store's surfels deformed by ``warp`` at time ``t`` (srf.warps): positions and
+        tangent axes by the warp and its Jacobian (DESIGN 8). A Jacobian singular or flipping
+        orientation at some surfels is an InputError naming the warp and the fraction affected;
+        with ``allow_degenerate`` a warning, and those surfels are not rendered.
+        Returns a :class:`srf.warps.Deformed` to pass as ``render(..., deformed=)``."""
+        from srf import warps
+
+        sf = self.surfels
+        d = warps.deform_surfels(warp, sf.p0, sf.u0, sf.v0, t)
+        d.keep = warps.check_degenerate(d, warps.describe(warp), allow=allow_degenerate, warn=warn)
+        return d
+
+    def _geometry(self, deformed):
+        """(p, u, v, J, keep) of the surfels to render: rest surfels or the deformed ones."""
+        sf = self.surfels
+        if deformed is None:
+            return sf.p0, sf.u0, sf.v0, None, None
+        if isinstance(deformed, (tuple, list)):
+            p, u, v = deformed[:3]
+            J = deformed[3] if len(deformed) > 3 else None
+            keep = None
+        else:
+            p, u, v = deformed.p, deformed.u, deformed.v
+            J, keep = getattr(deformed, "J", None), getattr(deformed, "keep", None)
+        N = len(sf.p0)
+        out = []
+        for name, x in (("p", p), ("u", u), ("v", v)):
+            x = np.asarray(x, np.float32)
+            if x.shape != (N, 3):
+                raise InputError(f"deformed {name} must have shape ({N}, 3), got {x.shape}")
+            out.append(x)
+        if J is not None:
+            J = np.asarray(J, np.float64)
+            if J.shape != (N, 3, 3):
+                raise InputError(f"deformed J must have shape ({N}, 3, 3), got {J.shape}")
+        if keep is not None:
+            keep = np.asarray(keep, bool)
+            if keep.shape != (N,):
+                raise InputError(f"deformed keep must have shape ({N},), got {keep.shape}")
+        bad = ~np.isfinite(out[0]).all(axis=1) | ~np.isfinite(out[1]).all(axis=1) | ~np.isfinite(out[2]).all(axis=1)
+        if bad.any():
+            if keep is None:
+                raise InputError(f"deformed surfels are not finite: {100 * bad.mean():.2f}% of them")
+            keep = keep & ~bad
+        return out[0], out[1], out[2], J, keep
+
+    def _lookup(self, a, ua, va, J, deformed: bool):
+        """Per-surfel direction maps (n, 3, 3) object -> acquisition space for the options'
+        look-up method, or None where directions are used as they are."""
+        method = self.options.lookup
+        if not deformed or method in ("none", "fitted-brdf"):
+            return None
+        if method == "rotation":
+            sf = self.surfels
+            return lookup.lookup_rotation(sf.u0[a], sf.v0[a], ua, va)
+        # inverse-jacobian: x -> J^-1 x (normalized where applied)
+        if J is None:
+            raise InputError("lookup 'inverse-jacobian' needs the warp's Jacobians (render a Deformed)")
+        return np.linalg.inv(J[a])
+
+    @staticmethod
+    def _map(L, x):
+        """Directions x (n, 3) through per-surfel maps L, unit length (the inverse Jacobian does
+        not keep lengths; the rotation does)."""
+        if L is None:
+            return x
+        y = lookup.apply(L, x)
+        return y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), 1e-30)
+
     # ------------------------------------------------------------------ frame
     def render(self, camera: Camera, lights: list[Light] = (), env: EnvironmentMap | None = None,
-               deformed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Frame:
+               deformed=None) -> Frame:
         """Render ``camera``'s view under ``lights`` (point/directional) and ``env``.
 
-        deformed: optional (p, u, v) (N, 3) deformed surfel positions and tangent axes (object
-        space); None renders the undeformed object.
+        deformed: None renders the undeformed object; else the deformed surfels, a
+        :class:`srf.warps.Deformed` (from :meth:`deform`; carries the Jacobians and the surfels
+        to keep) or a tuple (p, u, v[, J]) of (N, 3) object-space positions and tangent axes.
         """
         opt = self.options
-        if not lights and env is None:
+        lights = list(lights)
+        if not lights and env is None and opt.viz in (None, "blend-lights"):
             raise InputError("nothing lights the scene: give at least one light or an environment map")
-        stats: dict = {}
+        stats: dict = {"lookup": opt.lookup if deformed is not None else "identity"}
         t_all = time.perf_counter()
-        sf = self.surfels
         t0 = time.perf_counter()
-        if deformed is None:
-            p, u, v = sf.p0, sf.u0, sf.v0
-        else:
-            p, u, v = (np.asarray(x, np.float32) for x in deformed)
+        p, u, v, J, keep = self._geometry(deformed)
         a = self._active(camera, p, u, v)
+        if keep is not None:
+            a = a[keep[a]]
+            stats["surfels_dropped"] = int(np.count_nonzero(~keep))
         pa, ua, va = p[a], u[a], v[a]
         stats["surfels"] = len(p)
         stats["surfels_active"] = len(a)
         stats["ms_cull"] = 1e3 * (time.perf_counter() - t0)
 
         t0 = time.perf_counter()
-        L = None if deformed is None else lookup.lookup_rotation(sf.u0[a], sf.v0[a], ua, va)
+        L = self._lookup(a, ua, va, J, deformed is not None)
         v_obj = camera.center[None, :] - pa
         v_obj /= np.linalg.norm(v_obj, axis=1, keepdims=True)
-        v_acq = lookup.apply(L, v_obj) if L is not None else v_obj
+        v_acq = self._map(L, v_obj)
         stats["ms_lookup"] = 1e3 * (time.perf_counter() - t0)
 
-        t0 = time.perf_counter()
-        cb = ulr.camera_weights(sf.p0[a], v_acq, self.rig, sf.vis[a], k=opt.k_cameras)
-        stats["ms_camera_weights"] = 1e3 * (time.perf_counter() - t0)
-        if self.sampling == "nearest":
-            # bilinear interpolation at a pixel center is exactly that pixel
-            cb.xy = np.floor(cb.xy) + np.float32(0.5)
-        stats["surfels_fallback"] = cb.n_fallback
-        stats["surfels_no_camera"] = cb.n_empty
-
-        env_dirs = env_rgb = None
-        project_env = None
-        if env is not None:
-            path = opt.env_path
-            if path == "auto":
-                path = "project" if deformed is None else "sample"
-            if path == "project":
-                if not self.rig.shared_lights:
-                    raise InputError("env_path 'project' needs one light set shared by all views")
-                # soft ULR sharing beats hard Voronoi cells by 1-3 dB at ~30 acquisition lights
-                project_env = env.project_onto(self.rig.light_dir[0], soft="ulr", k=opt.k_lights)
-            else:
-                env_dirs, env_rgb = env.to_directional(opt.env_samples)
-            stats["env_path"] = path
-
-        t0 = time.perf_counter()
-        if self.rig.shared_lights:
-            dense = self._light_dense(a, pa, L, list(lights), env_dirs, env_rgb, stats)
-            if project_env is not None:
-                dense += np.asarray(project_env, np.float32)[None]
-            ops = self._ops_dense(cb, dense)
+        if opt.viz == "anisotropy":
+            radiance = anisotropy_colors(ua, va)
+        elif opt.lookup == "fitted-brdf" and opt.viz is None:
+            radiance = self._shade_fitted(a, pa, ua, va, v_obj, lights, env, stats)
         else:
-            ops = self._ops_per_camera(a, pa, L, list(lights), env_dirs, env_rgb, cb, stats)
-        stats["ms_ops"] = 1e3 * (time.perf_counter() - t0)
-
-        t0 = time.perf_counter()
-        radiance, es = shading.execute(ops, self.source, len(a), order=opt.order, cache=self.cache)
-        stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
-        for name in ("ops", "merged_ops", "chunks_needed", "chunk_reads", "bytes_read", "cache_hits",
-                     "naive_chunk_reads", "naive_bytes_read"):
-            stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))
+            radiance = self._shade_ulr(a, pa, L, v_acq, lights, env, deformed is not None, stats)
 
         if not np.all(np.isfinite(radiance)):
             bad = int(np.count_nonzero(~np.isfinite(radiance).all(axis=1)))
@@ -251,6 +309,91 @@ class Renderer:
         stats["ms_splat"] = 1e3 * (time.perf_counter() - t0)
         stats["ms_total"] = 1e3 * (time.perf_counter() - t_all)
         return Frame(rgb=img.rgb, alpha=img.alpha, depth=img.depth, stats=stats)
+
+    def _shade_ulr(self, a, pa, L, v_acq, lights, env, deformed: bool, stats) -> np.ndarray:
+        """Per-surfel radiance (n, 3) f32 from the reflectance field: ULR over cameras and
+        lights, deferred shading against the chunk cache (or a blending-field visualization)."""
+        opt = self.options
+        sf = self.surfels
+        t0 = time.perf_counter()
+        cb = ulr.camera_weights(sf.p0[a], v_acq, self.rig, sf.vis[a], k=opt.k_cameras)
+        stats["ms_camera_weights"] = 1e3 * (time.perf_counter() - t0)
+        if self.sampling == "nearest":
+            # bilinear interpolation at a pixel center is exactly that pixel
+            cb.xy = np.floor(cb.xy) + np.float32(0.5)
+        stats["surfels_fallback"] = cb.n_fallback
+        stats["surfels_no_camera"] = cb.n_empty
+        if opt.viz == "blend-cameras":
+            return _blend_colors(cb.cam, cb.w, palette(self.rig.n_views, opt.seed))
+        if opt.viz == "blend-lights":
+            return self._blend_lights(pa, L, lights, env, cb)
+
+        env_dirs = env_rgb = None
+        project_env = None
+        if env is not None:
+            path = opt.env_path
+            if path == "auto":
+                path = "project" if not deformed else "sample"
+            if path == "project":
+                if not self.rig.shared_lights:
+                    raise InputError("env_path 'project' needs one light set shared by all views")
+                # soft ULR sharing beats hard Voronoi cells by 1-3 dB at ~30 acquisition lights
+                project_env = env.project_onto(self.rig.light_dir[0], soft="ulr", k=opt.k_lights)
+            else:
+                env_dirs, env_rgb = env.to_directional(opt.env_samples)
+            stats["env_path"] = path
+
+        t0 = time.perf_counter()
+        if self.rig.shared_lights:
+            dense = self._light_dense(a, pa, L, lights, env_dirs, env_rgb, stats)
+            if project_env is not None:
+                dense += np.asarray(project_env, np.float32)[None]
+            ops = self._ops_dense(cb, dense)
+        else:
+            ops = self._ops_per_camera(a, pa, L, lights, env_dirs, env_rgb, cb, stats)
+        stats["ms_ops"] = 1e3 * (time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        radiance, es = shading.execute(ops, self.source, len(a), order=opt.order, cache=self.cache)
+        stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
+        for name in ("ops", "merged_ops", "chunks_needed", "chunk_reads", "bytes_read", "cache_hits",
+                     "naive_chunk_reads", "naive_bytes_read"):
+            stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))
+        return radiance
+
+    def _blend_lights(self, pa, L, lights, env, cb) -> np.ndarray:
+        """The light blending field of the first light (paper Fig. 16): each acquisition light a
+        random color, blended by the ULR light weights of the light's mapped direction."""
+        if lights:
+            l_obj, _ = lights[0].directions_at(pa)
+        else:
+            # an environment alone: its brightest direction
+            d, c = env.to_directional(64)
+            l_obj = np.broadcast_to(d[int(np.argmax(c.sum(axis=1)))], pa.shape)
+        l_acq = self._map(L, np.asarray(l_obj, np.float64))
+        lb = ulr.light_weights(l_acq, self.rig, cams=cb.cam, k=self.options.k_lights)
+        light, w = (lb.light, lb.w) if not lb.per_camera else (lb.light[:, 0], lb.w[:, 0])
+        return _blend_colors(light, w, palette(self.rig.n_lights, self.options.seed + 1))
+
+    def _shade_fitted(self, a, pa, ua, va, v_obj, lights, env, stats) -> np.ndarray:
+        """Per-surfel radiance from the fitted parametric BRDF, shaded with the deformed normal
+        (the explicit-model baseline; no shadows, no interreflections)."""
+        from srf import brdf_fit
+
+        t0 = time.perf_counter()
+        if self._fit is None:
+            self._fit = brdf_fit.fitted_for(self.store)
+        stats["ms_fit_load"] = 1e3 * (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        n = np.cross(ua.astype(np.float64), va.astype(np.float64))
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+        srcs = [light.directions_at(pa) for light in lights]
+        if env is not None:
+            d, c = env.to_directional(self.options.env_samples)
+            srcs += [(np.broadcast_to(dj, pa.shape), np.broadcast_to(cj, pa.shape)) for dj, cj in zip(d, c)]
+        rad = self._fit.shade(a, n, v_obj, srcs)
+        stats["ms_fitted_brdf"] = 1e3 * (time.perf_counter() - t0)
+        return np.asarray(rad, np.float32)
 
     def _ops_dense(self, cb: ulr.CameraBlend, dense: np.ndarray) -> shading.ShadingOps:
         """Operations from per-surfel dense light weights (n, L, 3) and camera blends."""
@@ -284,10 +427,57 @@ class Renderer:
                         for d, c in zip(env_dirs, env_rgb)]
         idx = np.arange(len(a), dtype=np.int32)
         for l_obj, rgb in sources:
-            l_acq = lookup.apply(L, l_obj) if L is not None else l_obj
+            l_acq = self._map(L, np.asarray(l_obj, np.float64))
             lb = ulr.light_weights(l_acq, self.rig, cams=cb.cam, k=self.options.k_lights)
             li, lw = lb.for_cameras(cb.cam.shape[1])
             parts.append(shading.collect_ops(idx, cb.cam, cb.w, cb.xy, li, lw,
                                              np.asarray(rgb, np.float32)))
         stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
         return shading.ShadingOps.concat(parts)
+
+
+# --------------------------------------------------------------------------------------------
+# Visualizations
+# --------------------------------------------------------------------------------------------
+
+
+def palette(n: int, seed: int = 0) -> np.ndarray:
+    """n random, well-saturated colors (n, 3) f32 in [0, 1]: random hues, saturation 0.6-1."""
+    rng = np.random.default_rng(seed)
+    h = rng.random(n)
+    s = rng.uniform(0.6, 1.0, n)
+    # HSV -> RGB with value 1
+    k = (np.array([5.0, 3.0, 1.0])[None, :] + 6.0 * h[:, None]) % 6.0
+    rgb = 1.0 - s[:, None] * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+    return rgb.astype(np.float32)
+
+
+def _blend_colors(idx: np.ndarray, w: np.ndarray, colors: np.ndarray) -> np.ndarray:
+    """sum_k w[n, k] colors[idx[n, k]] over valid (idx >= 0) entries: (n, 3) f32."""
+    valid = idx >= 0
+    c = colors[np.where(valid, idx, 0)] * np.where(valid, w, 0.0)[..., None]
+    return c.sum(axis=1).astype(np.float32)
+
+
+#: Anisotropy color ramp over log2(ratio): 1:1 blue, 1:2 green, 1:4 and above red.
+_ANISO_RAMP = np.array([[0.1, 0.25, 1.0], [0.1, 0.85, 0.2], [1.0, 0.1, 0.1]], np.float32)
+
+
+def anisotropy_ratio(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Ratio (n,) >= 1 of the principal axes of splats spanned by tangent axes u, v (n, 3):
+    the singular values of [u v], from the eigenvalues of its 2 x 2 Gram matrix."""
+    u = np.asarray(u, np.float64)
+    v = np.asarray(v, np.float64)
+    a, b, c = (u * u).sum(1), (u * v).sum(1), (v * v).sum(1)
+    m, d = 0.5 * (a + c), np.sqrt(np.maximum(0.25 * (a - c) ** 2 + b * b, 0.0))
+    lo = np.maximum(m - d, 0.0)
+    return np.sqrt((m + d) / np.maximum(lo, 1e-300))
+
+
+def anisotropy_colors(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(n, 3) f32 colors of the splats' anisotropy: blue 1:1, green 1:2, red 1:4 and above,
+    interpolated in log2 of the ratio."""
+    x = np.clip(np.log2(anisotropy_ratio(u, v)), 0.0, 2.0)
+    i = np.minimum(np.floor(x).astype(int), 1)
+    t = (x - i)[:, None].astype(np.float32)
+    return _ANISO_RAMP[i] * (1 - t) + _ANISO_RAMP[i + 1] * t

@@ -1,0 +1,623 @@
+"""Animation: scene files, keyframed timelines, frames, video, resumable and distributed.
+
+A scene file (TOML, docs/scene-files.md) names a store, the output (resolution, frame range and
+rate, formats), a camera path, lights and an environment with keyframed parameters, a warp stack
+(srf.warps, keyframed) and render options. :func:`load_scene` validates it with pydantic and
+reports the key and the line of the first problem. :func:`animate` renders every frame (time
+``t = frame / fps`` seconds), each written atomically, skips frames already finished (so a rerun
+after an interruption resumes and yields the same frames), optionally on a Dask cluster, then
+encodes the video (H.264, imageio-ffmpeg) and a contact sheet.
+
+Keyframes everywhere have the form ``[[t, value], ...]`` (seconds, strictly increasing; values
+numbers or 3-vectors), interpolated by :class:`srf.warps.Keyframes` (linear between two keys,
+monotone cubic for more, constant outside); a plain value is a constant.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from srf.errors import InputError, SrfError
+from srf.warps import Keyframes
+
+FRAME_DIGITS = 5
+MANIFEST = "animation.json"
+FORMATS = ("png", "exr", "mp4")
+
+# --------------------------------------------------------------------------------------------
+# Keyframed values
+# --------------------------------------------------------------------------------------------
+
+Number = float
+Vec3 = tuple[float, float, float]
+KeyNumber = Union[float, list[tuple[float, float]]]
+KeyVec3 = Union[Vec3, list[tuple[float, Vec3]]]
+
+
+def _keys(v, where: str, key: str) -> Keyframes:
+    """A constant or [[t, value], ...] as Keyframes (the order is checked)."""
+    if isinstance(v, list) and v and isinstance(v[0], tuple) and len(v[0]) == 2 and not isinstance(v[0][0], tuple):
+        if isinstance(v[0][1], (tuple, list)) or isinstance(v[0][1], (int, float)):
+            return Keyframes.make(where, key, [(t, x) for t, x in v])
+    return Keyframes((0.0,), (v,))
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _check_order(v, info):
+    if isinstance(v, list) and v and isinstance(v[0], tuple):
+        times = [t for t, _ in v]
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError(f"keyframes out of order (times must strictly increase, got "
+                             f"{', '.join(f'{t:g}' for t in times)})")
+    return v
+
+
+class OutputSpec(_Model):
+    """[output]: image size, frames, rate, formats and tone mapping."""
+
+    size: tuple[Annotated[int, Field(ge=16, le=8192)], Annotated[int, Field(ge=16, le=8192)]] = (512, 512)
+    fps: Annotated[float, Field(gt=0, le=240)] = 24.0
+    frames: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=1)]] | None = None
+    duration: Annotated[float, Field(gt=0)] | None = None
+    formats: list[Literal["png", "exr", "mp4"]] = ["png", "mp4"]
+    exposure: Union[float, Literal["auto"]] = "auto"
+    tone: Literal["clip", "filmic"] = "filmic"
+    background: Vec3 = (0.0, 0.0, 0.0)
+    contact_sheet: bool = True
+    name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_.-]+$")] = "animation"
+
+    @model_validator(mode="after")
+    def _range(self):
+        if self.frames is not None and self.duration is not None:
+            raise ValueError("give frames or duration, not both")
+        if self.frames is not None and self.frames[1] <= self.frames[0]:
+            raise ValueError(f"frames [{self.frames[0]}, {self.frames[1]}) is empty")
+        if "mp4" in self.formats and (self.size[0] % 2 or self.size[1] % 2):
+            raise ValueError("mp4 needs an even width and height")
+        return self
+
+    def frame_range(self) -> range:
+        if self.frames is not None:
+            return range(*self.frames)
+        return range(0, max(1, int(round((self.duration or 4.0) * self.fps))))
+
+
+class RenderSpec(_Model):
+    """[render]: the renderer's options (srf.render.RenderOptions)."""
+
+    lookup: Literal["rotation", "none", "inverse-jacobian", "fitted-brdf"] = "rotation"
+    lowpass_px: Annotated[float, Field(ge=0, le=4)] = 0.3
+    k_cameras: Annotated[int, Field(ge=1, le=16)] = 4
+    k_lights: Annotated[int, Field(ge=1, le=16)] = 4
+    cache_mb: Annotated[float, Field(gt=0)] = 256.0
+    env_samples: Annotated[int, Field(ge=1, le=4096)] = 128
+    allow_degenerate: bool = False
+
+
+class CameraSpec(_Model):
+    """[camera]: an orbit (azimuth, elevation, distance about a target) or look-at (eye,
+    target); every number and vector may be keyframed; fov is horizontal, degrees."""
+
+    type: Literal["orbit", "look_at"] = "orbit"
+    azimuth: KeyNumber = 30.0
+    elevation: KeyNumber = 15.0
+    distance: KeyNumber = 3.2
+    eye: KeyVec3 | None = None
+    target: KeyVec3 = (0.0, 0.0, 0.0)
+    up: Vec3 = (0.0, 0.0, 1.0)
+    fov: KeyNumber = 32.0
+
+    _order = field_validator("azimuth", "elevation", "distance", "eye", "target", "fov")(_check_order)
+
+    @model_validator(mode="after")
+    def _eye(self):
+        if self.type == "look_at" and self.eye is None:
+            raise ValueError("a look_at camera needs 'eye'")
+        if self.type == "orbit" and self.eye is not None:
+            raise ValueError("'eye' is for type = \"look_at\" (an orbit has azimuth, elevation, distance)")
+        return self
+
+
+class LightSpec(_Model):
+    """[[light]]: a point light (position, attenuation) or a directional one (direction);
+    rgb and the intensity multiplier keyframable."""
+
+    type: Literal["point", "directional"] = "point"
+    position: KeyVec3 | None = None
+    direction: KeyVec3 | None = None
+    rgb: KeyVec3 = (1.0, 1.0, 1.0)
+    intensity: KeyNumber = 1.0
+    attenuation: Vec3 = (0.0, 0.0, 1.0)
+
+    _order = field_validator("position", "direction", "rgb", "intensity")(_check_order)
+
+    @model_validator(mode="after")
+    def _where(self):
+        if self.type == "point" and (self.position is None or self.direction is not None):
+            raise ValueError("a point light needs 'position' (and no 'direction')")
+        if self.type == "directional" and (self.direction is None or self.position is not None):
+            raise ValueError("a directional light needs 'direction' (and no 'position')")
+        return self
+
+
+class EnvironmentSpec(_Model):
+    """[environment]: a lat-long HDR map (builtin name or EXR path) turned about +Z and scaled."""
+
+    map: str
+    rotate: KeyNumber = 0.0
+    scale: KeyNumber = 1.0
+
+    _order = field_validator("rotate", "scale")(_check_order)
+
+
+class SceneFile(_Model):
+    """A whole scene file."""
+
+    store: str
+    output: OutputSpec = OutputSpec()
+    render: RenderSpec = RenderSpec()
+    camera: CameraSpec = CameraSpec()
+    light: list[LightSpec] = []
+    environment: EnvironmentSpec | None = None
+    warp: list[dict[str, Any]] = []
+
+    @model_validator(mode="after")
+    def _lit(self):
+        if not self.light and self.environment is None:
+            raise ValueError("nothing lights the scene: add a [[light]] or an [environment]")
+        return self
+
+
+# --------------------------------------------------------------------------------------------
+# Loading, with the key and the line of an error
+# --------------------------------------------------------------------------------------------
+
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_.-]+)\s*\]\]?")
+_KEY = re.compile(r"^\s*([A-Za-z0-9_-]+)\s*=")
+
+
+def line_of(text: str, loc: tuple) -> int | None:
+    """The line (1-based) of the key at pydantic location ``loc`` (e.g. ("light", 1, "rgb")) in
+    TOML ``text``: tracks table headers and [[array]] counts; the table's header line when the
+    key is not written (a missing key), None when nothing matches."""
+    loc = tuple(loc)
+    counts: dict[str, int] = {}
+    path: tuple = ()
+    best = None
+    for i, line in enumerate(text.splitlines(), start=1):
+        m = _HEADER.match(line)
+        if m:
+            name = m.group(2)
+            if m.group(1) == "[[":
+                counts[name] = counts.get(name, -1) + 1
+                path = (name, counts[name])
+            else:
+                path = tuple(name.split("."))
+            if loc[:len(path)] == path and (best is None or len(path) > best[0]):
+                best = (len(path), i)
+            continue
+        m = _KEY.match(line)
+        if m:
+            full = path + (m.group(1),)
+            if loc[:len(full)] == full and (best is None or len(full) >= best[0]):
+                best = (len(full), i)
+    return None if best is None else best[1]
+
+
+def _fmt_loc(loc) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def load_scene(path) -> "Animation":
+    """Read and validate a scene file; InputError ``FILE:LINE: key: problem`` on any error."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"no such scene file: {path}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read scene file {path}: {e}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"{path}: not valid TOML: {e}") from None
+    try:
+        scene = SceneFile.model_validate(doc)
+    except ValidationError as e:
+        err = e.errors()[0]
+        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and ("[" in p or p in (
+            "float", "list[tuple[float,float]]", "tuple[float,float,float]", "function-after"))))
+        loc = tuple(p for p in loc if not (isinstance(p, str) and p.startswith(("list[", "tuple["))))
+        line = line_of(text, loc)
+        where = f"{path}:{line}" if line else str(path)
+        msg = err["msg"].removeprefix("Value error, ")
+        key = _fmt_loc(loc) or "scene"
+        raise InputError(f"{where}: {key}: {msg}") from None
+    return Animation(scene, path, text)
+
+
+# --------------------------------------------------------------------------------------------
+# The compiled timeline
+# --------------------------------------------------------------------------------------------
+
+
+class Animation:
+    """A validated scene file with its keyframes compiled: camera, lights, environment and warp
+    at any time t (seconds)."""
+
+    def __init__(self, scene: SceneFile, path: Path, text: str):
+        from srf import warps
+
+        self.scene = scene
+        self.path = Path(path)
+        self.text = text
+        s = scene.store
+        self.store_path = s if "://" in s or os.path.isabs(s) else str((self.path.parent / s).resolve())
+        c = scene.camera
+        self._cam = {k: _keys(getattr(c, k), f"{path}: camera", k)
+                     for k in ("azimuth", "elevation", "distance", "target", "fov")}
+        if c.eye is not None:
+            self._cam["eye"] = _keys(c.eye, f"{path}: camera", "eye")
+        self._lights = []
+        for i, l in enumerate(scene.light):
+            where = f"{path}: light[{i}]"
+            pos = l.position if l.type == "point" else l.direction
+            self._lights.append((l, _keys(pos, where, "position" if l.type == "point" else "direction"),
+                                 _keys(l.rgb, where, "rgb"), _keys(l.intensity, where, "intensity")))
+        self._env = None
+        self._env_map = None
+        if scene.environment is not None:
+            e = scene.environment
+            self._env = (_keys(e.rotate, f"{path}: environment", "rotate"),
+                         _keys(e.scale, f"{path}: environment", "scale"))
+        try:
+            self.warp = warps.warps_from_dict({"warp": [dict(w) for w in scene.warp]}, source=str(path)) \
+                if scene.warp else None
+        except InputError as e:
+            # name the line of the warp the message is about
+            m = re.search(r"warp\[(\d+)\]|warp #(\d+)", str(e))
+            line = None
+            if m:
+                idx = int(m.group(1) or m.group(2))
+                line = line_of(text, ("warp", idx))
+            raise InputError(f"{path}:{line}: {e}" if line else str(e)) from None
+        self.frames = scene.output.frame_range()
+        self.digest = hashlib.sha256(scene.model_dump_json().encode()).hexdigest()[:16]
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.scene.output.size
+
+    def time_of(self, frame: int) -> float:
+        return frame / self.scene.output.fps
+
+    def camera(self, t: float):
+        from srf.rig import Camera
+
+        c, k = self.scene.camera, self._cam
+        W, H = self.size
+        if c.type == "orbit":
+            return Camera.orbit(k["azimuth"](t), k["elevation"](t), k["distance"](t), k["fov"](t),
+                                W, H, target=k["target"](t))
+        return Camera.look_at(k["eye"](t), k["target"](t), c.up, k["fov"](t), W, H)
+
+    def lights(self, t: float) -> list:
+        from srf.lights import DirectionalLight, PointLight
+
+        out = []
+        for spec, where, rgb, inten in self._lights:
+            c = np.maximum(np.asarray(rgb(t), np.float64) * float(inten(t)), 0.0)
+            if not c.any():
+                continue  # a light faded out
+            if spec.type == "point":
+                out.append(PointLight(where(t), c, attenuation=spec.attenuation))
+            else:
+                out.append(DirectionalLight(where(t), c))
+        return out
+
+    def environment(self, t: float):
+        from srf.lights import EnvironmentMap
+
+        if self._env is None:
+            return None
+        rot, scale = self._env
+        s = float(scale(t))
+        if s <= 0:
+            return None
+        if self._env_map is None:
+            m = self.scene.environment.map
+            if m in ("studio", "sunset"):
+                self._env_map = EnvironmentMap.builtin(m)
+            else:
+                p = Path(m) if os.path.isabs(m) else self.path.parent / m
+                self._env_map = EnvironmentMap.from_exr(p)
+        return EnvironmentMap(self._env_map.data, rotate_deg=float(rot(t)), scale=s,
+                              name=self.scene.environment.map)
+
+    def render_options(self):
+        from srf.render import RenderOptions
+
+        r = self.scene.render
+        return RenderOptions(lookup=r.lookup, lowpass_px=r.lowpass_px, k_cameras=r.k_cameras,
+                             k_lights=r.k_lights, cache_mb=r.cache_mb, env_samples=r.env_samples)
+
+
+# --------------------------------------------------------------------------------------------
+# Rendering frames
+# --------------------------------------------------------------------------------------------
+
+_RENDERERS: dict[tuple, Any] = {}
+
+
+def _renderer(anim: Animation):
+    """A Renderer per (store, options), kept across frames (and across tasks on a worker)."""
+    from srf.render import Renderer
+    from srf.store import SrfStore
+
+    key = (anim.store_path, json.dumps(anim.scene.render.model_dump(), sort_keys=True))
+    if key not in _RENDERERS:
+        store = SrfStore.open(anim.store_path, require=("acquire", "codes", "impostor"))
+        _RENDERERS[key] = Renderer(store, anim.render_options())
+    return _RENDERERS[key]
+
+
+def frame_paths(out_dir: Path, frame: int, formats) -> dict[str, Path]:
+    d = Path(out_dir) / "frames"
+    return {f: d / f"frame_{frame:0{FRAME_DIGITS}d}.{f}" for f in formats if f in ("png", "exr")}
+
+
+def render_frame(anim: Animation, frame: int):
+    """The frame's image: (Frame, time s) rendered at t = frame / fps."""
+    r = _renderer(anim)
+    t = anim.time_of(frame)
+    deformed = None
+    if anim.warp is not None:
+        deformed = r.deform(anim.warp, t, allow_degenerate=anim.scene.render.allow_degenerate)
+    return r.render(anim.camera(t), anim.lights(t), env=anim.environment(t), deformed=deformed), t
+
+
+def _ldr(anim: Animation, rgb, alpha, exposure_ev: float) -> np.ndarray:
+    from srf.viz import tonemap
+
+    ldr = tonemap(rgb, exposure_ev, anim.scene.output.tone)
+    bg = np.asarray(anim.scene.output.background, np.float32)
+    return ldr * alpha[..., None] + bg * (1.0 - alpha[..., None])
+
+
+def write_frame(anim: Animation, out_dir: Path, frame: int, exposure_ev: float) -> float:
+    """Render and write one frame (each file atomically); returns the render milliseconds."""
+    from srf.viz import write_exr, write_png
+
+    f, _ = render_frame(anim, frame)
+    paths = frame_paths(out_dir, frame, anim.scene.output.formats)
+    if "exr" in paths:
+        write_exr(paths["exr"], f.rgb, f.alpha, f.depth)
+    if "png" in paths or "mp4" in anim.scene.output.formats:
+        # mp4 is encoded from the PNG frames, so they are written whenever a video is asked for
+        p = paths.get("png") or Path(out_dir) / "frames" / f"frame_{frame:0{FRAME_DIGITS}d}.png"
+        write_png(p, _ldr(anim, f.rgb, f.alpha, exposure_ev))
+    return float(f.stats.get("ms_total", 0.0))
+
+
+def _needed(anim: Animation) -> list[str]:
+    fm = set(anim.scene.output.formats)
+    if "mp4" in fm:
+        fm.add("png")
+    return sorted(fm - {"mp4"})
+
+
+def frame_done(anim: Animation, out_dir: Path, frame: int) -> bool:
+    return all(p.exists() for p in frame_paths(out_dir, frame, _needed(anim)).values())
+
+
+def _batch(scene_path: str, out_dir: str, frames: list[int], exposure_ev: float) -> list[tuple[int, float]]:
+    """A worker's task: load the scene (cached per process) and write ``frames``."""
+    anim = _SCENES.get(scene_path)
+    if anim is None:
+        anim = _SCENES[scene_path] = load_scene(scene_path)
+    return [(i, write_frame(anim, Path(out_dir), i, exposure_ev)) for i in frames]
+
+
+_SCENES: dict[str, Animation] = {}
+
+
+# --------------------------------------------------------------------------------------------
+# The job
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class AnimateResult:
+    out_dir: Path
+    frames: int
+    rendered: int
+    skipped: int
+    exposure_ev: float
+    video: Path | None
+    contact_sheet: Path | None
+    seconds: float
+    frame_ms: list[float]
+
+
+def _prepare_out(anim: Animation, out_dir: Path, overwrite: bool) -> None:
+    """Create ``out_dir`` (or check it), and its manifest: the scene's digest. Frames of another
+    scene there are an error (or removed with ``overwrite``)."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / ".srf-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise InputError(f"output folder {out_dir} is not writable: {e.strerror or e}") from None
+    man = out_dir / MANIFEST
+    if man.exists():
+        try:
+            old = json.loads(man.read_text())
+        except (OSError, ValueError):
+            old = {}
+        if old.get("digest") != anim.digest:
+            if not overwrite:
+                raise InputError(f"{out_dir} holds frames of another scene (or other settings); "
+                                 "use --overwrite to replace them, or another folder")
+            shutil.rmtree(out_dir / "frames", ignore_errors=True)
+            man.unlink()
+
+
+def _write_manifest(anim: Animation, out_dir: Path, exposure_ev: float) -> None:
+    doc = {"digest": anim.digest, "scene_file": str(anim.path), "store": anim.store_path,
+           "frames": [anim.frames.start, anim.frames.stop], "fps": anim.scene.output.fps,
+           "exposure_ev": exposure_ev, "scene": anim.scene.model_dump(mode="json")}
+    tmp = out_dir / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n")
+    os.replace(tmp, out_dir / MANIFEST)
+
+
+def _exposure(anim: Animation, out_dir: Path) -> float:
+    """The animation's exposure (stops): the scene's number, or for "auto" (decided once, from
+    the middle frame, and kept in the manifest so reruns and workers agree)."""
+    e = anim.scene.output.exposure
+    if e != "auto":
+        return float(e)
+    man = out_dir / MANIFEST
+    if man.exists():
+        try:
+            return float(json.loads(man.read_text())["exposure_ev"])
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+    from srf.viz import auto_exposure
+
+    mid = anim.frames[len(anim.frames) // 2]
+    f, _ = render_frame(anim, mid)
+    k = auto_exposure(f.rgb, np.repeat((f.alpha > 0.5)[..., None], 3, -1), 99.0)
+    return float(np.log2(k))
+
+
+def animate(scene_path, out_dir, scheduler: str | None = None, workers: int | None = None,
+            overwrite: bool = False, progress: Callable[[int, int], None] | None = None,
+            batch: int = 4) -> AnimateResult:
+    """Render the scene file's frames into ``out_dir``/frames, then the video and the contact
+    sheet. Frames already written are skipped. ``scheduler``/``workers``: render on a Dask
+    cluster (each worker opens the store itself). ``progress(done, total)``."""
+    t0 = time.perf_counter()
+    anim = load_scene(scene_path)
+    out_dir = Path(out_dir)
+    # the store must open here too: a bad path or URL is an error before anything is written;
+    # so is a scheduler that cannot be reached
+    _renderer(anim)
+    client = cluster = None
+    if scheduler is not None or workers is not None:
+        from srf.cluster import dask_client
+
+        client, cluster = dask_client(scheduler, workers)
+    try:
+        _prepare_out(anim, out_dir, overwrite)
+        exposure_ev = _exposure(anim, out_dir)
+        _write_manifest(anim, out_dir, exposure_ev)
+        (out_dir / "frames").mkdir(exist_ok=True)
+
+        todo = [i for i in anim.frames if not frame_done(anim, out_dir, i)]
+        total = len(anim.frames)
+        done = total - len(todo)
+        if progress:
+            progress(done, total)
+        frame_ms: list[float] = []
+        if client is None:
+            for i in todo:
+                frame_ms.append(write_frame(anim, out_dir, i, exposure_ev))
+                done += 1
+                if progress:
+                    progress(done, total)
+        elif todo:
+            from distributed import as_completed
+
+            chunks = [todo[k:k + batch] for k in range(0, len(todo), batch)]
+            futs = [client.submit(_batch, str(Path(scene_path).resolve()), str(out_dir.resolve()),
+                                  c, exposure_ev, pure=False) for c in chunks]
+            for fut in as_completed(futs):
+                res = fut.result()
+                frame_ms += [ms for _, ms in res]
+                done += len(res)
+                if progress:
+                    progress(done, total)
+    finally:
+        from srf.cluster import close
+
+        close(client, cluster)
+
+    video = encode_video(anim, out_dir) if "mp4" in anim.scene.output.formats else None
+    sheet = write_contact_sheet(anim, out_dir) if anim.scene.output.contact_sheet else None
+    return AnimateResult(out_dir=out_dir, frames=total, rendered=len(todo), skipped=total - len(todo),
+                         exposure_ev=exposure_ev, video=video, contact_sheet=sheet,
+                         seconds=time.perf_counter() - t0, frame_ms=frame_ms)
+
+
+def _read_png(path: Path) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+def encode_video(anim: Animation, out_dir: Path) -> Path:
+    """H.264 MP4 of the PNG frames (yuv420p, plays everywhere), written to a temporary file and
+    renamed."""
+    import imageio_ffmpeg
+
+    W, H = anim.size
+    path = out_dir / f"{anim.scene.output.name}.mp4"
+    tmp = out_dir / f".{anim.scene.output.name}.tmp.mp4"
+    gen = imageio_ffmpeg.write_frames(str(tmp), (W, H), fps=anim.scene.output.fps, codec="libx264",
+                                      pix_fmt_out="yuv420p", quality=8, macro_block_size=1,
+                                      output_params=["-movflags", "+faststart"])
+    try:
+        gen.send(None)
+        for i in anim.frames:
+            gen.send(np.ascontiguousarray(_read_png(frame_paths(out_dir, i, ["png"])["png"])))
+        gen.close()
+    except BaseException:
+        gen.close()
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+    return path
+
+
+def write_contact_sheet(anim: Animation, out_dir: Path, count: int = 8, cols: int = 4, gap: int = 4) -> Path:
+    """A grid of ``count`` frames spread over the animation (PNG)."""
+    from srf.viz import write_png
+
+    idx = [anim.frames[int(round(k))] for k in np.linspace(0, len(anim.frames) - 1, min(count, len(anim.frames)))]
+    imgs = [_read_png(frame_paths(out_dir, i, ["png"])["png"]).astype(np.float32) / 255.0 for i in idx]
+    H, W = imgs[0].shape[:2]
+    rows = -(-len(imgs) // cols)
+    c = min(cols, len(imgs))
+    sheet = np.ones((rows * (H + gap) - gap, c * (W + gap) - gap, 3), np.float32)
+    for k, img in enumerate(imgs):
+        r, q = divmod(k, cols)
+        sheet[r * (H + gap):r * (H + gap) + H, q * (W + gap):q * (W + gap) + W] = img
+    path = out_dir / "contact_sheet.png"
+    write_png(path, sheet)
+    return path
+
+
+__all__ = ["SceneFile", "Animation", "AnimateResult", "load_scene", "animate", "render_frame",
+           "write_frame", "encode_video", "write_contact_sheet", "line_of", "SrfError"]
