@@ -472,3 +472,57 @@ def test_decode_and_exec_twins(store, source):
     b = kern.reduce_ops_ref(fstart, num, den, osurf, 30, 1e-3)
     np.testing.assert_allclose(a[0], b[0], rtol=1e-10, atol=1e-12)
     assert a[1] == b[1]
+
+
+def test_dense_merged_ops_matches_its_twin_and_the_merge_of_raw_ops():
+    """Merged operations straight from dense light weights are the ones execute's merge makes
+    from the raw (surfel, camera, light) operations."""
+    from srf._kernels import shading as K
+
+    rng = np.random.default_rng(3)
+    n, L, kc = 300, 12, 4
+    dense = rng.random((n, L, 3)).astype(np.float32)
+    dense[rng.random((n, L)) < 0.7] = 0.0
+    dense[:10] = 0.0  # unlit surfels make no ops
+    cam = rng.integers(0, 20, (n, kc)).astype(np.int32)
+    cam[rng.random((n, kc)) < 0.2] = -1
+    w = rng.random((n, kc)).astype(np.float32)
+    w[rng.random((n, kc)) < 0.1] = 0.0
+    xy = (rng.random((n, kc, 2)) * 30).astype(np.float32)
+    a = K.dense_merged_ops(dense, cam, w, xy)
+    b = K.dense_merged_ops_ref(dense, cam, w, xy)
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+    # the same as merging raw operations (one per surfel, selected camera, lit light)
+    s, q, j = np.nonzero((cam[:, :, None] >= 0) & (w[:, :, None] > 0) & np.any(dense != 0, axis=2)[:, None, :])
+    rgb = dense[s, j] * w[s, q][:, None]
+    first, es, el, ew = K.merge_ops_ref(s.astype(np.int32), cam[s, q], xy[s, q, 0], xy[s, q, 1],
+                                        j.astype(np.int32), rgb.astype(np.float32), n, 20, L)
+    # merge_ops lists a surfel's ops by camera, dense_merged_ops by camera slot
+    o = np.lexsort((a[1], a[0]))
+    assert np.array_equal(s[first], a[0][o]) and np.array_equal(cam[s, q][first], a[1][o])
+    cnt = np.diff(a[4])[o]
+    assert np.array_equal(np.diff(es), cnt)
+    ent = np.concatenate([np.arange(a[4][g], a[4][g + 1]) for g in o])
+    assert np.array_equal(el, a[5][ent])
+    assert np.allclose(ew, a[6][ent], rtol=1e-6, atol=0)
+
+
+def test_scatter_light_weights_matches_its_twin():
+    from srf._kernels import shading as K
+
+    rng = np.random.default_rng(4)
+    n, L, k = 200, 9, 4
+    light = rng.integers(-1, L, (n, k)).astype(np.int32)
+    w = rng.random((n, k)).astype(np.float32)
+    rgb = rng.random((n, 3)).astype(np.float32)
+    a = rng.random((n, L, 3))
+    b = a.copy()
+    K.scatter_light_weights(a, light, w, rgb)
+    K.scatter_light_weights_ref(b, light, w, rgb)
+    assert np.allclose(a, b, rtol=1e-12, atol=1e-12)
+    # repeated lights in a row add up
+    d = np.zeros((1, 3, 3))
+    K.scatter_light_weights(d, np.array([[1, 1]], np.int32), np.array([[0.25, 0.5]], np.float32),
+                            np.ones((1, 3), np.float32))
+    assert np.allclose(d[0, 1], 0.75) and d[0, [0, 2]].sum() == 0

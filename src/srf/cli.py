@@ -355,6 +355,46 @@ def animate(
     out.print(f"frames: {res.out_dir / 'frames'}", highlight=False)
 
 
+@app.command()
+@user_errors
+def bench(
+    store: Optional[str] = typer.Option(None, "--store", help="Benchmark this built store instead of the cached one of --preset."),
+    preset: str = typer.Option("doll", "--preset", help="Cached benchmark store: the doll scene at this preset (doll: generated once, about 1.5 h)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON."),
+    frames: int = typer.Option(8, "--frames", min=1, help="Frames of the orbit (after a warm-up pass)."),
+    size: str = typer.Option("512x512", "--size", help="WxH of the frames."),
+    cache_mb: float = typer.Option(256.0, "--cache-mb", help="Chunk cache budget of the cold runs (MB)."),
+    views: Optional[int] = typer.Option(None, "--views", help="Blend over this many acquisition views (spread over the rig; the scaling table)."),
+):
+    """Measure frame time per stage, compile time, memory and cache traffic (sorted vs naive)."""
+    import json as _json
+
+    import numpy as np
+
+    from srf.bench import ensure_store, format_report, run_bench
+    from srf.errors import InputError
+    from srf.store import SrfStore
+
+    if not cache_mb > 0:
+        raise InputError("--cache-mb must be positive")
+    with _LazyProgress() as prog:
+        path = store if store is not None else str(ensure_store("doll", preset, progress=prog.update))
+        sub = None
+        if views is not None:
+            V = SrfStore.open(path).n_views
+            if not 1 <= views <= V:
+                raise InputError(f"--views must be between 1 and {V}")
+            sub = tuple(int(v) for v in np.unique(np.linspace(0, V - 1, views).round().astype(int)))
+        res = run_bench(path, frames=frames, size=_parse_size(size), cache_mb=cache_mb, views=sub,
+                        progress=prog.update)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = json_out.with_name(json_out.name + ".tmp")
+        tmp.write_text(_json.dumps(res, indent=2) + "\n")
+        os.replace(tmp, json_out)
+    out.print(format_report(res), highlight=False)
+
+
 @app.command("rig")
 @user_errors
 def rig_cmd(

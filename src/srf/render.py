@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from srf import lookup, shading, splat, ulr
+from srf._kernels import shading as _ks
 from srf.errors import InputError
 from srf.lights import DirectionalLight, EnvironmentMap, PointLight
 from srf.rig import Camera
@@ -67,6 +68,8 @@ class RenderOptions:
     # anisotropy (ratio of principal axes: blue 1:1, green 1:2, red 1:4 and above)
     viz: str | None = None
     seed: int = 0
+    # blend over these acquisition views only (None: all); the scaling benchmark's view counts
+    views: tuple[int, ...] | None = None
 
     def check(self) -> None:
         if not (1 <= self.k_cameras <= 16 and 1 <= self.k_lights <= 16):
@@ -109,13 +112,20 @@ class Renderer:
         self.rig = store.rig
         self.surfels = store.surfels()
         self.source = shading.CodeChunkSource(store)
-        self.cache = shading.ChunkCache(self.source.geometry, int(self.options.cache_mb * 2**20))
+        budget = self.options.cache_mb
+        # an infinite budget: a cache that grows to what the frames touch
+        self.cache = shading.ChunkCache(self.source.geometry,
+                                        int(budget * 2**20) if np.isfinite(budget) else None)
         sampling = self.options.sampling
         if sampling == "auto":
             px = float(store.settings.get("surfel_spacing_px", 1.0))
             sampling = "nearest" if px <= 0.5 else "bilinear"
         self.sampling = sampling
         self._fit = None  # the fitted-brdf baseline's parameters, loaded on first use
+        # the cameras ULR chooses from: all views, or a subset (its own rig and visibility bits)
+        self.ulr_rig, self.ulr_vis, self.view_map = self.rig, self.surfels.vis, None
+        if self.options.views is not None:
+            self._restrict_views(self.options.views)
 
     def check_camera(self, camera: Camera, deformed=None) -> None:
         """InputError for a camera inside the object or one that does not see it at all (the
@@ -175,17 +185,28 @@ class Renderer:
                 ok = lb.light[m] >= 0
                 np.add.at(acc, lb.light[m][ok], lb.w[m][ok, None] * np.asarray(uniform_c[m], np.float64)[None])
             dense += np.tile(acc, (n, 1))
+        dense = dense.reshape(n, Lr, 3)
         for l_obj, rgb in dirs_rgb:
             l_acq = self._map(L, np.asarray(l_obj, np.float64))
             lb = ulr.light_weights(l_acq, self.rig, k=self.options.k_lights)
-            valid = lb.light >= 0
-            rows = np.repeat(np.arange(n), lb.light.shape[1]).reshape(lb.light.shape)
-            flat = (rows * Lr + np.where(valid, lb.light, 0))[valid]
-            wv = (lb.w[..., None] * np.asarray(rgb, np.float64)[:, None, :])[valid]
-            for ch in range(3):
-                dense[:, ch] += np.bincount(flat, weights=wv[:, ch], minlength=n * Lr)
+            _ks.scatter_light_weights(dense, np.ascontiguousarray(lb.light, np.int32),
+                                      np.ascontiguousarray(lb.w, np.float32),
+                                      np.ascontiguousarray(np.broadcast_to(rgb, (n, 3)), np.float32))
         stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
-        return dense.reshape(n, Lr, 3).astype(np.float32)
+        return dense.astype(np.float32)
+
+    def _restrict_views(self, views) -> None:
+        from srf.impostor.surfels import pack_bits, unpack_bits
+        from srf.rig import Rig
+
+        v = np.asarray(views, np.int64)
+        if v.ndim != 1 or not len(v) or len(np.unique(v)) != len(v) or v.min() < 0 or v.max() >= self.rig.n_views:
+            raise InputError(f"views must be distinct view indices 0..{self.rig.n_views - 1}")
+        r = self.rig
+        self.ulr_rig = Rig(K=r.K[v], R=r.R[v], t=r.t[v], size=r.size[v], light_dir=r.light_dir[v],
+                           light_rgb=r.light_rgb[v], name=r.name, meta=r.meta)
+        self.ulr_vis = pack_bits(unpack_bits(self.surfels.vis, r.n_views)[:, v])
+        self.view_map = v.astype(np.int32)
 
     # ------------------------------------------------------------------ deformation
     def deform(self, warp, t: float = 0.0, allow_degenerate: bool = False, warn=None):
@@ -316,7 +337,9 @@ class Renderer:
         opt = self.options
         sf = self.surfels
         t0 = time.perf_counter()
-        cb = ulr.camera_weights(sf.p0[a], v_acq, self.rig, sf.vis[a], k=opt.k_cameras)
+        cb = ulr.camera_weights(sf.p0[a], v_acq, self.ulr_rig, self.ulr_vis[a], k=opt.k_cameras)
+        if self.view_map is not None:
+            cb.cam = np.where(cb.cam >= 0, self.view_map[np.maximum(cb.cam, 0)], -1).astype(np.int32)
         stats["ms_camera_weights"] = 1e3 * (time.perf_counter() - t0)
         if self.sampling == "nearest":
             # bilinear interpolation at a pixel center is exactly that pixel
@@ -348,10 +371,15 @@ class Renderer:
             dense = self._light_dense(a, pa, L, lights, env_dirs, env_rgb, stats)
             if project_env is not None:
                 dense += np.asarray(project_env, np.float32)[None]
-            ops = self._ops_dense(cb, dense)
+            if opt.order == "sorted":
+                ops = shading.merged_from_dense(dense, cb.cam, cb.w, cb.xy)
+            else:
+                # the baseline executes the raw (surfel, camera, light) operations one by one
+                ops = self._ops_dense(cb, dense)
         else:
             ops = self._ops_per_camera(a, pa, L, lights, env_dirs, env_rgb, cb, stats)
-        stats["ms_ops"] = 1e3 * (time.perf_counter() - t0)
+        # the light weights are timed on their own
+        stats["ms_ops"] = 1e3 * (time.perf_counter() - t0) - stats.get("ms_light_weights", 0.0)
 
         t0 = time.perf_counter()
         radiance, es = shading.execute(ops, self.source, len(a), order=opt.order, cache=self.cache)

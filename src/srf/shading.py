@@ -137,6 +137,56 @@ class ShadingOps:
                 raise InputError(f"shading ops: {name} contains non-finite values")
 
 
+@dataclass
+class MergedOps:
+    """Operations already merged in code space (what :func:`execute` merges ShadingOps into):
+    G ops with surfel, cam (G,) i4 and x, y (G,) f4, and light entries ``ent_start[g] <= e <
+    ent_start[g + 1]`` (ent_start (G + 1,) i8): light ent_light (E,) i4, RGB weight ent_w (E, 3)
+    f4. ``len()`` is E, the number of (surfel, camera, light) look-ups they stand for."""
+
+    surfel: np.ndarray
+    cam: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    ent_start: np.ndarray
+    ent_light: np.ndarray
+    ent_w: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.ent_light.shape[0])
+
+    @property
+    def n_ops(self) -> int:
+        return int(self.surfel.shape[0])
+
+    def check(self, n_surfels: int, n_views: int, n_lights: int) -> None:
+        """Raise :class:`InputError` unless indices are in range, values finite and the entry
+        ranges consistent."""
+        G = self.n_ops
+        if self.ent_start.shape != (G + 1,) or int(self.ent_start[-1]) != len(self) or \
+                np.any(np.diff(self.ent_start) < 0):
+            raise InputError("merged ops: ent_start must be (G + 1,), non-decreasing, ending at E")
+        for name, a, hi in (("surfel", self.surfel, n_surfels), ("cam", self.cam, n_views),
+                            ("light", self.ent_light, n_lights)):
+            if a.size and (int(a.min()) < 0 or int(a.max()) >= hi):
+                raise InputError(f"merged ops: {name} indices must lie in 0..{hi - 1}")
+        for name in ("x", "y", "ent_w"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise InputError(f"merged ops: {name} contains non-finite values")
+
+
+def merged_from_dense(dense, cam, w, xy, impl: str = "numba") -> MergedOps:
+    """Merged operations of n surfels from their dense light weights (n, L, 3) (one light set
+    shared by all views) and camera blends cam, w (n, kc), xy (n, kc, 2): one op per surfel and
+    selected camera, its entries the surfel's lit lights (``ent_w = dense * w_camera``). The
+    same operations :func:`execute` would merge from the (surfel, camera, light) ShadingOps,
+    without making and sorting those."""
+    k = _k.dense_merged_ops_ref if impl == "ref" else _k.dense_merged_ops
+    args = (np.ascontiguousarray(dense, np.float32), np.ascontiguousarray(cam, np.int32),
+            np.ascontiguousarray(w, np.float32), np.ascontiguousarray(xy, np.float32))
+    return MergedOps(*k(*args))
+
+
 def collect_ops(surfel, cams, cam_w, xy, lights, light_w, rgb) -> ShadingOps:
     """The shading operations of N queries (one surfel under one new light, in acquisition space).
 
@@ -591,7 +641,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
             min_coverage: float = MIN_COVERAGE, impl: str = "numba") -> tuple[np.ndarray, ExecStats]:
     """Execute shading operations; returns per-surfel radiance (n_surfels, 3) f32 and stats.
 
-    ops: the frame's operations (indices checked against the store); source: where chunks come
+    ops: the frame's operations, ShadingOps or already merged :class:`MergedOps` (indices
+    checked against the store); source: where chunks come
     from (:class:`CodeChunkSource`); n_surfels: length of the radiance array. order="sorted"
     merges operations of one (surfel, camera, position) (``merge``), sorts the fragments by chunk
     and executes them chunk by chunk; order="naive" executes the operations in the given order
@@ -602,8 +653,9 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     the kernels (tests).
     """
     t_start = time.perf_counter()
-    if not isinstance(ops, ShadingOps):
-        raise InputError(f"execute: ops must be ShadingOps, got {type(ops).__name__}")
+    if not isinstance(ops, (ShadingOps, MergedOps)):
+        raise InputError(f"execute: ops must be ShadingOps or MergedOps, got {type(ops).__name__}")
+    premerged = isinstance(ops, MergedOps)
     if order not in ("sorted", "naive"):
         raise InputError(f"execute: order must be 'sorted' or 'naive', got {order!r}")
     if impl not in _IMPLS:
@@ -623,7 +675,10 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     calls0 = getattr(getattr(source, "stats", None), "calls", 0)
 
     # 1. operations to execute: merged in code space, or as given
-    if order == "sorted" and merge and len(ops):
+    if premerged:
+        op_surfel, op_cam, op_x, op_y = ops.surfel, ops.cam, ops.x, ops.y
+        ent_start, ent_light, ent_w = ops.ent_start, ops.ent_light, ops.ent_w
+    elif order == "sorted" and merge and len(ops):
         first, ent_start, ent_light, ent_w = kern.merge_ops(
             ops.surfel, ops.cam, ops.x, ops.y, ops.light, ops.rgb, int(n_surfels), geom.n_views, geom.n_lights)
         op_surfel, op_cam, op_x, op_y = ops.surfel[first], ops.cam[first], ops.x[first], ops.y[first]
@@ -653,6 +708,9 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
 
     # 3. cache traffic: the naive order's (simulated, from the same starting state), then ours
     if order == "sorted" and simulate_naive:
+        # premerged ops: the naive order visits a surfel's cameras once per light, in turn; those
+        # repeats hit in any cache of kc x 4 chunks, so the sequence of the merged ops (surfel
+        # order, no sort) has the same misses
         nchunk = _fragments(kern, geom, ops.cam, ops.x, ops.y, chunks_only=True)
         naccess, _ = _runs(nchunk)
         _, nmiss = kern.lru_access(naccess, *cache.lru_state())

@@ -265,6 +265,107 @@ def merge_ops_ref(surfel, cam, x, y, light, rgb, n_surfels, n_views, n_lights):
     return first, ent_start, (uniq % n_lights).astype(np.int32), w.astype(np.float32)
 
 
+@numba.njit(cache=True, parallel=True)
+def scatter_light_weights(dense, light, w, rgb):
+    """dense[s, light[s, k], c] += w[s, k] * rgb[s, c] for valid (light >= 0) entries, in
+    place: dense (n, L, 3) f8, light (n, k) i4, w (n, k) f4, rgb (n, 3) f4 (one new light's ULR
+    light weights and its intensity at each surfel)."""
+    n, k = light.shape
+    for s in prange(n):
+        for q in range(k):
+            j = light[s, q]
+            if j >= 0:
+                for c in range(3):
+                    dense[s, j, c] += np.float64(w[s, q]) * np.float64(rgb[s, c])
+
+
+def scatter_light_weights_ref(dense, light, w, rgb):
+    """NumPy twin of :func:`scatter_light_weights`."""
+    s, q = np.nonzero(light >= 0)
+    np.add.at(dense, (s, light[s, q]), w[s, q, None].astype(np.float64) * rgb[s].astype(np.float64))
+
+
+@numba.njit(cache=True, parallel=True)
+def dense_merged_ops(dense, cam, w, xy):
+    """Merged operations straight from per-surfel light weights (no raw ops to sort and merge).
+
+    dense (n, L, 3) f4 per-surfel RGB weights over the shared acquisition lights; cam (n, kc) i4
+    selected cameras (-1 padding), w (n, kc) f4 their weights, xy (n, kc, 2) f4 positions. One
+    op per (surfel, slot) with cam >= 0 and w > 0, surfel-major then slot order, whose entries
+    are the surfel's lights with a nonzero weight, increasing, ``ent_w = dense[s, j] * w[s,
+    slot]``. Returns op_surfel (G,) i4, op_cam (G,) i4, op_x, op_y (G,) f4, ent_start (G + 1,)
+    i8, ent_light (E,) i4, ent_w (E, 3) f4.
+    """
+    n, L, _ = dense.shape
+    kc = cam.shape[1]
+    nnz = np.zeros(n, np.int64)
+    nop = np.zeros(n, np.int64)
+    for s in prange(n):
+        c = 0
+        for j in range(L):
+            if dense[s, j, 0] != 0 or dense[s, j, 1] != 0 or dense[s, j, 2] != 0:
+                c += 1
+        nnz[s] = c
+        o = 0
+        if c > 0:
+            for q in range(kc):
+                if cam[s, q] >= 0 and w[s, q] > 0:
+                    o += 1
+        nop[s] = o
+    op0 = np.zeros(n + 1, np.int64)
+    e0 = np.zeros(n + 1, np.int64)
+    for s in range(n):
+        op0[s + 1] = op0[s] + nop[s]
+        e0[s + 1] = e0[s] + nop[s] * nnz[s]
+    G = op0[n]
+    E = e0[n]
+    op_surfel = np.empty(G, np.int32)
+    op_cam = np.empty(G, np.int32)
+    op_x = np.empty(G, np.float32)
+    op_y = np.empty(G, np.float32)
+    ent_start = np.empty(G + 1, np.int64)
+    ent_light = np.empty(E, np.int32)
+    ent_w = np.empty((E, 3), np.float32)
+    ent_start[G] = E
+    for s in prange(n):
+        g = op0[s]
+        e = e0[s]
+        for q in range(kc):
+            if nnz[s] == 0 or cam[s, q] < 0 or not w[s, q] > 0:
+                continue
+            wq = w[s, q]
+            op_surfel[g] = s
+            op_cam[g] = cam[s, q]
+            op_x[g] = xy[s, q, 0]
+            op_y[g] = xy[s, q, 1]
+            ent_start[g] = e
+            for j in range(L):
+                if dense[s, j, 0] != 0 or dense[s, j, 1] != 0 or dense[s, j, 2] != 0:
+                    ent_light[e] = j
+                    ent_w[e, 0] = dense[s, j, 0] * wq
+                    ent_w[e, 1] = dense[s, j, 1] * wq
+                    ent_w[e, 2] = dense[s, j, 2] * wq
+                    e += 1
+            g += 1
+    return op_surfel, op_cam, op_x, op_y, ent_start, ent_light, ent_w
+
+
+def dense_merged_ops_ref(dense, cam, w, xy):
+    """NumPy twin of :func:`dense_merged_ops`."""
+    n, L, _ = dense.shape
+    lit = np.any(dense != 0, axis=2)                     # (n, L)
+    ok = (cam >= 0) & (w > 0) & lit.any(axis=1)[:, None]  # (n, kc)
+    s, q = np.nonzero(ok)                                 # surfel-major, then slot
+    per = lit.sum(axis=1)[s]
+    ent_start = np.concatenate([[0], np.cumsum(per)]).astype(np.int64)
+    js = [np.flatnonzero(lit[i]) for i in range(n)]
+    ent_light = np.concatenate([js[i] for i in s]).astype(np.int32) if len(s) else np.zeros(0, np.int32)
+    rep = np.repeat(np.arange(len(s)), per)
+    ent_w = (dense[s[rep], ent_light] * w[s[rep], q[rep]][:, None]).astype(np.float32)
+    return (s.astype(np.int32), cam[s, q].astype(np.int32), xy[s, q, 0].astype(np.float32),
+            xy[s, q, 1].astype(np.float32), ent_start, ent_light, ent_w.reshape(-1, 3))
+
+
 # --------------------------------------------------------------------------------------------
 # the chunk cache: LRU over fixed-size slots, and batches of the access sequence
 # --------------------------------------------------------------------------------------------
