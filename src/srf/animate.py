@@ -107,6 +107,7 @@ class RenderSpec(_Model):
     k_lights: Annotated[int, Field(ge=1, le=16)] = 4
     cache_mb: Annotated[float, Field(gt=0)] = 256.0
     env_samples: Annotated[int, Field(ge=1, le=4096)] = 128
+    sampling: Literal["auto", "nearest", "bilinear"] = "auto"
     allow_degenerate: bool = False
 
 
@@ -358,7 +359,8 @@ class Animation:
 
         r = self.scene.render
         return RenderOptions(lookup=r.lookup, lowpass_px=r.lowpass_px, k_cameras=r.k_cameras,
-                             k_lights=r.k_lights, cache_mb=r.cache_mb, env_samples=r.env_samples)
+                             k_lights=r.k_lights, cache_mb=r.cache_mb, env_samples=r.env_samples,
+                             sampling=r.sampling)
 
 
 # --------------------------------------------------------------------------------------------
@@ -492,8 +494,9 @@ def _write_manifest(anim: Animation, out_dir: Path, exposure_ev: float) -> None:
 
 
 def _exposure(anim: Animation, out_dir: Path) -> float:
-    """The animation's exposure (stops): the scene's number, or for "auto" (decided once, from
-    the middle frame, and kept in the manifest so reruns and workers agree)."""
+    """The animation's exposure (stops): the scene's number, or for "auto" the one that takes the
+    middle frame's median object luminance to 0.18 (decided once and kept in the manifest, so
+    reruns and workers agree)."""
     e = anim.scene.output.exposure
     if e != "auto":
         return float(e)
@@ -503,12 +506,13 @@ def _exposure(anim: Animation, out_dir: Path) -> float:
             return float(json.loads(man.read_text())["exposure_ev"])
         except (OSError, ValueError, KeyError, TypeError):
             pass
-    from srf.viz import auto_exposure
-
     mid = anim.frames[len(anim.frames) // 2]
     f, _ = render_frame(anim, mid)
-    k = auto_exposure(f.rgb, np.repeat((f.alpha > 0.5)[..., None], 3, -1), 99.0)
-    return float(np.log2(k))
+    # photographic: the object's median luminance to middle grey (a percentile near the top
+    # would be set by the metals' highlights and leave everything else dark)
+    lum = f.rgb[f.alpha > 0.5] @ np.array([0.2126, 0.7152, 0.0722])
+    med = float(np.median(lum)) if lum.size else 0.0
+    return float(np.log2(0.18 / med)) if med > 0 else 0.0
 
 
 def animate(scene_path, out_dir, scheduler: str | None = None, workers: int | None = None,

@@ -57,7 +57,9 @@ class RenderOptions:
     # "nearest" snaps each look-up to the center of its pixel (one tap, no bilinear blur: better
     # where surfels are denser than pixels, +0.5-3 dB on the demo doll at 0.3 px spacing);
     # "bilinear" interpolates the four nearest pixels (better for sparse surfels);
-    # "auto": nearest when the impostor's spacing is at most half an acquisition pixel
+    # "auto": nearest when the impostor's spacing is at most half an acquisition pixel (also
+    # when a frame magnifies the captures: at 5x, nearest still scores +0.55 dB and -0.016 FLIP
+    # over bilinear on the demo doll, though it shows the capture's pixel grid)
     sampling: str = "auto"
     # how deformed object-space directions become acquisition-space ones: "rotation" (the
     # paper's L, DESIGN 9), "none" (used as if undeformed), "inverse-jacobian" (J^-1 x,
@@ -341,6 +343,7 @@ class Renderer:
         if self.view_map is not None:
             cb.cam = np.where(cb.cam >= 0, self.view_map[np.maximum(cb.cam, 0)], -1).astype(np.int32)
         stats["ms_camera_weights"] = 1e3 * (time.perf_counter() - t0)
+        stats["sampling"] = self.sampling
         if self.sampling == "nearest":
             # bilinear interpolation at a pixel center is exactly that pixel
             cb.xy = np.floor(cb.xy) + np.float32(0.5)
