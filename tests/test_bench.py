@@ -1,0 +1,48 @@
+"""`srf bench` produces every figure the issue names (speed is measured, never asserted)."""
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from srf.bench import cache_dir, run_bench, store_name
+from srf.cli import app
+
+KEYS = ("frame_ms_median", "stages_ms", "compile_s", "peak_rss_mb", "cache_budget_mb",
+        "bytes_read_sorted", "bytes_read_naive", "surfels", "views", "lights")
+
+
+def test_run_bench_reports_every_figure(tiny_store):
+    r = run_bench(tiny_store, frames=2, size=(48, 48), cache_mb=1.0)
+    for k in KEYS:
+        assert k in r, k
+    assert r["frames"] == 2 and len(r["frame_ms_all"]) == 2
+    assert r["frame_ms_p10"] <= r["frame_ms_median"] <= r["frame_ms_p90"]
+    assert set(r["stages_ms"]) >= {"ms_deform", "ms_camera_weights", "ms_light_weights", "ms_ops",
+                                   "ms_execute", "ms_splat"}
+    # a 1 MB cache against the tiny store's codes: the cold frame reads, the warm orbit hits
+    assert r["bytes_read_sorted"] > 0 and r["bytes_read_naive"] >= r["bytes_read_sorted"]
+    assert r["warm_chunk_reads"] == 0 and r["warm_cache_hit_rate"] == 1.0
+    assert all(np.isfinite(v) for v in r["stages_ms"].values())
+    json.dumps(r)
+
+
+def test_bench_views_subset_and_cli(tiny_store, tmp_path):
+    out = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--store", str(tiny_store), "--frames", "1", "--size",
+                                   "32x32", "--views", "8", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    d = json.loads(out.read_text())
+    assert d["views"] == 8 and d["store_views"] == 24
+    res = CliRunner().invoke(app, ["bench", "--store", str(tiny_store), "--cache-mb", "0"])
+    assert res.exit_code == 2 and "cache-mb" in res.output
+
+
+def test_cached_store_name_follows_the_format(monkeypatch, tmp_path):
+    import srf.store
+
+    monkeypatch.setenv("SRF_CACHE_DIR", str(tmp_path))
+    assert cache_dir() == tmp_path
+    a = store_name("doll", "doll")
+    monkeypatch.setattr(srf.store, "SRF_FORMAT", 99)
+    assert store_name("doll", "doll") != a
