@@ -172,3 +172,32 @@ def test_anisotropy_viz_undeformed_is_blue_and_stretch_is_red(store):
     f1 = r.render(Camera.orbit(0, 0, 7.0, 32, 96, 96), deformed=d)
     m1 = f1.alpha > 0.99
     assert np.mean(np.argmax(f1.rgb[m1], axis=1) == 0) > 0.5
+
+
+def test_view_extrapolation_under_the_arm_lift_is_counted_and_closed(renderers):
+    """Lifting the doll's arm (paper Fig. 12) exposes surfels no acquisition camera saw from the
+    new direction: the statistics count them, and the render stays finite and closed."""
+    from srf import warps
+
+    r = renderers["rotation"]
+    d = r.deform(warps.parse_warp("skin:rig=doll,arm=left,angle=110"), 0.0)
+    cam = Camera.orbit(60, 5, 3.4, 32, 128, 128)
+    f = r.render(cam, LIGHTS, deformed=d)
+    f0 = r.render(cam, LIGHTS)
+    assert np.isfinite(f.rgb).all() and f.rgb.max() > 0
+    # the lifted arm's surfels are wanted from directions no camera saw them from
+    assert f.stats["surfels_extrapolated"] > 2 * f0.stats["surfels_extrapolated"] + 100
+    assert f.stats["extrapolation_max_deg"] > 30
+    assert "surfels_no_camera" in f.stats and "surfels_fallback" in f.stats
+    # no holes where the deformed true surface is (the raised arm may enclose real background)
+    from scipy.ndimage import binary_erosion
+
+    from srf.capture.scenes import builtin_scene
+    from srf.capture.stage import DirectionalLights, LightStage
+
+    warp = warps.parse_warp("skin:rig=doll,arm=left,angle=110")
+    gt = LightStage(builtin_scene("doll").deformed(warp), spp=1).render(
+        cam, DirectionalLights(np.array([[0.0, 0.0, 1.0]])))
+    inside = binary_erosion(gt.mask > 0.99, iterations=2)
+    assert inside.sum() > 2000
+    assert np.mean(f.alpha[inside] < 0.5) < 0.002

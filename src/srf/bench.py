@@ -128,6 +128,7 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
     fps = 24.0
 
     geom = shading.CodeChunkSource(store).geometry
+    # the code arrays as read (int8 coefficients and bases, ...), before any compression on disk
     codes_mb = geom.n_chunks * geom.chunk_bytes / 2**20
 
     def frame(r, i):
@@ -211,7 +212,7 @@ def format_report(r: dict) -> str:
     mb = 2.0**20
     lines = [
         f"store {r['store']}: {r['surfels']:,} surfels, {r['views']} views x {r['lights']} lights, "
-        f"codes {r['codes_mb']:.0f} MB",
+        f"codes {r['codes_mb']:.0f} MB uncompressed",
         f"output {r['size'][0]}x{r['size'][1]}, {r['point_lights']} point lights, warp {r['warp']}, "
         f"{r['frames']} orbit frames; {r['machine']['cpu']} ({r['machine']['cores']} cores)",
         f"compile (first tiny frame): {r['compile_s']:.2f} s",

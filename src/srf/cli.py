@@ -365,6 +365,7 @@ def bench(
     size: str = typer.Option("512x512", "--size", help="WxH of the frames."),
     cache_mb: float = typer.Option(256.0, "--cache-mb", help="Chunk cache budget of the cold runs (MB)."),
     views: Optional[int] = typer.Option(None, "--views", help="Blend over this many acquisition views (spread over the rig; the scaling table)."),
+    cold: bool = typer.Option(True, "--cold/--no-cold", help="Also measure cold frames and the orbit's cache traffic at --cache-mb."),
 ):
     """Measure frame time per stage, compile time, memory and cache traffic (sorted vs naive)."""
     import json as _json
@@ -386,7 +387,7 @@ def bench(
                 raise InputError(f"--views must be between 1 and {V}")
             sub = tuple(int(v) for v in np.unique(np.linspace(0, V - 1, views).round().astype(int)))
         res = run_bench(path, frames=frames, size=_parse_size(size), cache_mb=cache_mb, views=sub,
-                        progress=prog.update)
+                        cold=cold, progress=prog.update)
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         tmp = json_out.with_name(json_out.name + ".tmp")

@@ -28,6 +28,9 @@ from srf.store import SrfStore
 
 #: Look-up methods (``--lookup``): the paper's rotation L, and the evaluation's baselines.
 LOOKUPS = ("rotation", "none", "inverse-jacobian", "fitted-brdf")
+#: A surfel whose best acquisition camera is farther than this from the wanted view direction
+#: (degrees) is counted as view extrapolation (``surfels_extrapolated``).
+EXTRAPOLATION_DEG = 20.0
 #: Visualizations (``--viz``, paper Figs. 15 and 16).
 VIZ = ("blend-cameras", "blend-lights", "anisotropy")
 
@@ -349,6 +352,19 @@ class Renderer:
             cb.xy = np.floor(cb.xy) + np.float32(0.5)
         stats["surfels_fallback"] = cb.n_fallback
         stats["surfels_no_camera"] = cb.n_empty
+        # view extrapolation (paper Fig. 12): surfels whose best camera looks at them from more
+        # than EXTRAPOLATION_DEG away from the wanted direction
+        c0 = cb.cam[:, 0] if cb.cam.shape[1] else np.full(len(a), -1)
+        seen = c0 >= 0
+        if seen.any():
+            d = self.rig.centers[c0[seen]] - sf.p0[a][seen]
+            cosang = np.einsum("ij,ij->i", d, v_acq[seen]) / np.maximum(
+                np.linalg.norm(d, axis=1) * np.linalg.norm(v_acq[seen], axis=1), 1e-30)
+            ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+            stats["surfels_extrapolated"] = int(np.count_nonzero(ang > EXTRAPOLATION_DEG))
+            stats["extrapolation_max_deg"] = float(ang.max())
+        else:
+            stats["surfels_extrapolated"], stats["extrapolation_max_deg"] = 0, 0.0
         if opt.viz == "blend-cameras":
             return _blend_colors(cb.cam, cb.w, palette(self.rig.n_views, opt.seed))
         if opt.viz == "blend-lights":
