@@ -1,20 +1,28 @@
 """ULR blending weights (DESIGN 10): partition of unity, the k-best rule against an independent
 brute force, epipole consistency (a captured view or light gets weight 1), continuity as the
 selected set changes, visibility and fallback, per-view light sets, the Numba kernels against
-their NumPy twins, and an end-to-end check on the tiny virtual light stage."""
+their NumPy twins, an end-to-end check on the tiny virtual light stage, and the fast search
+(direction index) against the brute force: bit-for-bit equal on random rigs and queries."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from srf._kernels import ulr as kern
 from srf._kernels.ulr import (
     THR_MARGIN,
     blend_weights,
     blend_weights_ref,
     camera_select,
+    camera_select_fast,
+    camera_select_fast_ref,
     camera_select_ref,
     light_select,
+    light_select_fast,
+    light_select_fast_ref,
     light_select_ref,
 )
 from srf.errors import InputError
@@ -23,6 +31,7 @@ from srf.rig import PRESETS, Camera, Rig, TurntableSpec
 from srf.ulr import (
     IMAGE_MARGIN_PX,
     CameraBlend,
+    DirectionIndex,
     LightBlend,
     camera_weights,
     light_weights,
@@ -561,3 +570,349 @@ def test_captured_views_and_lights_are_selected_alone(doll_impostor):
     ok = bm.cam >= 0
     assert np.all(bits[idx][np.nonzero(ok)[0], bm.cam[ok]] | bm.fallback[np.nonzero(ok)[0]])
     assert isinstance(bm, CameraBlend)
+
+
+# --------------------------------------------------------------------------------------------
+# The fast search (direction index) against the brute force
+# --------------------------------------------------------------------------------------------
+
+
+def _assert_same_cameras(a: CameraBlend, b: CameraBlend, msg=""):
+    """Bit-for-bit equality of two camera blends."""
+    for name in ("cam", "w", "xy", "fallback"):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, f"{name} {msg}"
+        bad = np.nonzero(~np.all((x == y).reshape(len(x), -1), axis=1))[0]
+        assert bad.size == 0, f"{name} differs at queries {bad[:10]} {msg}"
+
+
+def _random_rig(rng, V: int, kind: str, n_lights: int = 12, light_sets: int = 1) -> Rig:
+    """A turntable-like rig (rings of cameras on a sphere) or cameras at random positions and
+    distances looking near the origin, with duplicated cameras (exact key ties) and random
+    light sets (light_sets distinct ones among the views)."""
+    size = int(rng.choice([32, 64, 96]))
+    if kind == "turntable":
+        ne = int(rng.integers(1, 7))
+        spec = TurntableSpec(
+            camera_elevations_deg=tuple(np.sort(rng.uniform(-80, 80, ne)).round(3)),
+            steps=max(1, V // ne), distance=float(rng.uniform(1.6, 8.0)),
+            fov_deg=float(rng.uniform(25, 70)), width=size, height=size)
+        r = Rig.turntable(spec)
+        K, R, t = r.K, r.R, r.t
+    else:
+        eyes = unit(rng.normal(size=(V, 3))) * rng.uniform(1.3, 8.0, (V, 1))
+        cams = [Camera.look_at(e, rng.normal(scale=0.2, size=3), fov_deg=float(rng.uniform(25, 70)),
+                               width=size, height=size) for e in eyes]
+        K = np.stack([c.K for c in cams])
+        R = np.stack([c.R for c in cams])
+        t = np.stack([c.t for c in cams])
+        dup = rng.integers(0, V, (V // 10, 2))  # coincident cameras: keys tie exactly
+        K[dup[:, 1]], R[dup[:, 1]], t[dup[:, 1]] = K[dup[:, 0]], R[dup[:, 0]], t[dup[:, 0]]
+    V = len(K)
+    sets = unit(rng.normal(size=(light_sets, n_lights, 3)))
+    if n_lights > 3:
+        sets[:, 1] = sets[:, 0]  # duplicated light: exact ties
+        sets[:, 2] = -sets[:, 0]
+        # 1e-4 rad from light 0: with the norms below, the brute force's key -l.d ranks them
+        # differently from their angles
+        sets[:, 3] = unit(sets[:, 0] + rng.normal(scale=1e-4, size=(light_sets, 3)))
+    # stored directions are unit only to 1e-6 (Rig.validate)
+    sets *= 1.0 + rng.uniform(-9e-7, 9e-7, sets.shape[:2] + (1,))
+    light_dir = sets[rng.integers(0, light_sets, V)]
+    return Rig(K=K, R=R, t=t, size=[[size, size]] * V, light_dir=light_dir,
+               light_rgb=np.ones(light_dir.shape))
+
+
+def _special_directions(rng, n):
+    """Directions on cube-map cell boundaries, edges and corners, and axis directions."""
+    base = np.array([[1, 0, 0], [0, -1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 1], [-1, 1, 1],
+                     [0.5, 1, 0], [1, 0.25, -0.75], [-1, 0.125, 0.5], [1, 1, 1e-9]], np.float64)
+    return base[rng.integers(0, len(base), n)] * rng.choice([-1.0, 1.0], (n, 3))
+
+
+def _random_camera_queries(rng, rig, n):
+    """Points in the unit ball (a few at the center, outside it and near cameras) and view
+    directions: random, exactly toward a camera, exactly between two cameras (ties), on cube
+    cell boundaries; not always unit. Visibility rows from none to all."""
+    C = rig.centers
+    V = len(C)
+    p = unit(rng.normal(size=(n, 3))) * rng.random((n, 1)) ** (1 / 3)
+    p[: n // 20] = 0.0
+    far = rng.random(n) < 0.05
+    p[far] *= rng.uniform(1.0, 3.0, (far.sum(), 1))
+    near = np.nonzero(rng.random(n) < 0.02)[0]
+    p[near] = C[rng.integers(0, V, near.size)] * rng.uniform(0.6, 1.0, (near.size, 1))
+    kind = rng.integers(0, 4, n)
+    v = unit(rng.normal(size=(n, 3)))
+    a, b = rng.integers(0, V, n), rng.integers(0, V, n)
+    toward = C[a] - p
+    v[kind == 1] = toward[kind == 1]
+    between = unit(C[a] - p) + unit(C[b] - p)
+    ok = (kind == 2) & (np.linalg.norm(between, axis=1) > 1e-6)
+    v[ok] = between[ok]
+    v[kind == 3] = _special_directions(rng, int((kind == 3).sum()))
+    v *= rng.choice([1.0, 1.0, 1e-3, 37.0], (n, 1))
+    if rng.random() < 0.5:  # the renderer passes float32 arrays
+        p, v = p.astype(np.float32), v.astype(np.float32)
+    density = rng.choice([0.0, 0.02, 0.3, 0.7, 1.0], n)
+    bits = rng.random((n, V)) < density[:, None]
+    return p, v, pack_bits(bits)
+
+
+@settings(max_examples=100, derandomize=True, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), V=st.sampled_from([3, 13, 40, 96, 200, 432]),
+       kind=st.sampled_from(["turntable", "random"]), k=st.integers(1, 8),
+       cells=st.sampled_from([1, 3, 8, 16, 24]), prefix=st.sampled_from([None, 4, 16, 1000]),
+       res=st.booleans())
+def test_fast_cameras_equal_brute_force(seed, V, kind, k, cells, prefix, res):
+    """Property: on random rigs (turntables and scattered cameras, V up to 432), random
+    visibility and points, view directions at random, exactly along camera directions, exactly
+    between two cameras and on cell boundaries, k in 1..8, with and without the resolution
+    term, and indexes of any resolution and list length (so lists run out and full lists get
+    walked to the end), the fast search returns the brute force's cameras, weights, projections
+    and fallback flags bit for bit."""
+    rng = np.random.default_rng(seed)
+    rig = _random_rig(rng, V, kind)
+    center = (0.0, 0.0, 0.0) if rng.random() < 0.7 else tuple(rng.normal(scale=0.3, size=3))
+    idx = DirectionIndex(rig, cells=cells, prefix=prefix, center=center)
+    n = 300
+    p, v, vis = _random_camera_queries(rng, rig, n)
+    kw = {}
+    if res:
+        kw = dict(eye_dist=rng.uniform(0.5, 9.0, n), resolution_weight=float(rng.uniform(0.01, 2)))
+    brute = camera_weights(p, v, rig, vis, k=k, method="brute", **kw)
+    fast = camera_weights(p, v, rig, vis, k=k, method="fast", index=idx, **kw)
+    _assert_same_cameras(fast, brute, f"(seed {seed})")
+
+
+@settings(max_examples=60, derandomize=True, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), L=st.sampled_from([1, 2, 5, 12, 60, 80]),
+       k=st.integers(1, 8), cells=st.sampled_from([1, 4, 16, 32]), sets=st.sampled_from([1, 1, 3]))
+def test_fast_lights_equal_brute_force(seed, L, k, cells, sets):
+    """Property: random light sets (with duplicated and opposite lights), queries at random,
+    exactly along a light, exactly between two lights (ties), on cell boundaries, not unit;
+    shared and per-view light sets: the fast search returns the brute force's lights and
+    weights bit for bit."""
+    rng = np.random.default_rng(seed)
+    rig = _random_rig(rng, 24, "random", n_lights=L, light_sets=sets)
+    idx = DirectionIndex(rig, light_cells=cells)
+    n = 400
+    D = rig.light_dir[0]
+    l = unit(rng.normal(size=(n, 3)))
+    kind = rng.integers(0, 4, n)
+    a, b = rng.integers(0, L, n), rng.integers(0, L, n)
+    l[kind == 1] = D[a[kind == 1]]
+    if L > 3:
+        near = rng.random(n) < 0.2  # between lights 0 and 3
+        l[near] = unit(D[0] + rng.uniform(0, 1, (int(near.sum()), 1)) * (D[3] - D[0]))
+    mid = D[a] + D[b]
+    ok = (kind == 2) & (np.linalg.norm(mid, axis=1) > 1e-6)
+    l[ok] = mid[ok]
+    l[kind == 3] = _special_directions(rng, int((kind == 3).sum()))
+    l *= rng.choice([1.0, 1e-3, 50.0], (n, 1))
+    cams = rng.integers(-1, rig.n_views, (n, 3)).astype(np.int32)
+    brute = light_weights(l, rig, cams, k=k, method="brute")
+    fast = light_weights(l, rig, cams, k=k, method="fast", index=idx)
+    assert fast.per_camera == (not rig.shared_lights)
+    np.testing.assert_array_equal(fast.light, brute.light)
+    np.testing.assert_array_equal(fast.w, brute.w)
+
+
+def test_fast_search_skips_most_cameras_on_a_turntable():
+    """On a 432-camera turntable (the doll preset's layout), queries from a convex object's
+    surface are decided by the index (not by the brute-force fallback), with the same
+    results."""
+    rig = Rig.turntable(TurntableSpec(camera_elevations_deg=(-15.0, 0.0, 15.0, 35.0, 55.0, 75.0),
+                                      steps=72, width=64, height=64))
+    rng = np.random.default_rng(3)
+    n = 2000
+    nrm = unit(rng.normal(size=(n, 3)))
+    p = nrm * rng.uniform(0.0, 0.9, (n, 1))
+    v = unit(rng.normal(size=(n, 3)))
+    v = np.where(np.sum(v * nrm, axis=1, keepdims=True) < 0, -v, v)
+    bits = np.einsum("ncj,nj->nc", rig.centers[None] - p[:, None], nrm) > 0
+    args = (p, v, np.ascontiguousarray(rig.centers.T), projection_matrices(rig), 64.0, 64.0,
+            IMAGE_MARGIN_PX, pack_bits(bits), 4, np.zeros(n), 0.0)
+    idx = DirectionIndex(rig)
+    cell_cams, cell_lb, r_min = idx.camera_tables()
+    got = camera_select_fast(*args, idx.cells, cell_cams, cell_lb, idx.center, r_min)
+    ref = camera_select(*args)
+    for a, b in zip(got[:4], ref):
+        np.testing.assert_array_equal(a, b)
+    path = got[4]
+    assert np.mean(path == kern.PATH_FAST) > 0.95
+    assert not np.any(path == kern.PATH_FAR)
+
+
+# --------------------------------------------------------------------------------------------
+# The fast kernels and their parts against the NumPy twins; the bounds they rely on
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("which", ["tiny", "odd", "scattered"])
+@pytest.mark.parametrize("k,rw,prefix", [(4, 0.0, None), (1, 0.0, 6), (3, 0.3, None), (6, 0.0, 3),
+                                         (30, 0.0, None)])
+def test_fast_camera_kernel_matches_numpy_twin(rig, odd_rig, which, k, rw, prefix):
+    r = {"tiny": rig, "odd": odd_rig}.get(which)
+    if r is None:
+        r = _random_rig(np.random.default_rng(5), 60, "random")
+    p, v, bits = random_queries(r, 700, seed=k + 7, radius=0.9)
+    bits[::11] = False
+    bits[1::13] = False
+    bits[1::13, 3] = True  # one visible camera
+    v[5] *= 3.0
+    p[:6] = r.centers[:6] * 0.25
+    p[100:300], v[100:300] = border_queries(r, 200, seed=k)
+    p[300:400] *= 2.5  # outside some images
+    p[400:410] = r.centers[:10] * 1.2  # beyond the index's domain
+    eye = np.random.default_rng(1).uniform(2, 6, len(p))
+    idx = DirectionIndex(r, cells=8, prefix=prefix)
+    cell_cams, cell_lb, r_min = idx.camera_tables()
+    args = _kernel_args(r, p, v, bits, k, eye, rw) + (idx.cells, cell_cams, cell_lb, idx.center,
+                                                      r_min)
+    got = camera_select_fast(*args)
+    ref = camera_select_fast_ref(*args)
+    np.testing.assert_array_equal(got[0], ref[0])  # cameras
+    np.testing.assert_allclose(got[1], ref[1], atol=1e-6)  # weights
+    np.testing.assert_allclose(got[2], ref[2], atol=1e-4)  # projections (pixels)
+    np.testing.assert_array_equal(got[3], ref[3])  # fallback
+    np.testing.assert_array_equal(got[4], ref[4])  # which queries the index decided
+    assert np.any(got[4] == kern.PATH_FAR)
+    if prefix is not None and prefix <= k:  # lists shorter than k + 1 never decide
+        assert np.all(got[4] != kern.PATH_FAST)
+    elif prefix is None:
+        assert np.mean(got[4] == kern.PATH_FAST) > 0.5
+    else:  # short lists: some queries decided, others handed to the brute force
+        assert np.any(got[4] == kern.PATH_FAST) and np.any(got[4] == kern.PATH_EXHAUSTED)
+    brute = camera_select(*args[:11])  # and the kernel equals the brute force bit for bit
+    for a, b in zip(got[:4], brute):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_fast_light_kernel_matches_numpy_twin(rig):
+    pv = rotated_light_rig(rig)
+    idx = DirectionIndex(pv, light_cells=8)
+    rng = np.random.default_rng(4)
+    l = unit(rng.normal(size=(500, 3))) * rng.uniform(0.5, 2.0, (500, 1))
+    l[:5] = _special_directions(rng, 5)
+    l[5] = [1e-60, 0.0, 0.0]  # |l|^2 below the index's domain: all lights
+    sets = rng.integers(-1, rig.n_views, (500, 4)).astype(np.int32)
+    D = np.ascontiguousarray(np.swapaxes(pv.light_dir, 1, 2))
+    for k in (1, 3, 12, 20):  # 12 = L, 20 > L: padding
+        cand, count = idx.light_tables(k)
+        got = light_select_fast(l, D, sets, k, idx.light_cells, idx.set_of, cand, count)
+        ref = light_select_fast_ref(l, D, sets, k, idx.light_cells, idx.set_of, cand, count)
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_allclose(got[1], ref[1], atol=1e-6)
+        brute = light_select(l, D, sets, k)
+        np.testing.assert_array_equal(got[0], brute[0])
+        np.testing.assert_array_equal(got[1], brute[1])
+
+
+def test_cube_cells_cover_their_directions():
+    """The binning of a direction matches its twin, and every direction lies within its cell's
+    radius of the cell's center (the bound all candidate lists rest on), including directions
+    on cell edges, cube edges and corners."""
+    rng = np.random.default_rng(0)
+    for n in (1, 3, 16, 32):
+        d = np.concatenate([unit(rng.normal(size=(20000, 3))), _special_directions(rng, 2000),
+                            unit(rng.normal(size=(2000, 3))).round(1) + 1e-300])
+        d = d[np.linalg.norm(d, axis=1) > 0]
+        g = np.array([kern.cube_cell(*x, n) for x in d[:3000]])
+        gr = kern.cube_cell_ref(d, n)
+        np.testing.assert_array_equal(g, gr[:3000])
+        centers, radii = kern.cube_cells(n)
+        assert centers.shape == (6 * n * n, 3) and gr.min() >= 0 and gr.max() < 6 * n * n
+        ang = np.arccos(np.clip(np.sum(unit(d) * centers[gr], axis=1), -1, 1))
+        assert np.all(ang <= radii[gr])
+
+
+def test_bound_functions_are_upper_bounds():
+    """acos_upper and asin_upper (cheap stand-ins for libm in the stop rule and the point's
+    angular offset) bound acos and asin from above, tightly; the stop angle matches its twin."""
+    x = np.concatenate([np.linspace(-1, 1, 200001), [-1.0, 0.0, 1.0, 1 - 1e-12, -1 + 1e-12]])
+    up = kern.acos_upper_ref(x)
+    assert np.all(up >= np.arccos(x)) and np.all(up - np.arccos(x) < 2e-7)
+    for xi in x[::997]:
+        assert kern.acos_upper(xi) == pytest.approx(kern.acos_upper_ref(xi), abs=1e-15)
+    worst = np.linspace(-2.0, 2.0, 41).astype(np.float32)
+    for use_res in (False, True):
+        got = [kern.camera_stop_angle(w, 1.7, use_res) for w in worst]
+        np.testing.assert_allclose(got, kern.camera_stop_angle_ref(worst, 1.7, use_res), atol=1e-15)
+    s = np.linspace(0, kern.R_FAR, 100001)
+    assert np.all(kern.asin_upper_ref(s) >= np.arcsin(s))
+    assert kern.asin_upper(0.3) == pytest.approx(kern.asin_upper_ref(0.3), abs=1e-15)
+    assert np.all(kern.asin_upper_ref(s[s <= 0.3]) - np.arcsin(s[s <= 0.3]) < 1e-5)
+
+
+def test_float32_keys_stay_within_the_stated_rounding():
+    """The stop rule allows KEY_EPS_REL |v|^2 of float32 rounding in the angle-only key and
+    KEY_EPS_ANGLE rad in the resolution mode's acos key: check both against float64 angles of
+    the same float32 inputs, with angles near 0 and pi (where acos is steepest), points near
+    and far, and non-unit v."""
+    rng = np.random.default_rng(2)
+    V, n = 64, 4000
+    C = (unit(rng.normal(size=(V, 3))) * rng.uniform(1.2, 9.0, (V, 1))).T.copy()
+    p = unit(rng.normal(size=(n, 3))) * rng.uniform(0, 1.19, (n, 1))
+    v = unit(rng.normal(size=(n, 3)))
+    c = rng.integers(0, V, n)
+    along = rng.random(n) < 0.5
+    jit = rng.normal(scale=rng.choice([0, 1e-7, 1e-4, 1e-2], n)[:, None], size=(n, 3))
+    v[along] = (C.T[c] - p + jit)[along] * rng.choice([1, -1], (int(along.sum()), 1))
+    v *= rng.choice([1.0, 1e-3, 40.0], (n, 1))
+    C32 = C.astype(np.float32).astype(np.float64)
+    p32 = p.astype(np.float32).astype(np.float64)
+    v32 = v.astype(np.float32).astype(np.float64)
+    d = C32.T[None, :, :] - p32[:, None, :]
+    ang = kern._angle_ref(v32[:, None, :], d)
+    vv = np.sum(v32 * v32, axis=1)[:, None]
+    key = kern._camera_keys_ref(C, p, v, np.zeros(n), 0.0).astype(np.float64)
+    exact = -vv * np.cos(ang) * np.abs(np.cos(ang))
+    err = np.abs(key - exact) / vv
+    assert err.max() < kern.KEY_EPS_REL / 2
+    keyr = kern._camera_keys_ref(C, p, v, np.full(n, 1e9), 1e-3).astype(np.float64)
+    _, vn32, _ = kern._query_f32_ref(p, v, 1.0)
+    angr = kern._angle_ref(vn32[:, None, :], d)
+    assert np.abs(keyr - angr).max() < kern.KEY_EPS_ANGLE / 2
+
+
+def test_direction_index_api():
+    rig = TINY.rig()
+    DirectionIndex.clear_cache()
+    assert DirectionIndex.cached(rig) is None
+    idx = DirectionIndex.for_rig(rig)
+    assert DirectionIndex.for_rig(TINY.rig()) is idx  # keyed by content, not identity
+    assert DirectionIndex.cached(rig) is idx
+    assert idx.nbytes == 0  # tables are built on first use
+    assert idx.n_light_sets == 1 and idx.set_of.shape == (rig.n_views,)
+    cams, lb, r_min = idx.camera_tables()
+    assert cams.shape == lb.shape == (6 * idx.cells**2, rig.n_views) and idx.nbytes > 0
+    assert np.all(np.diff(lb, axis=1) >= 0) and r_min == pytest.approx(4.0, rel=1e-6)
+    every = np.broadcast_to(np.arange(rig.n_views), cams.shape)
+    assert np.array_equal(np.sort(cams, axis=1), every)  # 24 views <= prefix: complete lists
+    moved = Rig(K=rig.K, R=rig.R, t=rig.t + 0.01, size=rig.size, light_dir=rig.light_dir,
+                light_rgb=rig.light_rgb)
+    assert DirectionIndex.for_rig(moved) is not idx
+    assert DirectionIndex.for_rig(rotated_light_rig(rig)).n_light_sets == rig.n_views
+    p, v, bits = random_queries(rig, 50, seed=1)
+    vis = pack_bits(bits)
+    with pytest.raises(InputError, match="method"):
+        camera_weights(p, v, rig, vis, method="kd-tree")
+    with pytest.raises(InputError, match="different rig"):
+        camera_weights(p, v, rig, vis, index=DirectionIndex.for_rig(moved))
+    with pytest.raises(InputError, match="DirectionIndex"):
+        camera_weights(p, v, rig, vis, index="tiny")
+    with pytest.raises(InputError, match="method"):
+        light_weights(v, rig, method="nope")
+    with pytest.raises(InputError):
+        DirectionIndex(rig, cells=0)
+    with pytest.raises(InputError):
+        DirectionIndex(rig, prefix=0)
+    # every method gives the same blend
+    blends = [camera_weights(p, v, rig, vis, method=m) for m in ("brute", "fast", "auto")]
+    _assert_same_cameras(blends[1], blends[0])
+    _assert_same_cameras(blends[2], blends[0])
+    lb = [light_weights(v, rig, k=4, method=m) for m in ("brute", "fast", "auto")]
+    for other in lb[1:]:
+        np.testing.assert_array_equal(other.light, lb[0].light)
+        np.testing.assert_array_equal(other.w, lb[0].w)

@@ -18,23 +18,50 @@ cameras without the visibility test (view extrapolation) and is flagged.
 Lights are cameras at infinity (paper V-B): penalty ``angle(l, d_{c,j})`` over the light set of
 view c, same weighting, no visibility. With one light set shared by all views the weights are
 computed once per query.
+
+Search (``method=``): "brute" tests every camera (light) per query; "fast" takes the
+candidates from a :class:`DirectionIndex` of the rig (a cube map of directions: per cell, the
+cameras by a conservative angular lower bound, walked until the bound proves the k + 1 best are
+found, and the lights that can be among the k + 1 best), with a per-query brute-force fallback
+where its bounds do not decide. Both give the same results bit for bit (cameras, weights,
+projections, fallback flags): the fast search only skips cameras and lights that provably cannot
+be selected, and ranks the rest with the brute force's keys, tie rule and weighting code.
+"auto" (the default) uses the fast search where the index pays: calls of at least
+``AUTO_MIN_QUERIES`` queries (the index is built once per rig, in tens of milliseconds, and
+shared through :meth:`DirectionIndex.for_rig`) and, for lights, rigs with at most
+``AUTO_MAX_LIGHT_SETS`` distinct light sets.
 """
 
 from __future__ import annotations
 
+import hashlib
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 
-from srf._kernels.ulr import PEN_EPS, THR_MARGIN, camera_select, light_select
+from srf._kernels.ulr import (
+    PEN_EPS,
+    THR_MARGIN,
+    camera_select,
+    camera_select_fast,
+    camera_table,
+    light_select,
+    light_select_fast,
+    light_table,
+)
 from srf.errors import InputError
 from srf.rig import Rig
 
 __all__ = [
+    "AUTO_MAX_LIGHT_SETS",
+    "AUTO_MIN_QUERIES",
     "IMAGE_MARGIN_PX",
     "PEN_EPS",
     "THR_MARGIN",
     "CameraBlend",
+    "DirectionIndex",
     "LightBlend",
     "camera_weights",
     "light_weights",
@@ -44,6 +71,12 @@ __all__ = [
 # A candidate camera's projection of p must lie this many pixels inside the image border: with
 # pixel centers at j + 0.5, x in [0.5, W - 0.5] keeps all four bilinear taps inside the image.
 IMAGE_MARGIN_PX = 0.5
+# method="auto" uses the rig's direction index (building it on first use, once per rig) for calls
+# of at least this many queries; smaller calls take the brute force
+AUTO_MIN_QUERIES = 4096
+# ... and uses it for lights only with at most this many distinct light sets
+AUTO_MAX_LIGHT_SETS = 16
+_METHODS = ("auto", "brute", "fast")
 
 
 @dataclass
@@ -106,6 +139,161 @@ class LightBlend:
 
 
 # --------------------------------------------------------------------------------------------
+# Direction index
+# --------------------------------------------------------------------------------------------
+
+
+class DirectionIndex:
+    """Precomputed direction structure of a rig for the fast ULR search (see srf._kernels.ulr,
+    "Direction index"): candidate cameras and lights per cube-map cell of the query direction.
+
+    cells: cube-map cells per face side for cameras (6 cells^2 cells); light_cells the same for
+    lights; prefix: camera entries kept per cell (default min(V, 128); a query whose list runs
+    out before its bound decides goes to the brute force); center: the object's center o the
+    camera bounds are taken about (the acquisition frame's origin by convention). Each part is
+    built on first use: the camera lists, the distinct light sets, the light tables per k.
+    :meth:`for_rig` shares one index per rig between calls (the renderer's frames).
+    """
+
+    _cache: "OrderedDict[str, DirectionIndex]" = OrderedDict()
+    _cache_lock = threading.Lock()
+    CACHE_SIZE = 8
+
+    def __init__(self, rig: Rig, cells: int = 16, light_cells: int = 16, prefix: int | None = None,
+                 center=(0.0, 0.0, 0.0)):
+        if not isinstance(rig, Rig):
+            raise InputError(f"rig must be a srf.rig.Rig, got {type(rig).__name__}")
+        for name, n in (("cells", cells), ("light_cells", light_cells)):
+            if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= 256:
+                raise InputError(f"{name} must be an integer in 1..256, got {n!r}")
+        V = rig.n_views
+        prefix = 128 if prefix is None else _count(prefix, "prefix")
+        self.cells = int(cells)
+        self.light_cells = int(light_cells)
+        self.prefix = min(int(prefix), V)
+        self.center = _vec3(np.reshape(center, (1, 3)), "center")[0]
+        self.key = _rig_key(rig)
+        self.n_views = V
+        self._C = np.ascontiguousarray(rig.centers.T)
+        self._light_dir = rig.light_dir.copy()  # the rig may be edited later
+        self._lock = threading.Lock()
+        self._cams: tuple[np.ndarray, np.ndarray, float] | None = None
+        self._sets: tuple[list[np.ndarray], np.ndarray] | None = None
+        self._light_tables: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def camera_tables(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(cell_cams (6 n^2, prefix) i4, cell_lb (6 n^2, prefix) f4, r_min): the cameras of
+        each cell by increasing lower bound on their angle, and the smallest camera distance
+        from the center (see :func:`srf._kernels.ulr.camera_table`)."""
+        with self._lock:
+            if self._cams is None:
+                self._cams = camera_table(self._C, self.center, self.cells, self.prefix)
+            return self._cams
+
+    def _light_sets(self) -> tuple[list[np.ndarray], np.ndarray]:
+        with self._lock:
+            if self._sets is None:
+                V = self.n_views
+                uniq, inv = np.unique(self._light_dir.reshape(V, -1), axis=0, return_inverse=True)
+                sets = [np.ascontiguousarray(u.reshape(-1, 3).T) for u in uniq]  # (3, L) each
+                self._sets = (sets, np.ascontiguousarray(np.asarray(inv).ravel(), np.int32))
+            return self._sets
+
+    @property
+    def n_light_sets(self) -> int:
+        """Number of distinct light sets among the views."""
+        return len(self._light_sets()[0])
+
+    @property
+    def set_of(self) -> np.ndarray:
+        """(V,) i4: the distinct light set (table) of each view."""
+        return self._light_sets()[1]
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the tables built so far."""
+        n = 0 if self._cams is None else self._cams[0].nbytes + self._cams[1].nbytes
+        return int(n + sum(c.nbytes + m.nbytes for c, m in self._light_tables.values()))
+
+    def light_tables(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(cand (T, 6 n^2, Kc) i4, count (T, 6 n^2) i4): the light candidates for k lights per
+        query of each cell, one table per distinct light set (see
+        :func:`srf._kernels.ulr.light_table`)."""
+        k = _count(k, "light count k")
+        sets, _ = self._light_sets()
+        with self._lock:
+            got = self._light_tables.get(k)
+            if got is None:
+                tabs = [light_table(D, self.light_cells, k) for D in sets]
+                Kc = max(c.shape[1] for c, _ in tabs)
+                cand = np.full((len(tabs), tabs[0][0].shape[0], Kc), -1, np.int32)
+                for t, (c, _) in enumerate(tabs):
+                    cand[t, :, : c.shape[1]] = c
+                got = (cand, np.ascontiguousarray(np.stack([m for _, m in tabs]), np.int32))
+                self._light_tables[k] = got
+            return got
+
+    @classmethod
+    def for_rig(cls, rig: Rig) -> "DirectionIndex":
+        """The index of ``rig`` with the default resolution, from a small cache (the last
+        CACHE_SIZE rigs) keyed by a hash of the rig's camera poses and light directions, so an
+        edited rig gets a new one."""
+        if not isinstance(rig, Rig):
+            raise InputError(f"rig must be a srf.rig.Rig, got {type(rig).__name__}")
+        key = _rig_key(rig)
+        with cls._cache_lock:
+            idx = cls._cache.get(key)
+            if idx is not None:
+                cls._cache.move_to_end(key)
+                return idx
+            idx = cls(rig)
+            cls._cache[key] = idx
+            while len(cls._cache) > cls.CACHE_SIZE:
+                cls._cache.popitem(last=False)
+            return idx
+
+    @classmethod
+    def cached(cls, rig: Rig) -> "DirectionIndex | None":
+        """The cached index of ``rig``, or None (builds nothing)."""
+        with cls._cache_lock:
+            return cls._cache.get(_rig_key(rig))
+
+    @classmethod
+    def clear_cache(cls) -> None:
+        with cls._cache_lock:
+            cls._cache.clear()
+
+
+def _rig_key(rig: Rig) -> str:
+    """Content hash of what an index depends on: camera poses and light directions."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in (rig.R, rig.t, rig.light_dir):
+        a = np.ascontiguousarray(a, np.float64)
+        h.update(str(a.shape).encode())
+        h.update(a.data)
+    return h.hexdigest()
+
+
+def _method(method) -> str:
+    if not isinstance(method, str) or method not in _METHODS:
+        raise InputError(f"method must be one of {', '.join(map(repr, _METHODS))}, got {method!r}")
+    return method
+
+
+def _index_for(rig: Rig, method: str, index, N: int) -> "DirectionIndex | None":
+    """The index a call uses, None for the brute force: the given one (checked against the
+    rig), else the rig's shared one for "fast", and for "auto" from AUTO_MIN_QUERIES queries."""
+    if index is not None:
+        if not isinstance(index, DirectionIndex):
+            raise InputError(f"index must be a DirectionIndex, got {type(index).__name__}")
+        if index.key != _rig_key(rig):
+            raise InputError("index was built for a different rig")
+    if method == "brute" or (method == "auto" and N < AUTO_MIN_QUERIES):
+        return None
+    return index if index is not None else DirectionIndex.for_rig(rig)
+
+
+# --------------------------------------------------------------------------------------------
 # Validation
 # --------------------------------------------------------------------------------------------
 
@@ -153,6 +341,8 @@ def camera_weights(
     k: int = 4,
     eye_dist=None,
     resolution_weight: float = 0.0,
+    method: str = "auto",
+    index: DirectionIndex | None = None,
 ) -> CameraBlend:
     """ULR camera weights of N acquisition-space queries.
 
@@ -162,7 +352,11 @@ def camera_weights(
     eye_dist None, a scalar or (N,) distances |eye - p*| from the (deformed) surfel to the eye,
     used by the resolution term ``resolution_weight * max(0, |C_c - p| - eye_dist)`` (radians
     per scene unit) added to the angular penalty when resolution_weight > 0.
+    method "auto" | "brute" | "fast" and index (a :class:`DirectionIndex` of this rig; default
+    ``DirectionIndex.for_rig(rig)``) choose the search (see the module notes); the results do
+    not depend on them.
     """
+    method = _method(method)
     if not isinstance(rig, Rig):
         raise InputError(f"rig must be a srf.rig.Rig, got {type(rig).__name__}")
     p = _vec3(p, "query points p")
@@ -193,19 +387,30 @@ def camera_weights(
     else:
         eye = np.zeros(N)
     C = np.ascontiguousarray(rig.centers.T)
-    cam, w, xy, fb = camera_select(p, v, C, projection_matrices(rig), float(rig.width),
-                                   float(rig.height), IMAGE_MARGIN_PX, vis, k, eye, rw)
+    args = (p, v, C, projection_matrices(rig), float(rig.width), float(rig.height),
+            IMAGE_MARGIN_PX, vis, k, eye, rw)
+    idx = _index_for(rig, method, index, N)
+    if idx is None:
+        cam, w, xy, fb = camera_select(*args)
+    else:
+        cell_cams, cell_lb, r_min = idx.camera_tables()
+        cam, w, xy, fb, _ = camera_select_fast(*args, idx.cells, cell_cams, cell_lb, idx.center,
+                                               r_min)
     return CameraBlend(cam=cam, w=w, xy=xy, fallback=fb)
 
 
-def light_weights(l, rig: Rig, cams=None, k: int = 3) -> LightBlend:
+def light_weights(l, rig: Rig, cams=None, k: int = 3, method: str = "auto",
+                  index: DirectionIndex | None = None) -> LightBlend:
     """ULR light weights of N acquisition-space light directions.
 
     l (N, 3) nonzero directions from p toward the light (the mapped L(l*)), acquisition frame;
     cams (N, kc) i4 the selected cameras (``CameraBlend.cam``, -1 padding), needed only when the
     rig's light sets differ per view; k lights per query (and camera). Shared light sets give
-    (N, k) arrays, per-view ones (N, kc, k) (see :class:`LightBlend`).
+    (N, k) arrays, per-view ones (N, kc, k) (see :class:`LightBlend`). method and index as
+    for :func:`camera_weights` ("auto" keeps the brute force for rigs with more than
+    ``AUTO_MAX_LIGHT_SETS`` distinct light sets).
     """
+    method = _method(method)
     if not isinstance(rig, Rig):
         raise InputError(f"rig must be a srf.rig.Rig, got {type(rig).__name__}")
     l = _vec3(l, "light directions l")
@@ -220,12 +425,25 @@ def light_weights(l, rig: Rig, cams=None, k: int = 3) -> LightBlend:
             )
         if cams.size and (cams.min() < -1 or cams.max() >= rig.n_views):
             raise InputError(f"cams must hold camera indices 0..{rig.n_views - 1} or -1")
-    if rig.shared_lights:
-        D = np.ascontiguousarray(np.swapaxes(rig.light_dir[:1], 1, 2))
-        light, w = light_select(l, D, np.zeros((N, 1), np.int32), k)
-        return LightBlend(light=light[:, 0], w=w[:, 0])
-    if cams is None:
+    shared = rig.shared_lights
+    if not shared and cams is None:
         raise InputError("this rig's light sets differ per view: pass the selected cameras (cams)")
-    D = np.ascontiguousarray(np.swapaxes(rig.light_dir, 1, 2))
-    light, w = light_select(l, D, np.ascontiguousarray(cams, np.int32), k)
+    idx = _index_for(rig, method, index, N)
+    if idx is not None and method == "auto" and idx.n_light_sets > AUTO_MAX_LIGHT_SETS:
+        idx = None
+    if shared:
+        D = np.ascontiguousarray(np.swapaxes(rig.light_dir[:1], 1, 2))
+        sets = np.zeros((N, 1), np.int32)
+        set_of = idx.set_of[:1] if idx is not None else None
+    else:
+        D = np.ascontiguousarray(np.swapaxes(rig.light_dir, 1, 2))
+        sets = np.ascontiguousarray(cams, np.int32)
+        set_of = idx.set_of if idx is not None else None
+    if idx is None:
+        light, w = light_select(l, D, sets, k)
+    else:
+        cand, count = idx.light_tables(k)
+        light, w = light_select_fast(l, D, sets, k, idx.light_cells, set_of, cand, count)
+    if shared:
+        return LightBlend(light=light[:, 0], w=w[:, 0])
     return LightBlend(light=light, w=w)

@@ -5,6 +5,9 @@
   weights and the point's projection in each.
 - ``light_select``: per query (and per selected camera where light sets differ per view), the k
   best acquisition lights by angular penalty and their blending weights.
+- ``camera_select_fast``, ``light_select_fast``: the same results bit for bit, with candidates
+  from a direction index (a cube map of directions; see "Direction index" below) instead of all
+  cameras and lights; queries the index cannot decide go to the brute force.
 
 Both share the ULR weighting of :func:`blend_weights`: with the k + 1 smallest penalties sorted,
 the threshold ``thr`` is the (k+1)-th (fewer candidates: ``THR_MARGIN`` times the largest), and
@@ -13,21 +16,22 @@ factor goes to zero as a camera reaches the threshold, so weights stay continuou
 changes; the ``1 / pen`` factor (Buehler et al.'s epipole consistency) makes a query exactly on
 a camera's ray (pen = 0) take weight 1 on that camera.
 
-Brute force over all cameras per query (a direction structure can replace pass 1 later):
-pass 1 computes a float32 ranking key for every camera in one SIMD loop, +inf where the
-visibility bit is clear (the packed row is expanded with a byte table): ``-cos |cos|`` of the
-angle to the camera (monotone in the angle; no sqrt, no trig), or with the resolution term the
-penalty itself with a polynomial acos. Pass 2 takes the minimum key of interleaved chunks of 8
-cameras, bounds the search by the (k+1)-th smallest chunk minimum (at least k + 1 cameras lie
-below it) and keeps the k + 1 smallest (key, index) pairs by insertion; only those are projected
-(a camera outside its image or inside the margin is dropped and the search redone). The k + 1
+Brute force over all cameras per query: pass 1 computes a float32 ranking key for every camera
+in one SIMD loop, +inf where the visibility bit is clear (the packed row is expanded with a
+byte table): ``-cos |cos|`` of the angle to the camera (monotone in the angle; no sqrt, no
+trig), or with the resolution term the penalty itself with a polynomial acos. Pass 2 takes
+the minimum key of interleaved chunks of 8 cameras, bounds the search by the (k+1)-th smallest
+chunk minimum (at least k + 1 cameras lie below it) and keeps the k + 1 smallest (key, index)
+pairs by insertion; only those are projected (a camera outside its image or inside the margin
+is dropped and the search redone). The k + 1
 are then re-sorted by their exact float64 penalties (atan2, accurate near 0), which give the
 weights; float32 ranking can only swap cameras whose angles differ by less than its rounding.
 Lights: the same over each light set (L is small: one key loop and a scan, float64).
 
 The twins compute the same keys densely over (N, V) (the same float32 operations, so the same
 bits) and select with stable argsorts: ties keep the lower index, as the kernels' (key, index)
-comparisons do.
+comparisons do. The fast kernels' twins restrict the same dense ranking to the candidates their
+index provides and decide, as the kernels do, where the index's bounds settle a query.
 """
 
 from __future__ import annotations
@@ -311,9 +315,62 @@ def _angle(vx, vy, vz, dx, dy, dz):
     return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), vx * dx + vy * dy + vz * dz)
 
 
+@numba.njit(cache=True, error_model="numpy")
+def _brute_query(C32, P, p, v, eye, res_w, visrow, width, height, margin, mask, key, cm, kbuf,
+                 sk, sc, sx, sy):
+    """Brute-force selection of one query over all cameras (passes 1 and 2, then the
+    view-extrapolation fallback): the (up to len(sk)) valid cameras of smallest (key, index)
+    into sk, sc, sx, sy. Returns (count, fallback)."""
+    _camera_keys(C32, p, v, eye, res_w, visrow, True, mask, key)
+    _chunk_min(key, cm)
+    m = _select_valid(key, cm, kbuf, P, p, width, height, margin, sk, sc, sx, sy)
+    if m > 0:
+        return m, False
+    # view extrapolation: rank without the visibility test
+    _camera_keys(C32, p, v, eye, res_w, visrow, False, mask, key)
+    _chunk_min(key, cm)
+    m = _select_valid(key, cm, kbuf, P, p, width, height, margin, sk, sc, sx, sy)
+    return m, True
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _finish_query(C, p, v, eye, res_w, m, sc, sx, sy, pen, wb, k, n, cam, w, xy):
+    """Exact float64 penalties of the m selected cameras, a stable re-sort by them, the ULR
+    weights, and row n of the outputs."""
+    px, py, pz = p[0], p[1], p[2]
+    vx, vy, vz = v[0], v[1], v[2]
+    for i in range(m):
+        c = sc[i]
+        dx = C[0, c] - px
+        dy = C[1, c] - py
+        dz = C[2, c] - pz
+        pi = _angle(vx, vy, vz, dx, dy, dz)
+        if res_w > 0.0:
+            pi += res_w * max(0.0, math.sqrt(dx * dx + dy * dy + dz * dz) - eye)
+        ci, xi, yi = sc[i], sx[i], sy[i]
+        j = i
+        while j > 0 and pen[j - 1] > pi:
+            pen[j] = pen[j - 1]
+            sc[j] = sc[j - 1]
+            sx[j] = sx[j - 1]
+            sy[j] = sy[j - 1]
+            j -= 1
+        pen[j] = pi
+        sc[j] = ci
+        sx[j] = xi
+        sy[j] = yi
+    blend_weights(pen, m, k, wb)
+    for i in range(min(m, k)):
+        cam[n, i] = sc[i]
+        w[n, i] = wb[i]
+        xy[n, i, 0] = sx[i]
+        xy[n, i, 1] = sy[i]
+
+
 @numba.njit(cache=True, parallel=True, error_model="numpy")
 def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
-    """The k best cameras per query, their ULR weights and the query's projections.
+    """The k best cameras per query, their ULR weights and the query's projections (brute
+    force over all cameras: the reference for :func:`camera_select_fast`).
 
     p (N, 3) f8 query points, v (N, 3) f8 desired view directions (nonzero; need not be unit),
     acquisition frame; C (3, V) f8 camera centers (rows x, y, z); P (V, 3, 4) f8 projection
@@ -329,7 +386,6 @@ def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
     without the visibility test).
     """
     N = p.shape[0]
-    V = C.shape[1]
     B = vis.shape[1]
     kk = k + 1
     C32 = C.astype(np.float32)
@@ -337,7 +393,6 @@ def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
     w = np.zeros((N, k), np.float32)
     xy = np.zeros((N, k, 2), np.float32)
     fb = np.zeros(N, np.bool_)
-    use_res = res_w > 0.0
     nblk = (N + _BLOCK - 1) // _BLOCK
     for b in prange(nblk):
         key = np.full(8 * B, np.inf, np.float32)  # padding stays +inf
@@ -351,43 +406,10 @@ def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
         pen = np.empty(kk)
         wb = np.empty(k)
         for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
-            _camera_keys(C32, p[n], v[n], eye[n], res_w, vis[n], True, mask, key)
-            _chunk_min(key, cm)
-            m = _select_valid(key, cm, kbuf, P, p[n], width, height, margin, sk, sc, sx, sy)
-            if m == 0:  # view extrapolation: rank without the visibility test
-                fb[n] = True
-                _camera_keys(C32, p[n], v[n], eye[n], res_w, vis[n], False, mask, key)
-                _chunk_min(key, cm)
-                m = _select_valid(key, cm, kbuf, P, p[n], width, height, margin, sk, sc, sx, sy)
-            # exact penalties of the selected few, then re-sort by them (stable)
-            px, py, pz = p[n, 0], p[n, 1], p[n, 2]
-            vx, vy, vz = v[n, 0], v[n, 1], v[n, 2]
-            for i in range(m):
-                c = sc[i]
-                dx = C[0, c] - px
-                dy = C[1, c] - py
-                dz = C[2, c] - pz
-                pi = _angle(vx, vy, vz, dx, dy, dz)
-                if use_res:
-                    pi += res_w * max(0.0, math.sqrt(dx * dx + dy * dy + dz * dz) - eye[n])
-                ci, xi, yi = sc[i], sx[i], sy[i]
-                j = i
-                while j > 0 and pen[j - 1] > pi:
-                    pen[j] = pen[j - 1]
-                    sc[j] = sc[j - 1]
-                    sx[j] = sx[j - 1]
-                    sy[j] = sy[j - 1]
-                    j -= 1
-                pen[j] = pi
-                sc[j] = ci
-                sx[j] = xi
-                sy[j] = yi
-            blend_weights(pen, m, k, wb)
-            for i in range(min(m, k)):
-                cam[n, i] = sc[i]
-                w[n, i] = wb[i]
-                xy[n, i, 0] = sx[i]
-                xy[n, i, 1] = sy[i]
+            m, fbn = _brute_query(C32, P, p[n], v[n], eye[n], res_w, vis[n], width, height,
+                                  margin, mask, key, cm, kbuf, sk, sc, sx, sy)
+            fb[n] = fbn
+            _finish_query(C, p[n], v[n], eye[n], res_w, m, sc, sx, sy, pen, wb, k, n, cam, w, xy)
     return cam, w, xy, fb
 
 
@@ -427,13 +449,9 @@ def _camera_keys_ref(C, p, v, eye, res_w):
     return -(dot * np.abs(dot)) / (d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
 
 
-def camera_select_ref(p, v, C, P, width, height, margin, vis, k, eye, res_w):
-    """NumPy twin of :func:`camera_select` (same arguments and results), dense over (N, V):
-    keys, validity, a stable argsort, then a stable re-sort of the k + 1 by exact penalty."""
-    p = np.asarray(p, np.float64)
-    v = np.asarray(v, np.float64)
-    N, V = p.shape[0], C.shape[1]
-    kk = k + 1
+def _camera_dense_ref(p, v, C, P, width, height, margin, vis, eye, res_w):
+    """(N, V) keys, projections x, y, in-image flags and visibility bits of every camera."""
+    V = C.shape[1]
     key = _camera_keys_ref(C, p, v, eye, res_w)
     X, Y, Z = p[:, 0:1], p[:, 1:2], p[:, 2:3]
 
@@ -446,9 +464,14 @@ def camera_select_ref(p, v, C, P, width, height, margin, vis, k, eye, res_w):
         y = row(1) / z
     inimg = (z > 0) & (x >= margin) & (x <= width - margin) & (y >= margin) & (y <= height - margin)
     bits = np.unpackbits(np.asarray(vis, np.uint8), axis=1, count=V, bitorder="little").astype(bool)
-    valid = bits & inimg
-    fb = ~valid.any(axis=1)
-    valid[fb] = inimg[fb]
+    return key, x, y, inimg, bits
+
+
+def _camera_rank_ref(p, v, C, key, x, y, valid, k, eye, res_w):
+    """The k + 1 smallest (key, index) of the valid cameras of each row, re-sorted by exact
+    penalty, and their weights: (cam, w, xy) as :func:`camera_select`."""
+    N = p.shape[0]
+    kk = k + 1
     kv = np.where(valid, key, np.inf)
     order = np.argsort(kv, axis=1, kind="stable")[:, :kk]
     if order.shape[1] < kk:
@@ -469,7 +492,20 @@ def camera_select_ref(p, v, C, P, width, height, margin, vis, k, eye, res_w):
     cam = np.where(sel, order[:, :k], -1).astype(np.int32)
     xy = np.stack([x[rows, order[:, :k]], y[rows, order[:, :k]]], axis=-1)
     xy = np.where(sel[..., None], xy, 0.0).astype(np.float32)
-    return cam, wgt.astype(np.float32), xy, fb
+    return cam, wgt.astype(np.float32), xy
+
+
+def camera_select_ref(p, v, C, P, width, height, margin, vis, k, eye, res_w):
+    """NumPy twin of :func:`camera_select` (same arguments and results), dense over (N, V):
+    keys, validity, a stable argsort, then a stable re-sort of the k + 1 by exact penalty."""
+    p = np.asarray(p, np.float64)
+    v = np.asarray(v, np.float64)
+    key, x, y, inimg, bits = _camera_dense_ref(p, v, C, P, width, height, margin, vis, eye, res_w)
+    valid = bits & inimg
+    fb = ~valid.any(axis=1)
+    valid[fb] = inimg[fb]
+    cam, w, xy = _camera_rank_ref(p, v, C, key, x, y, valid, k, eye, res_w)
+    return cam, w, xy, fb
 
 
 # --------------------------------------------------------------------------------------------
@@ -556,6 +592,580 @@ def light_select_ref(l, D, sets, k):
     key = -(lb[..., 0] * Ds[..., 0] + lb[..., 1] * Ds[..., 1] + lb[..., 2] * Ds[..., 2])
     key = key.reshape(N * kc, L)
     order, m = _take_ranked(key, kk)
+    dsel = Ds.reshape(N * kc, L, 3)[np.arange(N * kc)[:, None], order]
+    pen = _angle_ref(np.repeat(l, kc, axis=0)[:, None, :], dsel)
+    wgt = blend_weights_ref(pen, m, k)
+    live = (np.arange(k)[None, :] < np.minimum(m, k)[:, None]) & ok.reshape(-1, 1)
+    light = np.where(live, order[:, :k], -1).astype(np.int32).reshape(N, kc, k)
+    wgt = np.where(live, wgt, 0.0).astype(np.float32).reshape(N, kc, k)
+    return light, wgt
+
+
+# --------------------------------------------------------------------------------------------
+# Direction index: candidate cameras and lights from a cube map of directions
+# --------------------------------------------------------------------------------------------
+#
+# Directions are binned on a cube map: face f by the dominant axis and its sign (+x, -x, +y,
+# -y, +z, -z), then an n x n grid over the gnomonic coordinates (a, b) = (the two other
+# components) / |dominant| in [-1, 1] (x face: (y, z); y face: (x, z); z face: (x, y)). A cell
+# is a convex spherical quadrilateral; its radius rho (the largest angle from its center to a
+# corner, plus a margin for the rounding of the binning) bounds the angle from the center to
+# any direction binned into it.
+#
+# Lights (at infinity): the brute force ranks by key -l.d_j = -|l| |d_j| cos(angle(l, d_j))
+# (stored directions are unit only to 1e-6, so |d_j| matters near angle 0). For a query l in
+# cell g the angle lies in [a_gj - rho, a_gj + rho] (a_gj = angle(center_g, d_j), rho the cell
+# radius plus LIGHT_MARGIN for the rounding of a_gj), so key / |l| lies in [lo_gj, hi_gj] =
+# [-|d_j| cos(max(0, a_gj - rho)), -|d_j| cos(min(pi, a_gj + rho))]; the (k+1)-th smallest key
+# is at most H_g |l|, H_g the (k+1)-th smallest hi_gj, and a light with lo_gj > H_g can never be
+# among the k + 1 best. Each cell lists the others in index order, so ranking them with the
+# brute force's keys and tie rule gives its result (LIGHT_KEY_MARGIN covers the float64
+# rounding of the keys).
+#
+# Cameras: directions d_c = (C_c - o) / |C_c - o| from the object's center o. For a point p at
+# r = |p - o| < |C_c - o| = R_c, the direction from p to C_c is within asin(r / R_c) <= delta =
+# asin(r / R_min) of d_c, so angle(v, C_c - p) >= lb_gc - delta with lb_gc = max(0, a_gc -
+# rho_g). Each cell lists the cameras by increasing lb (the n_prefix smallest). A query walks
+# its cell's list, ranking the visible cameras with the brute force's float32 keys in (key,
+# index) order, and stops at the first entry whose bound proves that no camera from there on
+# can beat the current (k+1)-th key (camera_stop_angle, which allows for the float32 rounding
+# of the keys: KEY_EPS_REL, KEY_EPS_ANGLE). Only the k + 1 selected are tested against their
+# images; one that fails is excluded and the walk redone (as the brute force redoes its
+# search). A list that runs out before its bound decides (sparse visibility, no visible
+# camera) sends the query to the brute force, unless it holds every camera (n_prefix >= V),
+# when running out is a complete search (and an empty one falls back to the in-image cameras
+# without visibility). Queries too far from o (r >= R_FAR R_min) or with an extreme |v| go to
+# the brute force too. Either way the k + 1 selected, and their order, equal the brute force's,
+# and the rest (exact penalties, weights, projections) is the same code: the outputs are
+# bit-for-bit equal.
+
+# relative bound on the float32 rounding of the angle-only key -cos|cos| |v|^2 (in units of
+# |v|^2; about 21 float32 ulps by a first-order error analysis, taken 3x)
+KEY_EPS_REL = 64.0 * 2.0**-24
+# absolute bound (rad) on the error of the float32 key acos32(cos) of the resolution-term mode
+# (cosine rounding, at most ~1.6e-3 rad through acos near +-1; polynomial and sum rounding)
+KEY_EPS_ANGLE = 5e-3
+# margins (rad) on angles computed in float64 (binning, cell radii, bounds)
+ANGLE_MARGIN = 1e-7
+LIGHT_MARGIN = 1e-7
+# margin on the light keys -l.d / |l| (float64 rounding of the keys and of the bounds)
+LIGHT_KEY_MARGIN = 1e-12
+# queries at r >= R_FAR * R_min from the center use the brute force (the bound degenerates)
+R_FAR = 0.999
+# query directions with |v|^2 (float32) outside these bounds use the brute force (no float32
+# underflow or overflow in the keys); same for |l|^2 of light queries
+VV_MIN, VV_MAX = 1e-8, 1e8
+LL_MIN, LL_MAX = 1e-100, 1e100
+# path codes of camera_select_fast
+PATH_FAST, PATH_EXHAUSTED, PATH_FAR = 0, 1, 2
+
+
+@numba.njit(cache=True, error_model="numpy")
+def cube_cell(x, y, z, n):
+    """Cube-map cell (0 .. 6 n^2 - 1) of the nonzero direction (x, y, z) on an n x n grid per
+    face (see the section notes)."""
+    ax = abs(x)
+    ay = abs(y)
+    az = abs(z)
+    if ax >= ay and ax >= az:
+        f = 0 if x > 0 else 1
+        m, a, b = ax, y, z
+    elif ay >= az:
+        f = 2 if y > 0 else 3
+        m, a, b = ay, x, z
+    else:
+        f = 4 if z > 0 else 5
+        m, a, b = az, x, y
+    i = int((a / m + 1.0) * 0.5 * n)
+    j = int((b / m + 1.0) * 0.5 * n)
+    i = min(max(i, 0), n - 1)
+    j = min(max(j, 0), n - 1)
+    return (f * n + i) * n + j
+
+
+def cube_cell_ref(d, n):
+    """NumPy twin of :func:`cube_cell` over (N, 3) directions: (N,) i8 cells."""
+    d = np.asarray(d, np.float64)
+    ad = np.abs(d)
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    ax, ay, az = ad[:, 0], ad[:, 1], ad[:, 2]
+    fx = (ax >= ay) & (ax >= az)
+    fy = ~fx & (ay >= az)
+    f = np.where(fx, np.where(x > 0, 0, 1),
+                 np.where(fy, np.where(y > 0, 2, 3), np.where(z > 0, 4, 5)))
+    m = np.where(fx, ax, np.where(fy, ay, az))
+    a = np.where(fx, y, x)
+    b = np.where(fx | fy, z, y)
+    i = np.clip(((a / m + 1.0) * 0.5 * n).astype(np.int64), 0, n - 1)
+    j = np.clip(((b / m + 1.0) * 0.5 * n).astype(np.int64), 0, n - 1)
+    return (f * n + i) * n + j
+
+
+def cube_cells(n):
+    """Centers (6 n^2, 3) f8 (unit) and radii (6 n^2,) f8 (rad, with ANGLE_MARGIN) of the cube-map
+    cells, in :func:`cube_cell` order."""
+    t = -1.0 + 2.0 * np.arange(n + 1) / n  # cell edges in gnomonic coordinates
+    mid = 0.5 * (t[:-1] + t[1:])
+    A, Bc = np.meshgrid(mid, mid, indexing="ij")
+    corners = [np.meshgrid(t[di:n + di], t[dj:n + dj], indexing="ij")
+               for di in (0, 1) for dj in (0, 1)]
+
+    def face_dirs(f, a, b):
+        one = np.full_like(a, 1.0 if f % 2 == 0 else -1.0)
+        ax = f // 2
+        comps = [None, None, None]
+        comps[ax] = one
+        others = [i for i in range(3) if i != ax]
+        comps[others[0]], comps[others[1]] = a, b
+        d = np.stack(comps, axis=-1).reshape(-1, 3)
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    centers, radii = [], []
+    for f in range(6):
+        c = face_dirs(f, A, Bc)
+        rad = np.zeros(len(c))
+        for ca, cb in corners:
+            q = face_dirs(f, ca, cb)
+            rad = np.maximum(rad, _angle_ref(c, q))
+        centers.append(c)
+        radii.append(rad)
+    return np.concatenate(centers), np.concatenate(radii) + ANGLE_MARGIN
+
+
+def _unit_angles(A, B):
+    """(len(A), len(B)) angles between the unit rows of A and B (float64; by a matrix product,
+    within about 3e-8 rad of exact near 0 and pi, where atan2 of the clamped cosine's sine
+    loses digits, and far closer elsewhere: less than the ANGLE_MARGIN the tables allow)."""
+    dot = np.clip(A @ B.T, -1.0, 1.0)
+    return np.arctan2(np.sqrt(np.maximum(0.0, 1.0 - dot * dot)), dot)
+
+
+def _f32_floor(x):
+    """float32 values <= the float64 x (x rounded down)."""
+    x = np.asarray(x, np.float64)
+    y = x.astype(np.float32)
+    return np.where(y.astype(np.float64) > x, np.nextafter(y, np.float32(-np.inf)), y)
+
+
+def camera_table(C, o, n, n_prefix):
+    """The camera lists of the direction index.
+
+    C (3, V) f8 camera centers (the kernels' layout), o (3,) f8 the object's center, n cells per
+    face side, n_prefix entries per cell (<= V). Returns cams (6 n^2, n_prefix) i4 the cameras of
+    each cell by increasing lower bound, lb (6 n^2, n_prefix) f4 the bounds (rad, rounded down),
+    r_min the smallest |C_c - o| (rounded down), computed from the float32 centers the keys use.
+    """
+    o = np.asarray(o, np.float64)
+    C32 = np.asarray(C, np.float64).astype(np.float32).astype(np.float64)
+    d = C32.T - o[None, :]
+    R = np.linalg.norm(d, axis=1)
+    centers, radii = cube_cells(n)
+    a = _unit_angles(centers, d / np.maximum(R, 1e-300)[:, None])  # (G, V)
+    lb = np.maximum(a - radii[:, None] - ANGLE_MARGIN, 0.0)
+    order = np.argsort(lb, axis=1)[:, :n_prefix]  # any order of ties: the walk ranks by key
+    lbs = np.take_along_axis(lb, order, axis=1)
+    return (np.ascontiguousarray(order, np.int32), np.ascontiguousarray(_f32_floor(lbs)),
+            float(R.min()) * (1.0 - 1e-12))
+
+
+def light_table(Dset, n, k):
+    """The light candidates of the direction index for one light set.
+
+    Dset (3, L) f8 light directions (unit to rounding), n cells per face side, k lights per
+    query. Returns
+    cand (6 n^2, Kc) i4 the lights that can be among the k + 1 best for some direction of each
+    cell, in index order, -1 padding, and count (6 n^2,) i4.
+    """
+    D = np.asarray(Dset, np.float64).T  # (L, 3)
+    L = D.shape[0]
+    centers, radii = cube_cells(n)
+    norm = np.linalg.norm(D, axis=1)
+    a = _unit_angles(centers, D / norm[:, None])  # (G, L)
+    if L > k + 1:
+        rho = radii[:, None] + LIGHT_MARGIN
+        lo = -norm[None, :] * np.cos(np.maximum(a - rho, 0.0))
+        hi = -norm[None, :] * np.cos(np.minimum(a + rho, np.pi))
+        H = np.partition(hi, k, axis=1)[:, k]
+        keep = lo <= H[:, None] + LIGHT_KEY_MARGIN
+    else:
+        keep = np.ones(a.shape, bool)
+    count = keep.sum(axis=1).astype(np.int32)
+    Kc = int(count.max())
+    order = np.argsort(~keep, axis=1, kind="stable")[:, :Kc]  # kept lights first, index order
+    cand = np.where(np.arange(Kc)[None, :] < count[:, None], order, -1)
+    return np.ascontiguousarray(cand, np.int32), count
+
+
+# Abramowitz & Stegun 4.4.46 in float64 (the decimal coefficients, |error| <= 2e-8 on [0, 1])
+_ACOS64 = np.array([1.5707963050, -0.2145988016, 0.0889789874, -0.0501743046, 0.0308918810,
+                    -0.0170881256, 0.0066700901, -0.0012624911])
+# margin (rad) that makes the polynomial an upper bound of acos (2e-8 and float64 rounding)
+ACOS_UPPER_MARGIN = 1e-7
+
+
+@numba.njit(cache=True, error_model="numpy")
+def acos_upper(x):
+    """An upper bound of acos(x), x in [-1, 1], within 1.2e-7 of it: the A&S polynomial (a few
+    multiplications and one sqrt; libm's acos costs several times more) plus its error."""
+    a = _ACOS64
+    ax = min(abs(x), 1.0)
+    r = ((((((a[7] * ax + a[6]) * ax + a[5]) * ax + a[4]) * ax + a[3]) * ax + a[2]) * ax
+         + a[1]) * ax + a[0]
+    r = math.sqrt(1.0 - ax) * r
+    r = r if x >= 0.0 else math.pi - r
+    return r + ACOS_UPPER_MARGIN
+
+
+def acos_upper_ref(x):
+    """NumPy twin of :func:`acos_upper`."""
+    a = _ACOS64
+    x = np.asarray(x, np.float64)
+    ax = np.minimum(np.abs(x), 1.0)
+    r = ((((((a[7] * ax + a[6]) * ax + a[5]) * ax + a[4]) * ax + a[3]) * ax + a[2]) * ax
+         + a[1]) * ax + a[0]
+    r = np.sqrt(1.0 - ax) * r
+    return np.where(x >= 0.0, r, np.pi - r) + ACOS_UPPER_MARGIN
+
+
+@numba.njit(cache=True, error_model="numpy")
+def camera_stop_angle(worst, vv, use_res):
+    """Angle (rad) beyond which a camera's float32 key provably exceeds ``worst``.
+
+    Angle only: the key is -|v|^2 cos|cos| of the exact angle up to KEY_EPS_REL |v|^2, so a
+    camera at an angle above g^-1(-worst / |v|^2 - KEY_EPS_REL) (g = cos|cos|, decreasing) has a
+    larger key. With the resolution term the key is at least the angle minus KEY_EPS_ANGLE.
+    """
+    if use_res:
+        return np.float64(worst) + KEY_EPS_ANGLE + ANGLE_MARGIN
+    y = -np.float64(worst) / vv - KEY_EPS_REL
+    y = min(max(y, -1.0), 1.0)
+    return acos_upper(math.copysign(math.sqrt(abs(y)), y)) + ANGLE_MARGIN
+
+
+def camera_stop_angle_ref(worst, vv, use_res):
+    """NumPy twin of :func:`camera_stop_angle` (arrays)."""
+    worst = np.asarray(worst, np.float64)
+    if use_res:
+        return worst + KEY_EPS_ANGLE + ANGLE_MARGIN
+    y = np.clip(-worst / vv - KEY_EPS_REL, -1.0, 1.0)
+    return acos_upper_ref(np.copysign(np.sqrt(np.abs(y)), y)) + ANGLE_MARGIN
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _walk_cell(C32, px, py, pz, vx, vy, vz, vv, rw, e, use_res, visrow, use_vis, cams, lbs,
+               delta, isbad, sk, sc):
+    """One query's walk over its cell's camera list (cams, lbs): the (up to len(sk)) cameras of
+    smallest (key, index) among the visible entries (use_vis) not marked in isbad (known to fail
+    the image test), from the entries before the stop, with the brute force's float32
+    keys (px.. and vx.. float32; v normalized first where use_res). Returns (count, stopped):
+    stopped when a bound proved that no later entry can enter (else the list ran out)."""
+    kk = sk.shape[0]
+    m = 0
+    worst = np.float32(np.inf)
+    wid = C32.shape[1]
+    stop = np.inf
+    for j in range(cams.shape[0]):
+        if lbs[j] > stop:
+            return m, True
+        c = cams[j]
+        if use_vis and (visrow[c >> 3] >> (c & 7)) & 1 == 0:
+            continue
+        dx = C32[0, c] - px
+        dy = C32[1, c] - py
+        dz = C32[2, c] - pz
+        if use_res:  # the same float32 operations as _camera_keys
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+            ang = _acos32((vx * dx + vy * dy + vz * dz) / dist, _ACOS)
+            kc = ang + rw * max(np.float32(0.0), dist - e)
+        else:
+            dot = vx * dx + vy * dy + vz * dz
+            kc = -(dot * abs(dot)) / (dx * dx + dy * dy + dz * dz)
+        if not (kc < worst or (kc == worst and c < wid)):
+            continue
+        if isbad[c]:
+            continue
+        i = m if m < kk else kk - 1
+        while i > 0 and (sk[i - 1] > kc or (sk[i - 1] == kc and sc[i - 1] > c)):
+            sk[i] = sk[i - 1]
+            sc[i] = sc[i - 1]
+            i -= 1
+        sk[i] = kc
+        sc[i] = c
+        if m < kk:
+            m += 1
+        if m == kk:
+            worst = sk[kk - 1]
+            wid = sc[kk - 1]
+            stop = camera_stop_angle(worst, vv, use_res) + delta
+    return m, False
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _fast_query(C32, P, p, vx, vy, vz, vv, rw, e, use_res, visrow, use_vis, cams, lbs, delta,
+                full, width, height, margin, isbad, bad, nbad, sk, sc, sx, sy):
+    """The walk of :func:`_walk_cell`, then the image test of the selected cameras; a camera
+    that fails it is marked in isbad (and listed in bad[nbad:], to be cleared by the caller) and
+    the walk is redone. Returns (count, decided, nbad): decided when the walk stopped on its
+    bound or covered the complete list (full); otherwise the caller uses the brute force."""
+    px = np.float32(p[0])
+    py = np.float32(p[1])
+    pz = np.float32(p[2])
+    while True:
+        m, stopped = _walk_cell(C32, px, py, pz, vx, vy, vz, vv, rw, e, use_res, visrow,
+                                use_vis, cams, lbs, delta, isbad, sk, sc)
+        if not (stopped or full):
+            return m, False, nbad
+        fail = False
+        for i in range(m):
+            ok, x, y = _project(P, sc[i], p[0], p[1], p[2], width, height, margin)
+            if ok:
+                sx[i] = x
+                sy[i] = y
+            else:
+                isbad[sc[i]] = True
+                bad[nbad] = sc[i]
+                nbad += 1
+                fail = True
+        if not fail:
+            return m, True, nbad
+
+
+@numba.njit(cache=True, error_model="numpy")
+def asin_upper(x):
+    """An upper bound of asin(x) for 0 <= x < 1 without libm: x + x^3 / 6 + (3 / 40) x^5 /
+    (1 - x^2) (the series of asin has coefficients <= 3/40 from x^5 on); within 1e-5 of it for
+    x <= 0.3, 1.3e-2 at x = 0.75."""
+    x2 = x * x
+    return x + x * x2 * (1.0 / 6.0 + 0.075 * x2 / (1.0 - x2))
+
+
+def asin_upper_ref(x):
+    """NumPy twin of :func:`asin_upper`."""
+    x = np.asarray(x, np.float64)
+    x2 = x * x
+    return x + x * x2 * (1.0 / 6.0 + 0.075 * x2 / (1.0 - x2))
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def camera_select_fast(p, v, C, P, width, height, margin, vis, k, eye, res_w, n_face, cell_cams,
+                       cell_lb, o, r_min):
+    """:func:`camera_select` with candidates from the direction index (same arguments, then
+    n_face cells per cube face side, cell_cams (6 n^2, n_prefix) i4 and cell_lb (6 n^2,
+    n_prefix) f4 of :func:`camera_table`, o (3,) f8 the center it was built for, r_min its
+    smallest camera distance). Same results bit for bit; also path (N,) u1: PATH_FAST,
+    PATH_EXHAUSTED (the cell's list ran out before its bound decided: brute force) or PATH_FAR
+    (outside the index's domain: brute force).
+    """
+    N = p.shape[0]
+    V = C.shape[1]
+    B = vis.shape[1]
+    kk = k + 1
+    full = cell_cams.shape[1] >= V  # complete lists: running out is a complete search
+    C32 = C.astype(np.float32)
+    cam = np.full((N, k), -1, np.int32)
+    w = np.zeros((N, k), np.float32)
+    xy = np.zeros((N, k, 2), np.float32)
+    fb = np.zeros(N, np.bool_)
+    path = np.zeros(N, np.uint8)
+    use_res = res_w > 0.0
+    rw = np.float32(res_w)
+    nblk = (N + _BLOCK - 1) // _BLOCK
+    for b in prange(nblk):
+        key = np.full(8 * B, np.inf, np.float32)
+        mask = np.zeros(8 * B, np.uint8)
+        cm = np.empty(B, np.float32)
+        kbuf = np.empty(kk, np.float32)
+        sk = np.empty(kk, np.float32)
+        sc = np.empty(kk, np.int64)
+        sx = np.empty(kk)
+        sy = np.empty(kk)
+        pen = np.empty(kk)
+        wb = np.empty(k)
+        isbad = np.zeros(V, np.bool_)
+        bad = np.empty(V, np.int64)
+        for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
+            # the query as the brute force's keys see it (float32 p and v)
+            qx = np.float64(np.float32(p[n, 0])) - o[0]
+            qy = np.float64(np.float32(p[n, 1])) - o[1]
+            qz = np.float64(np.float32(p[n, 2])) - o[2]
+            r = math.sqrt(qx * qx + qy * qy + qz * qz)
+            if use_res:
+                inv = 1.0 / math.sqrt(v[n, 0] * v[n, 0] + v[n, 1] * v[n, 1] + v[n, 2] * v[n, 2])
+                vx = np.float32(v[n, 0] * inv)
+                vy = np.float32(v[n, 1] * inv)
+                vz = np.float32(v[n, 2] * inv)
+            else:
+                vx = np.float32(v[n, 0])
+                vy = np.float32(v[n, 1])
+                vz = np.float32(v[n, 2])
+            vx64, vy64, vz64 = np.float64(vx), np.float64(vy), np.float64(vz)
+            vv = vx64 * vx64 + vy64 * vy64 + vz64 * vz64
+            e = np.float32(eye[n])
+            done = False
+            if r < R_FAR * r_min and vv > VV_MIN and vv < VV_MAX:
+                delta = asin_upper(r / r_min) + ANGLE_MARGIN
+                g = cube_cell(vx64, vy64, vz64, n_face)
+                m, done, nbad = _fast_query(C32, P, p[n], vx, vy, vz, vv, rw, e, use_res, vis[n],
+                                            True, cell_cams[g], cell_lb[g], delta, full, width,
+                                            height, margin, isbad, bad, 0, sk, sc, sx, sy)
+                if done and m == 0:  # a complete search found no visible camera
+                    fb[n] = True
+                    m, done, nbad = _fast_query(C32, P, p[n], vx, vy, vz, vv, rw, e, use_res,
+                                                vis[n], False, cell_cams[g], cell_lb[g], delta,
+                                                full, width, height, margin, isbad, bad, nbad,
+                                                sk, sc, sx, sy)
+                for i in range(nbad):
+                    isbad[bad[i]] = False
+                if not done:
+                    fb[n] = False
+                    path[n] = PATH_EXHAUSTED
+            else:
+                path[n] = PATH_FAR
+            if not done:
+                m, fbn = _brute_query(C32, P, p[n], v[n], eye[n], res_w, vis[n], width, height,
+                                      margin, mask, key, cm, kbuf, sk, sc, sx, sy)
+                fb[n] = fbn
+            _finish_query(C, p[n], v[n], eye[n], res_w, m, sc, sx, sy, pen, wb, k, n, cam, w, xy)
+    return cam, w, xy, fb, path
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def light_select_fast(l, D, sets, k, n_face, set_of, cand, count):
+    """:func:`light_select` with candidates from the direction index (same arguments, then
+    n_face cells per cube face side, set_of (S,) i4 the table of each light set of D, cand
+    (T, 6 n^2, Kc) i4 and count (T, 6 n^2) i4 the tables of :func:`light_table` for k). Same
+    results bit for bit. Queries with an extreme |l| use all lights."""
+    N, kc = sets.shape
+    L = D.shape[2]
+    kk = k + 1
+    light = np.full((N, kc, k), -1, np.int32)
+    w = np.zeros((N, kc, k), np.float32)
+    nblk = (N + _BLOCK - 1) // _BLOCK
+    for b in prange(nblk):
+        sk = np.empty(kk)
+        sc = np.empty(kk, np.int64)
+        pen = np.empty(kk)
+        wb = np.empty(k)
+        for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
+            lx, ly, lz = l[n, 0], l[n, 1], l[n, 2]
+            ll = lx * lx + ly * ly + lz * lz
+            inside = ll > LL_MIN and ll < LL_MAX
+            g = cube_cell(lx, ly, lz, n_face) if inside else 0
+            for i in range(kc):
+                s = sets[n, i]
+                if s < 0:
+                    continue
+                t = set_of[s]
+                nc = count[t, g] if inside else L
+                m = 0
+                worst = np.inf
+                for q in range(nc):  # index order + strict test, as light_select
+                    j = cand[t, g, q] if inside else q
+                    kj = -(lx * D[s, 0, j] + ly * D[s, 1, j] + lz * D[s, 2, j])
+                    if not kj < worst:
+                        continue
+                    r = m if m < kk else kk - 1
+                    while r > 0 and sk[r - 1] > kj:
+                        sk[r] = sk[r - 1]
+                        sc[r] = sc[r - 1]
+                        r -= 1
+                    sk[r] = kj
+                    sc[r] = j
+                    if m < kk:
+                        m += 1
+                    if m == kk:
+                        worst = sk[kk - 1]
+                for q in range(m):
+                    j = sc[q]
+                    pen[q] = _angle(lx, ly, lz, D[s, 0, j], D[s, 1, j], D[s, 2, j])
+                blend_weights(pen, m, k, wb)
+                for q in range(min(m, k)):
+                    light[n, i, q] = sc[q]
+                    w[n, i, q] = wb[q]
+    return light, w
+
+
+def _query_f32_ref(p, v, res_w):
+    """The float64 values of the float32 query point and view direction the keys see (v
+    normalized first where res_w > 0), and |v32|^2."""
+    p32 = p.astype(np.float32).astype(np.float64)
+    if res_w > 0:
+        inv = 1.0 / np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
+        v = v * inv[:, None]
+    v32 = v.astype(np.float32).astype(np.float64)
+    vv = v32[:, 0] * v32[:, 0] + v32[:, 1] * v32[:, 1] + v32[:, 2] * v32[:, 2]
+    return p32, v32, vv
+
+
+def camera_select_fast_ref(p, v, C, P, width, height, margin, vis, k, eye, res_w, n_face,
+                           cell_cams, cell_lb, o, r_min):
+    """NumPy twin of :func:`camera_select_fast` (same arguments and results), dense: the keys of
+    every entry of the query's cell list; the (k+1)-th smallest valid one; the list is decisive
+    when some entry's bound lies beyond its stop angle (then the k + 1 are the best valid
+    entries of the list), else (list ran out, or outside the domain) all cameras are ranked."""
+    p = np.asarray(p, np.float64)
+    v = np.asarray(v, np.float64)
+    N, V = p.shape[0], C.shape[1]
+    kk = k + 1
+    key, x, y, inimg, bits = _camera_dense_ref(p, v, C, P, width, height, margin, vis, eye, res_w)
+    valid = bits & inimg
+    p32, v32, vv = _query_f32_ref(p, v, res_w)
+    r = np.linalg.norm(p32 - np.asarray(o)[None, :], axis=1)
+    domain = (r < R_FAR * r_min) & (vv > VV_MIN) & (vv < VV_MAX)
+    delta = asin_upper_ref(np.minimum(r / r_min, R_FAR)) + ANGLE_MARGIN
+    g = cube_cell_ref(np.where(domain[:, None], v32, 1.0), n_face)
+    cams = cell_cams[g]  # (N, n_prefix)
+    lbs = cell_lb[g].astype(np.float64)
+    rows = np.arange(N)[:, None]
+    ventry = valid[rows, cams]
+    kentry = np.where(ventry, key[rows, cams], np.inf)
+    nvalid = ventry.sum(axis=1)
+    full = cams.shape[1] >= V
+    if cams.shape[1] >= kk:
+        worst = np.sort(kentry, axis=1)[:, kk - 1].astype(np.float64)
+    else:
+        worst = np.full(N, np.inf)
+    with np.errstate(invalid="ignore"):
+        stop = camera_stop_angle_ref(np.where(nvalid >= kk, worst, 0.0), vv, res_w > 0) + delta
+    decisive = domain & (nvalid >= kk) & np.any(lbs > stop[:, None], axis=1)
+    allowed = np.ones((N, V), bool)
+    allowed[decisive] = False
+    dr = np.nonzero(decisive)[0]
+    allowed[dr[:, None], cams[dr]] = True
+    fb = ~valid.any(axis=1)
+    valid[fb] = inimg[fb]
+    cam, w, xy = _camera_rank_ref(p, v, C, key, x, y, valid & allowed, k, eye, res_w)
+    path = np.where(~domain, PATH_FAR,
+                    np.where(decisive | full, PATH_FAST, PATH_EXHAUSTED)).astype(np.uint8)
+    return cam, w, xy, fb, path
+
+
+def light_select_fast_ref(l, D, sets, k, n_face, set_of, cand, count):
+    """NumPy twin of :func:`light_select_fast` (same arguments and results): the ranking of
+    :func:`light_select_ref` restricted to the candidates of each query's cell."""
+    l = np.asarray(l, np.float64)
+    N, kc = sets.shape
+    L = D.shape[2]
+    kk = k + 1
+    ok = sets >= 0
+    sv = np.where(ok, sets, 0)
+    Ds = np.swapaxes(D, 1, 2)[sv]  # (N, kc, L, 3)
+    lb = l[:, None, None, :]
+    key = -(lb[..., 0] * Ds[..., 0] + lb[..., 1] * Ds[..., 1] + lb[..., 2] * Ds[..., 2])
+    ll = np.einsum("ij,ij->i", l, l)
+    inside = (ll > LL_MIN) & (ll < LL_MAX)
+    g = cube_cell_ref(np.where(inside[:, None], l, 1.0), n_face)
+    t = np.asarray(set_of)[sv]  # (N, kc)
+    c = cand[t, g[:, None]]  # (N, kc, Kc)
+    allowed = np.zeros((N, kc, L + 1), bool)
+    nn, ii = np.nonzero(np.ones((N, kc), bool))
+    allowed[nn[:, None], ii[:, None], np.where(c >= 0, c, L).reshape(N * kc, -1)] = True
+    allowed = allowed[..., :L] | ~inside[:, None, None]
+    key = np.where(allowed, key, np.inf).reshape(N * kc, L)
+    order = np.argsort(key, axis=1, kind="stable")[:, :kk]
+    if order.shape[1] < kk:
+        order = np.concatenate([order, np.zeros((N * kc, kk - order.shape[1]), order.dtype)], 1)
+    m = np.minimum(allowed.reshape(N * kc, L).sum(axis=1), kk)
     dsel = Ds.reshape(N * kc, L, 3)[np.arange(N * kc)[:, None], order]
     pen = _angle_ref(np.repeat(l, kc, axis=0)[:, None, :], dsel)
     wgt = blend_weights_ref(pen, m, k)
