@@ -165,3 +165,29 @@ def test_error_map():
     assert e.shape == (4, 4, 3)
     assert e[1, 1].sum() > e[0, 0].sum() + 1.0  # a large error is bright
     assert np.all(e[3, 3] == 0)  # outside the mask: black
+
+
+def test_deform_suite_on_the_tiny_store(tiny_store, tmp_path):
+    """The deform suite's records, conditions and reports (figures on the demo preset are in
+    the README; here the tiny preset checks the machinery and the rigid law)."""
+    import json
+
+    from srf import evaluate_deform as ed
+
+    recs = ed.run_deform_suite(tiny_store, warps=["rigid", "twist"], methods=["rotation", "none"],
+                               figure_dir=tmp_path)
+    got = {(r["warp"], r["material"], r["lookup"]) for r in recs}
+    assert ("rigid", "all", "rotation") in got and ("twist", "specular", "undeformed") in got
+    T = {(r["warp"], r["material"], r["lookup"]): r for r in recs}
+    # rigid motion commutes with rendering: the look-up gives the undeformed figure
+    assert abs(T["rigid", "all", "rotation"]["psnr_db"] - T["rigid", "all", "undeformed"]["psnr_db"]) < 0.5
+    assert T["rigid", "all", "none"]["psnr_db"] < T["rigid", "all", "rotation"]["psnr_db"]
+    cond = ed.conditions(recs)
+    assert {c["check"] for c in cond} >= {"rotation within 0.5 dB of undeformed", "rotation beats none"}
+    ed.write_report(recs, tmp_path / "d.json", tmp_path / "d.md")
+    doc = json.loads((tmp_path / "d.json").read_text())
+    assert doc["suite"] == "deform" and len(doc["records"]) == len(recs)
+    assert "| tiny" not in (tmp_path / "d.md").read_text() and "| doll | rigid |" in (tmp_path / "d.md").read_text()
+    assert (tmp_path / "deform_doll_twist.png").exists()
+    with pytest.raises(InputError, match="unknown warp case"):
+        ed.run_deform_suite(tiny_store, warps=["wobble"])

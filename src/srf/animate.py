@@ -47,11 +47,11 @@ KeyNumber = Union[float, list[tuple[float, float]]]
 KeyVec3 = Union[Vec3, list[tuple[float, Vec3]]]
 
 
-def _keys(v, where: str, key: str) -> Keyframes:
-    """A constant or [[t, value], ...] as Keyframes (the order is checked)."""
-    if isinstance(v, list) and v and isinstance(v[0], tuple) and len(v[0]) == 2 and not isinstance(v[0][0], tuple):
-        if isinstance(v[0][1], (tuple, list)) or isinstance(v[0][1], (int, float)):
-            return Keyframes.make(where, key, [(t, x) for t, x in v])
+def _keys(v) -> Keyframes:
+    """A validated constant (a number, or a 3-vector as a tuple) or keyframes ([(t, value), ...],
+    order checked by the model) as Keyframes."""
+    if isinstance(v, list):
+        return Keyframes(tuple(t for t, _ in v), tuple(x for _, x in v))
     return Keyframes((0.0,), (v,))
 
 
@@ -274,22 +274,18 @@ class Animation:
         s = scene.store
         self.store_path = s if "://" in s or os.path.isabs(s) else str((self.path.parent / s).resolve())
         c = scene.camera
-        self._cam = {k: _keys(getattr(c, k), f"{path}: camera", k)
+        self._cam = {k: _keys(getattr(c, k))
                      for k in ("azimuth", "elevation", "distance", "target", "fov")}
         if c.eye is not None:
-            self._cam["eye"] = _keys(c.eye, f"{path}: camera", "eye")
+            self._cam["eye"] = _keys(c.eye)
         self._lights = []
-        for i, l in enumerate(scene.light):
-            where = f"{path}: light[{i}]"
+        for l in scene.light:
             pos = l.position if l.type == "point" else l.direction
-            self._lights.append((l, _keys(pos, where, "position" if l.type == "point" else "direction"),
-                                 _keys(l.rgb, where, "rgb"), _keys(l.intensity, where, "intensity")))
+            self._lights.append((l, _keys(pos), _keys(l.rgb), _keys(l.intensity)))
         self._env = None
         self._env_map = None
         if scene.environment is not None:
-            e = scene.environment
-            self._env = (_keys(e.rotate, f"{path}: environment", "rotate"),
-                         _keys(e.scale, f"{path}: environment", "scale"))
+            self._env = (_keys(scene.environment.rotate), _keys(scene.environment.scale))
         try:
             self.warp = warps.warps_from_dict({"warp": [dict(w) for w in scene.warp]}, source=str(path)) \
                 if scene.warp else None
@@ -488,9 +484,9 @@ def _write_manifest(anim: Animation, out_dir: Path, exposure_ev: float) -> None:
     doc = {"digest": anim.digest, "scene_file": str(anim.path), "store": anim.store_path,
            "frames": [anim.frames.start, anim.frames.stop], "fps": anim.scene.output.fps,
            "exposure_ev": exposure_ev, "scene": anim.scene.model_dump(mode="json")}
-    tmp = out_dir / (MANIFEST + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    os.replace(tmp, out_dir / MANIFEST)
+    from srf.viz import write_text
+
+    write_text(out_dir / MANIFEST, json.dumps(doc, indent=2) + "\n")
 
 
 def _exposure(anim: Animation, out_dir: Path) -> float:

@@ -389,10 +389,9 @@ def bench(
         res = run_bench(path, frames=frames, size=_parse_size(size), cache_mb=cache_mb, views=sub,
                         cold=cold, progress=prog.update)
     if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = json_out.with_name(json_out.name + ".tmp")
-        tmp.write_text(_json.dumps(res, indent=2) + "\n")
-        os.replace(tmp, json_out)
+        from srf.viz import write_text
+
+        write_text(json_out, _json.dumps(res, indent=2) + "\n")
     out.print(format_report(res), highlight=False)
 
 

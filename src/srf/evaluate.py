@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
@@ -540,16 +539,9 @@ def write_report(records: list[dict], json_path) -> Path:
     doc = {"suite": "static", "protocol": "ldr = clip(srgb(k * hdr), 0, 1), k: gt p99.5 over the "
            "object -> 1; PSNR and FLIP over the gt mask, SSIM (gaussian, sigma 1.5) over its bbox",
            "summary": summary(records), "records": _jsonable(records)}
-    text = json.dumps(doc, indent=2, allow_nan=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(text + "\n")
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"cannot write {path}: {e.strerror or e}") from None
-    return path
+    from srf.viz import write_text
+
+    return write_text(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
 
 
 def _jsonable(x):

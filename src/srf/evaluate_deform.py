@@ -29,7 +29,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -198,8 +198,6 @@ def run_deform_suite(store_paths, size: tuple[int, int] | None = None, warps=Non
         for method in methods:
             key = (si, method)
             if key not in renderers:
-                from dataclasses import replace
-
                 renderers[key] = Renderer(store, replace(base, lookup=method))
             r = renderers[key]
             d = r.deform(warp, 0.0)
@@ -342,16 +340,7 @@ def format_table(records: list[dict]) -> str:
 
 def write_report(records: list[dict], json_path=None, markdown_path=None) -> None:
     """JSON (records, conditions) and/or the markdown table, each written atomically."""
-    def atomic(path, text):
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        try:
-            tmp.write_text(text)
-            os.replace(tmp, path)
-        except OSError as e:
-            tmp.unlink(missing_ok=True)
-            raise InputError(f"cannot write {path}: {e.strerror or e}") from None
+    from srf.viz import write_text as atomic
 
     if json_path is not None:
         doc = {"suite": "deform", "protocol": "static suite's LDR protocol per material class; "

@@ -389,19 +389,28 @@ class CodeChunkSource:
             self.stats.calls += len(_SOURCE_ARRAYS) * V
             self.stats.seconds += time.perf_counter() - t0
 
+    def _selection(self, name: str, v: int, ys: slice, xs: slice) -> tuple:
+        """The zarr selection of array ``name`` of view v over (ys, xs): code slots beyond the
+        store's largest rank are left out."""
+        Ke = self.geometry.k_eff
+        if name in ("coef", "scale"):
+            return (v, ys, xs, slice(None), slice(0, Ke))
+        if name == "basis":
+            return (v, ys, xs, slice(0, Ke), slice(None))
+        return (v, ys, xs)
+
+    @staticmethod
+    def _converted(name: str, a) -> np.ndarray:
+        return np.asarray(a, np.float32) if name in ("color", "mask") else np.asarray(a)
+
     def _fetch(self, name: str, v: int, ys: slice, xs: slice) -> np.ndarray:
         """One zarr call: array ``name`` of view v over (ys, xs), trimmed and converted."""
-        Ke = self.geometry.k_eff
-        a = self._arr[name]
-        if name == "coef" or name == "scale":
-            out = a[v, ys, xs, :, :Ke]
-        elif name == "basis":
-            out = a[v, ys, xs, :Ke, :]
-        else:
-            out = a[v, ys, xs]
-        if name in ("color", "mask"):
-            out = np.asarray(out, np.float32)
-        return np.asarray(out)
+        return self._converted(name, self._arr[name][self._selection(name, v, ys, xs)])
+
+    def _slices(self, name: str, y0: int, y1: int, x0: int, x1: int) -> tuple[slice, slice]:
+        """Pixel (or codec-tile) slices of chunk rows y0:y1 and columns x0:x1."""
+        side = self.geometry.tile if _SOURCE_ARRAYS[name] else self.geometry.nc
+        return slice(y0 * side, y1 * side), slice(x0 * side, x1 * side)
 
     def _regions(self, reqs) -> list[np.ndarray]:
         """Many :meth:`_region` reads at once: (name, v, y0, y1, x0, x1) each. From the store,
@@ -411,17 +420,8 @@ class CodeChunkSource:
             return [self._region(*r) for r in reqs]
         from zarr.core.sync import sync
 
-        Ke = self.geometry.k_eff
-        sels = []
-        for name, v, y0, y1, x0, x1 in reqs:
-            side = self.geometry.tile if _SOURCE_ARRAYS[name] else self.geometry.nc
-            ys, xs = slice(y0 * side, y1 * side), slice(x0 * side, x1 * side)
-            if name in ("coef", "scale"):
-                sels.append((v, ys, xs, slice(None), slice(0, Ke)))
-            elif name == "basis":
-                sels.append((v, ys, xs, slice(0, Ke), slice(None)))
-            else:
-                sels.append((v, ys, xs))
+        sels = [self._selection(name, v, *self._slices(name, y0, y1, x0, x1))
+                for name, v, y0, y1, x0, x1 in reqs]
 
         async def fetch_all():
             return await asyncio.gather(*[self._arr[r[0]]._async_array.getitem(sel)
@@ -429,15 +429,10 @@ class CodeChunkSource:
 
         got = sync(fetch_all())
         self.stats.calls += 1
-        out = []
-        for (name, *_), a in zip(reqs, got):
-            a = np.asarray(a)
-            out.append(a.astype(np.float32) if name in ("color", "mask") else a)
-        return out
+        return [self._converted(r[0], a) for r, a in zip(reqs, got)]
 
     def _region(self, name: str, v: int, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
-        side = self.geometry.tile if _SOURCE_ARRAYS[name] else self.geometry.nc
-        ys, xs = slice(y0 * side, y1 * side), slice(x0 * side, x1 * side)
+        ys, xs = self._slices(name, y0, y1, x0, x1)
         if self._mem is not None:
             return self._mem[name][v, ys, xs]
         self.stats.calls += 1

@@ -35,6 +35,21 @@ def to_uint8(ldr: np.ndarray) -> np.ndarray:
     return np.clip(np.round(ldr * 255.0), 0, 255).astype(np.uint8)
 
 
+def write_text(path: str | Path, text: str) -> Path:
+    """Write a text file (a report, a manifest) atomically: a temporary sibling, then a rename;
+    the folder is created. InputError with one line when it cannot be written."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(text)
+        tmp.replace(path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"cannot write {path}: {e.strerror or e}") from None
+    return path
+
+
 def write_png(path: str | Path, ldr: np.ndarray, alpha: np.ndarray | None = None) -> None:
     """Write an LDR image (H, W, 3) in [0, 1] (optionally with alpha (H, W)) as 8-bit PNG.
 

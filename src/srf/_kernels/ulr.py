@@ -234,6 +234,20 @@ def _kth_smallest(a, kk, buf):
 
 
 @numba.njit(cache=True, error_model="numpy")
+def _rank_insert_by_id(sk, sc, m, kk, kc, c):
+    """Insert key kc of camera c into the top-kk lists (sk, sc) that hold m entries, ordered by
+    (key, camera index); returns the new count."""
+    i = m if m < kk else kk - 1
+    while i > 0 and (sk[i - 1] > kc or (sk[i - 1] == kc and sc[i - 1] > c)):
+        sk[i] = sk[i - 1]
+        sc[i] = sc[i - 1]
+        i -= 1
+    sk[i] = kc
+    sc[i] = c
+    return m + 1 if m < kk else m
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _top_keys(key, cm, hi, sk, sc):
     """Pass 2: the (up to len(sk)) cameras of smallest (key, index) with key <= hi, in that
     order, into sk (keys) and sc (cameras). Chunks whose minimum cannot enter are skipped.
@@ -251,15 +265,7 @@ def _top_keys(key, cm, hi, sk, sc):
             kc = key[c]
             if not (kc < worst or (kc == worst and c < wid)):
                 continue
-            i = m if m < kk else kk - 1
-            while i > 0 and (sk[i - 1] > kc or (sk[i - 1] == kc and sc[i - 1] > c)):
-                sk[i] = sk[i - 1]
-                sc[i] = sc[i - 1]
-                i -= 1
-            sk[i] = kc
-            sc[i] = c
-            if m < kk:
-                m += 1
+            m = _rank_insert_by_id(sk, sc, m, kk, kc, c)
             if m == kk:
                 worst = sk[kk - 1]
                 wid = sc[kk - 1]
@@ -550,25 +556,38 @@ def light_select(l, D, sets, k):
                     kj = key[j]
                     if not kj < worst:  # index order + strict test: ties keep the lower index
                         continue
-                    q = m if m < kk else kk - 1
-                    while q > 0 and sk[q - 1] > kj:
-                        sk[q] = sk[q - 1]
-                        sc[q] = sc[q - 1]
-                        q -= 1
-                    sk[q] = kj
-                    sc[q] = j
-                    if m < kk:
-                        m += 1
+                    m = _rank_insert(sk, sc, m, kk, kj, j)
                     if m == kk:
                         worst = sk[kk - 1]
-                for q in range(m):
-                    j = sc[q]
-                    pen[q] = _angle(lx, ly, lz, D[s, 0, j], D[s, 1, j], D[s, 2, j])
-                blend_weights(pen, m, k, wb)
-                for q in range(min(m, k)):
-                    light[n, i, q] = sc[q]
-                    w[n, i, q] = wb[q]
+                _finish_lights(lx, ly, lz, D, s, m, k, sc, pen, wb, light, w, n, i)
     return light, w
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _rank_insert(sk, sc, m, kk, kj, j):
+    """Insert key kj of id j into the ascending top-kk lists (sk, sc) that hold m entries (an
+    equal key goes after the ones already there); returns the new count."""
+    q = m if m < kk else kk - 1
+    while q > 0 and sk[q - 1] > kj:
+        sk[q] = sk[q - 1]
+        sc[q] = sc[q - 1]
+        q -= 1
+    sk[q] = kj
+    sc[q] = j
+    return m + 1 if m < kk else m
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _finish_lights(lx, ly, lz, D, s, m, k, sc, pen, wb, light, w, n, i):
+    """Exact penalties and ULR weights of the m ranked lights sc of set s, written to
+    light[n, i], w[n, i] (shared by the brute-force and the fast search)."""
+    for q in range(m):
+        j = sc[q]
+        pen[q] = _angle(lx, ly, lz, D[s, 0, j], D[s, 1, j], D[s, 2, j])
+    blend_weights(pen, m, k, wb)
+    for q in range(min(m, k)):
+        light[n, i, q] = sc[q]
+        w[n, i, q] = wb[q]
 
 
 def _take_ranked(key, kk):
@@ -884,15 +903,7 @@ def _walk_cell(C32, px, py, pz, vx, vy, vz, vv, rw, e, use_res, visrow, use_vis,
             continue
         if isbad[c]:
             continue
-        i = m if m < kk else kk - 1
-        while i > 0 and (sk[i - 1] > kc or (sk[i - 1] == kc and sc[i - 1] > c)):
-            sk[i] = sk[i - 1]
-            sc[i] = sc[i - 1]
-            i -= 1
-        sk[i] = kc
-        sc[i] = c
-        if m < kk:
-            m += 1
+        m = _rank_insert_by_id(sk, sc, m, kk, kc, c)
         if m == kk:
             worst = sk[kk - 1]
             wid = sc[kk - 1]
@@ -1064,24 +1075,10 @@ def light_select_fast(l, D, sets, k, n_face, set_of, cand, count):
                     kj = -(lx * D[s, 0, j] + ly * D[s, 1, j] + lz * D[s, 2, j])
                     if not kj < worst:
                         continue
-                    r = m if m < kk else kk - 1
-                    while r > 0 and sk[r - 1] > kj:
-                        sk[r] = sk[r - 1]
-                        sc[r] = sc[r - 1]
-                        r -= 1
-                    sk[r] = kj
-                    sc[r] = j
-                    if m < kk:
-                        m += 1
+                    m = _rank_insert(sk, sc, m, kk, kj, j)
                     if m == kk:
                         worst = sk[kk - 1]
-                for q in range(m):
-                    j = sc[q]
-                    pen[q] = _angle(lx, ly, lz, D[s, 0, j], D[s, 1, j], D[s, 2, j])
-                blend_weights(pen, m, k, wb)
-                for q in range(min(m, k)):
-                    light[n, i, q] = sc[q]
-                    w[n, i, q] = wb[q]
+                _finish_lights(lx, ly, lz, D, s, m, k, sc, pen, wb, light, w, n, i)
     return light, w
 
 
