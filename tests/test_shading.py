@@ -41,9 +41,9 @@ class CountingSource:
         self.geometry = inner.geometry
         self.requested: list[int] = []
 
-    def read_many(self, chunks):
+    def read_many(self, chunks, reuse=False):
         self.requested.extend(int(c) for c in chunks)
-        return self.inner.read_many(chunks)
+        return self.inner.read_many(chunks, reuse=reuse)
 
 
 def object_pixels(masks, rng, n, interior=False):
@@ -268,6 +268,31 @@ def test_warm_cache_reads_nothing(store, source):
     assert s3.chunk_reads <= s3.chunks_needed and s3.cache_hits + s3.chunk_reads == s3.fragments
 
 
+@pytest.mark.parametrize("slots", [3, 10, 40])
+def test_resident_chunks_go_first_and_hit(store, source, slots):
+    """A budgeted cache kept across frames: the chunks the last frame left resident are visited
+    first, so the frame reads exactly the needed chunks that were not resident, each once, and
+    renders what a fresh cache renders."""
+    g = source.geometry
+    cache = shading.ChunkCache(g, slots * g.slot_bytes)
+    a = random_ops(store, np.random.default_rng(61), 800)
+    b = random_ops(store, np.random.default_rng(62), 800)
+    shading.execute(a, source, 50, cache=cache)
+    resident = set(int(c) for c in cache.slot_chunk if c >= 0)
+    assert len(resident) == slots
+    cs = CountingSource(source)
+    both = shading.ShadingOps.concat([a, b])
+    r, st = shading.execute(both, cs, 50, cache=cache)
+    needed = set(int(c) for c in shading._fragments(shading._IMPLS["numba"], g, both.cam, both.x, both.y,
+                                                    chunks_only=True))
+    assert len(needed & resident) > 0 and len(needed - resident) > slots
+    assert st.chunk_reads == len(needed - resident) and set(cs.requested) == needed - resident
+    assert len(cs.requested) == len(set(cs.requested))
+    r_fresh, st_fresh = shading.execute(both, source, 50, cache_bytes=slots * g.slot_bytes)
+    assert st_fresh.chunk_reads == len(needed)
+    np.testing.assert_allclose(r, r_fresh, rtol=1e-6, atol=1e-7 * np.abs(r_fresh).max())
+
+
 def test_zarr_source_reads_the_stored_code(store, source):
     zs = shading.CodeChunkSource(store)
     g = zs.geometry
@@ -427,7 +452,7 @@ def test_decode_and_exec_twins(store, source):
     t = g.code_tile
     cz, cb = caches[0].Z[slots[0]], caches[0].B[slots[0]]
     li = 3
-    got = np.einsum("ijkc,ijk->ijc", cz, np.repeat(np.repeat(cb[:, :, :, li], t, 0), t, 1))
+    got = np.einsum("ijck,ijk->ijc", cz, np.repeat(np.repeat(cb[:, :, li, :], t, 0), t, 1))
     want = codec.relight_view(code, np.eye(g.n_lights)[li])[ty * T:(ty + 1) * T, tx * T:(tx + 1) * T]
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * max(np.abs(want).max(), 1e-6))
 

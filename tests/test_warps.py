@@ -427,6 +427,29 @@ def test_deform_surfels_carries_axes_by_the_jacobian():
     np.testing.assert_allclose(dn.det, da.det, atol=1e-7)
 
 
+def test_carry_axes_kernel_matches_its_twin():
+    from srf._kernels import warps as kw
+
+    rng = np.random.default_rng(17)
+    n = 500
+    J = rng.normal(size=(n, 3, 3))
+    J[:5] = np.eye(3)
+    J[5] = 0.0  # singular
+    J[6, 1] = J[6, 0]  # rank 2
+    J[7, 2, 2] = np.nan  # non-finite stays non-finite
+    u0, v0 = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    u, v, det = kw.carry_axes(J, u0, v0)
+    ur, vr, dr = kw.carry_axes_ref(J, u0, v0)
+    assert u.dtype == np.float32 and v.dtype == np.float32 and det.dtype == np.float64
+    np.testing.assert_allclose(u, ur, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(v, vr, rtol=1e-6, atol=1e-6)
+    ok = np.isfinite(dr)
+    np.testing.assert_allclose(det[ok], dr[ok], rtol=1e-10, atol=1e-12)
+    assert not np.isfinite(det[7]) and not np.isfinite(u[7]).all()
+    assert det[5] == 0.0 and abs(det[6]) < 1e-12
+    np.testing.assert_allclose(det[:5], 1.0)
+
+
 def _fold_warp():
     """x -> x^3 - 0.25 x: det = 3 x^2 - 0.25 <= 0 for |x| <= 0.2887 (a fold)."""
     return W.FunctionWarp(

@@ -165,6 +165,7 @@ def acquire(
         "rays_per_second": total_rays / total_seconds if total_seconds > 0 else 0.0,
     })
     if encode:
-        store.set_stage("codes", {"complete": True, "target_psnr_db": settings.target_psnr_db})
+        store.set_stage("codes", {"complete": True, "target_psnr_db": settings.target_psnr_db,
+                                  "max_rank": store.max_rank()})
     commit(part, out)
     return AcquireResult(out, rig.n_views, rendered, seconds, rays, resumed)

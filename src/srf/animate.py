@@ -356,7 +356,7 @@ class Animation:
         r = self.scene.render
         return RenderOptions(lookup=r.lookup, lowpass_px=r.lowpass_px, k_cameras=r.k_cameras,
                              k_lights=r.k_lights, cache_mb=r.cache_mb, env_samples=r.env_samples,
-                             sampling=r.sampling)
+                             sampling=r.sampling, naive_stats=False)
 
 
 # --------------------------------------------------------------------------------------------

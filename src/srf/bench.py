@@ -11,10 +11,14 @@ Figures:
 - ``compile_s``: the first, tiny render (Numba kernels compiled or loaded from the cache);
 - warm frames: after a warm-up pass over the orbit with a cache large enough for every chunk
   the orbit needs, the orbit again; median and spread (10th, 90th percentiles) of the frame time
-  (deformation + render), and the median of each stage;
+  (deformation + render), and the median of each stage (without the naive order's simulated
+  cache traffic, a statistic of the cold runs);
 - cold frame: a fresh renderer with a ``cache_mb`` budget renders the orbit's first frame (and
   then the whole orbit): its time, chunk reads and bytes read, beside the bytes the naive
-  (unsorted) order would read from the same cache state;
+  (unsorted) order would read from the same cache state. The renderer's setup (opening the
+  store, reserving the cache's memory) is timed apart (``cold_setup_ms``). Chunks come from
+  the store's files through the OS page cache as it stands: after the first run the doll
+  store's 190 MB are there; a first run after a reboot adds the disk's time;
 - ``peak_rss_mb``: the process's peak resident memory (getrusage), against the budget + 1 GB.
 
 Speed is measured, never asserted (tests run :func:`run_bench` on a small store only to check
@@ -157,7 +161,10 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
 
     if cold:
         # cold: a fresh renderer and an empty cache of the budget, the first frame, then the orbit
+        t0 = time.perf_counter()
         rc = Renderer(store, RenderOptions(cache_mb=cache_mb, views=views))
+        out["cold_setup_ms"] = 1e3 * (time.perf_counter() - t0)  # includes reserving the cache
+        out["direct_reads"] = bool(getattr(rc.source, "direct", False))
         st = frame(rc, 0)
         out["cold_frame_ms"] = st["ms_frame"]
         out["cold_stages_ms"] = {k: st[k] for k in _STAGES if k in st}
@@ -182,7 +189,8 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
 
     # warm: an unbounded cache (it grows to what the orbit touches), filled by one pass, then
     # measured
-    rw = Renderer(store, RenderOptions(cache_mb=float("inf"), views=views))
+    # (the naive order's traffic is a what-if statistic of the cold runs, not simulated here)
+    rw = Renderer(store, RenderOptions(cache_mb=float("inf"), views=views, naive_stats=False))
     for i in range(frames):
         frame(rw, i)
         if progress:
@@ -222,7 +230,9 @@ def format_report(r: dict) -> str:
     ]
     if "cold_frame_ms" in r:
         lines += [
-            f"cold frame ({r['cache_budget_mb']:.0f} MB cache): {r['cold_frame_ms']:.0f} ms, "
+            f"cold frame ({r['cache_budget_mb']:.0f} MB cache, chunks read "
+            f"{'directly' if r.get('direct_reads') else 'through zarr'}): {r['cold_frame_ms']:.0f} ms "
+            f"(renderer setup {r.get('cold_setup_ms', 0):.0f} ms before it), "
             f"{r['cold_chunk_reads']} chunk reads, {r['bytes_read_sorted'] / mb:.1f} MB read "
             f"(naive order {r['bytes_read_naive'] / mb:.1f} MB)",
             "  stages (ms): " + ", ".join(f"{k[3:]} {v:.0f}" for k, v in r["cold_stages_ms"].items()),

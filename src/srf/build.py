@@ -102,7 +102,8 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         if stop:
             return BuildResult(run, secs)
         store.set_stage("codes", {"complete": True,
-                                  "target_psnr_db": float(st.get("target_psnr_db", 40.5))})
+                                  "target_psnr_db": float(st.get("target_psnr_db", 40.5)),
+                                  "max_rank": store.max_rank()})
         secs["codes"] = time.perf_counter() - t0
         run.append("codes")
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from srf import lookup, shading, splat, ulr
+from srf._kernels import frame as _kf
 from srf._kernels import shading as _ks
 from srf.errors import InputError
 from srf.lights import DirectionalLight, EnvironmentMap, PointLight
@@ -33,6 +34,8 @@ LOOKUPS = ("rotation", "none", "inverse-jacobian", "fitted-brdf")
 EXTRAPOLATION_DEG = 20.0
 #: Visualizations (``--viz``, paper Figs. 15 and 16).
 VIZ = ("blend-cameras", "blend-lights", "anisotropy")
+# the fused kernels' stand-in for "no per-surfel map" (never read)
+_NO_MAP = np.zeros((1, 3, 3))
 
 
 @dataclass
@@ -75,6 +78,10 @@ class RenderOptions:
     seed: int = 0
     # blend over these acquisition views only (None: all); the scaling benchmark's view counts
     views: tuple[int, ...] | None = None
+    # also simulate the naive (unsorted) order's cache traffic for the frame statistics
+    # (naive_chunk_reads, naive_bytes_read): a what-if figure, not rendering work (~20 ms a
+    # frame at the doll preset); animations and the benchmark's warm frames leave it off
+    naive_stats: bool = True
 
     def check(self) -> None:
         if not (1 <= self.k_cameras <= 16 and 1 <= self.k_lights <= 16):
@@ -127,6 +134,9 @@ class Renderer:
             sampling = "nearest" if px <= 0.5 else "bilinear"
         self.sampling = sampling
         self._fit = None  # the fitted-brdf baseline's parameters, loaded on first use
+        self._keep_all = None  # (N,) all-True keep mask of the cull, made on first use
+        self._light_cand = None  # the fused light kernel's candidate tables (_light_candidates)
+        self._dense_buf = None  # the buffer of the dense light weights (_dense_out)
         # the cameras ULR chooses from: all views, or a subset (its own rig and visibility bits)
         self.ulr_rig, self.ulr_vis, self.view_map = self.rig, self.surfels.vis, None
         if self.options.views is not None:
@@ -146,8 +156,24 @@ class Renderer:
             raise InputError("camera looks away from the object: no surfel projects into its image")
 
     # ------------------------------------------------------------------ pieces
-    def _active(self, camera: Camera, p, u, v) -> np.ndarray:
-        """Indices of surfels facing the camera and projecting near its image."""
+    def _active(self, camera: Camera, p, u, v, keep=None) -> np.ndarray:
+        """Indices (n,) i8 of the surfels facing the camera and projecting near its image (and
+        kept, ``keep`` (N,) bool, where given): p, u, v (N, 3) f4 object space. One fused pass
+        (:func:`srf._kernels.frame.cull_flags`)."""
+        p, u, v = (np.ascontiguousarray(x, np.float32) for x in (p, u, v))
+        if keep is None:
+            if self._keep_all is None or len(self._keep_all) != len(p):
+                self._keep_all = np.ones(len(p), np.bool_)
+            keep = self._keep_all
+        f = _kf.cull_flags(p, u, v, np.ascontiguousarray(camera.center, np.float64),
+                           np.ascontiguousarray(camera.R, np.float64),
+                           np.ascontiguousarray(camera.t, np.float64),
+                           np.ascontiguousarray(camera.K, np.float64), float(camera.width),
+                           float(camera.height), np.ascontiguousarray(keep, np.bool_))
+        return np.flatnonzero(f)
+
+    def _active_ref(self, camera: Camera, p, u, v) -> np.ndarray:
+        """NumPy formulation of :meth:`_active` (without ``keep``): the reference."""
         n = np.cross(u, v)
         to_eye = camera.center[None, :] - p
         front = np.einsum("ij,ij->i", n, to_eye) > 0
@@ -159,8 +185,107 @@ class Renderer:
         return np.flatnonzero(front & inside)
 
     def _light_dense(self, a, p, L, lights, env_dirs, env_rgb, stats):
-        """Per-surfel weights over the (shared) acquisition lights, (n, L, 3) f32: the sum over
-        all new lights of (A * I) times their ULR light weights."""
+        """Per-surfel weights over the (shared) acquisition lights, (n, L, 3) f4: the sum over
+        all new lights of (A * I) times their ULR light weights.
+
+        a (n,) the active surfels, p (n, 3) f4 their positions (object space), L (n, 3, 3) f8
+        the maps object -> acquisition space or None, lights the point / directional lights,
+        env_dirs (M, 3), env_rgb (M, 3) the environment's sampled directional lights or None.
+        One fused pass per surfel (:func:`srf._kernels.frame.light_dense`); the lights with one
+        acquisition-space direction for all surfels (directional ones on the undeformed
+        object) are weighted once. Equals :meth:`_light_dense_ref` up to float32 rounding (the
+        same bits on the benchmark frame), except at a surfel exactly at a point light: there
+        that light has no direction and no intensity (``PointLight.directions_at``) and adds
+        nothing, where the reference stops with ulr.light_weights' zero-length InputError.
+        """
+        if not self.rig.shared_lights or not all(isinstance(x, (PointLight, DirectionalLight))
+                                                 for x in lights):
+            # per-view light sets have no dense form; other light kinds go through their own
+            # directions_at: the reference formulation
+            return self._light_dense_ref(a, p, L, lights, env_dirs, env_rgb, stats)
+        Lr = self.rig.n_lights
+        k = self.options.k_lights
+        t0 = time.perf_counter()
+        kind, vec, rgb, att = [], [], [], []
+        uniform_d, uniform_c = [], []
+        for light in lights:
+            if isinstance(light, PointLight):
+                kind.append(_kf.POINT)
+                vec.append(light.position)
+                rgb.append(light.rgb)
+                att.append(light.attenuation)
+            elif isinstance(light, DirectionalLight):
+                # directions_at's float32 direction and intensity
+                d32 = light.direction.astype(np.float32).astype(np.float64)
+                c32 = light.rgb.astype(np.float32).astype(np.float64)
+                if L is None:
+                    uniform_d.append(d32)
+                    uniform_c.append(c32)
+                else:
+                    kind.append(_kf.DIRECTIONAL)
+                    vec.append(d32)
+                    rgb.append(c32)
+                    att.append(np.zeros(3))
+        if env_dirs is not None:
+            ed = np.asarray(env_dirs, np.float64).reshape(-1, 3)
+            ec = np.asarray(env_rgb, np.float64).reshape(-1, 3)
+            if L is None:
+                uniform_d.extend(ed)
+                uniform_c.extend(ec)
+            else:
+                # the scatter took the intensities as float32
+                ec = ec.astype(np.float32).astype(np.float64)
+                for d, c in zip(ed, ec):
+                    kind.append(_kf.DIRECTIONAL)
+                    vec.append(d)
+                    rgb.append(c)
+                    att.append(np.zeros(3))
+        base = np.zeros((Lr, 3), np.float64)
+        if uniform_d:
+            lb = ulr.light_weights(np.asarray(uniform_d, np.float64), self.rig, k=k)
+            for m in range(len(uniform_d)):
+                ok = lb.light[m] >= 0
+                np.add.at(base, lb.light[m][ok], lb.w[m][ok, None] * np.asarray(uniform_c[m], np.float64)[None])
+        D = np.ascontiguousarray(self.rig.light_dir[0].T, np.float64)
+        S = len(kind)
+        L3 = np.ascontiguousarray(L, np.float64) if L is not None else _NO_MAP
+        dense = self._dense_out(len(p), Lr)
+        bad = _kf.light_dense(
+            np.ascontiguousarray(p, np.float32), L3, L is not None, np.asarray(kind, np.int32),
+            np.asarray(vec, np.float64).reshape(S, 3), np.asarray(rgb, np.float64).reshape(S, 3),
+            np.asarray(att, np.float64).reshape(S, 3), base, D, k, *self._light_candidates(D, k),
+            dense)
+        if bad.any():
+            row = int(np.argmax(bad))
+            raise InputError(f"light directions l contain zero-length or non-finite directions "
+                             f"(surfel {row})")
+        stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
+        return dense
+
+    def _dense_out(self, n, Lr):
+        """An (n, Lr, 3) f4 array for the dense light weights, in a buffer kept across frames:
+        a fresh ~30 MB array every frame costs its page faults (measured 10-12 ms a frame on the
+        benchmark whenever the kernel cannot map it with huge pages). The frame consumes the
+        weights before the next one, so one buffer serves; it grows by 25% when too small."""
+        size = n * Lr * 3
+        buf = self._dense_buf
+        if buf is None or buf.size < size:
+            buf = self._dense_buf = np.empty(int(size * 1.25) + 1, np.float32)
+        return buf[:size].reshape(n, Lr, 3)
+
+    def _light_candidates(self, D, k):
+        """(n_face, cand, count, cand_dir) of :func:`srf._kernels.frame.light_candidates` for
+        the shared light directions D (3, Lr) and k, kept for the frames that follow (rebuilt
+        when D or k change; the rig's DirectionIndex would hash the whole rig every frame)."""
+        key = (D.tobytes(), int(k))
+        if self._light_cand is None or self._light_cand[0] != key:
+            n_face = ulr.DirectionIndex.for_rig(self.rig).light_cells
+            self._light_cand = (key, (n_face, *_kf.light_candidates(D, n_face, k)))
+        return self._light_cand[1]
+
+    def _light_dense_ref(self, a, p, L, lights, env_dirs, env_rgb, stats):
+        """The NumPy formulation of :meth:`_light_dense` (the reference): per new light its
+        directions, the map, ``ulr.light_weights`` and the scatter into a float64 array."""
         n = len(a)
         Lr = self.rig.n_lights
         dense = np.zeros((n * Lr, 3), np.float64)
@@ -242,7 +367,7 @@ class Renderer:
         N = len(sf.p0)
         out = []
         for name, x in (("p", p), ("u", u), ("v", v)):
-            x = np.asarray(x, np.float32)
+            x = np.ascontiguousarray(x, np.float32)  # the fused kernels' layout
             if x.shape != (N, 3):
                 raise InputError(f"deformed {name} must have shape ({N}, 3), got {x.shape}")
             out.append(x)
@@ -254,8 +379,10 @@ class Renderer:
             keep = np.asarray(keep, bool)
             if keep.shape != (N,):
                 raise InputError(f"deformed keep must have shape ({N},), got {keep.shape}")
-        bad = ~np.isfinite(out[0]).all(axis=1) | ~np.isfinite(out[1]).all(axis=1) | ~np.isfinite(out[2]).all(axis=1)
-        if bad.any():
+        # whole-array tests first: the per-row reduction over 3 columns is the slow part, and
+        # is only needed where something is not finite
+        if not (np.isfinite(out[0]).all() and np.isfinite(out[1]).all() and np.isfinite(out[2]).all()):
+            bad = ~np.isfinite(out[0]).all(axis=1) | ~np.isfinite(out[1]).all(axis=1) | ~np.isfinite(out[2]).all(axis=1)
             if keep is None:
                 raise InputError(f"deformed surfels are not finite: {100 * bad.mean():.2f}% of them")
             keep = keep & ~bad
@@ -274,6 +401,26 @@ class Renderer:
         if J is None:
             raise InputError("lookup 'inverse-jacobian' needs the warp's Jacobians (render a Deformed)")
         return np.linalg.inv(J[a])
+
+    def _lookup_view(self, camera: Camera, a, pa, ua, va, J, deformed: bool):
+        """(L, v_obj, v_acq): the direction maps of :meth:`_lookup` ((n, 3, 3) f8 or None), the
+        unit view directions (n, 3) f8 toward the camera (object space) and those mapped
+        through L (acquisition space; v_obj itself without a map). Fused kernels of
+        srf._kernels.frame for the rotation (L and directions in one pass) and the others."""
+        C = np.ascontiguousarray(camera.center, np.float64)
+        pa = np.ascontiguousarray(pa, np.float32)
+        if deformed and self.options.lookup == "rotation":
+            sf = self.surfels
+            return _kf.rotation_view(sf.u0, sf.v0, np.ascontiguousarray(a, np.int64),
+                                     np.ascontiguousarray(ua, np.float32),
+                                     np.ascontiguousarray(va, np.float32), pa, C)
+        L = self._lookup(a, ua, va, J, deformed)
+        if L is None:
+            v_obj, v_acq = _kf.view_dirs(pa, C, _NO_MAP, False)
+        else:
+            L = np.ascontiguousarray(L, np.float64)
+            v_obj, v_acq = _kf.view_dirs(pa, C, L, True)
+        return L, v_obj, v_acq
 
     @staticmethod
     def _map(L, x):
@@ -301,20 +448,16 @@ class Renderer:
         t_all = time.perf_counter()
         t0 = time.perf_counter()
         p, u, v, J, keep = self._geometry(deformed)
-        a = self._active(camera, p, u, v)
+        a = self._active(camera, p, u, v, keep)
         if keep is not None:
-            a = a[keep[a]]
             stats["surfels_dropped"] = int(np.count_nonzero(~keep))
-        pa, ua, va = p[a], u[a], v[a]
+        pa, ua, va = _kf.gather_rows(p, u, v, a)
         stats["surfels"] = len(p)
         stats["surfels_active"] = len(a)
         stats["ms_cull"] = 1e3 * (time.perf_counter() - t0)
 
         t0 = time.perf_counter()
-        L = self._lookup(a, ua, va, J, deformed is not None)
-        v_obj = camera.center[None, :] - pa
-        v_obj /= np.linalg.norm(v_obj, axis=1, keepdims=True)
-        v_acq = self._map(L, v_obj)
+        L, v_obj, v_acq = self._lookup_view(camera, a, pa, ua, va, J, deformed is not None)
         stats["ms_lookup"] = 1e3 * (time.perf_counter() - t0)
 
         if opt.viz == "anisotropy":
@@ -340,31 +483,13 @@ class Renderer:
         """Per-surfel radiance (n, 3) f32 from the reflectance field: ULR over cameras and
         lights, deferred shading against the chunk cache (or a blending-field visualization)."""
         opt = self.options
-        sf = self.surfels
-        t0 = time.perf_counter()
-        cb = ulr.camera_weights(sf.p0[a], v_acq, self.ulr_rig, self.ulr_vis[a], k=opt.k_cameras)
-        if self.view_map is not None:
-            cb.cam = np.where(cb.cam >= 0, self.view_map[np.maximum(cb.cam, 0)], -1).astype(np.int32)
-        stats["ms_camera_weights"] = 1e3 * (time.perf_counter() - t0)
+        cb = self._camera_blend(a, v_acq, stats)
         stats["sampling"] = self.sampling
         if self.sampling == "nearest":
             # bilinear interpolation at a pixel center is exactly that pixel
             cb.xy = np.floor(cb.xy) + np.float32(0.5)
         stats["surfels_fallback"] = cb.n_fallback
         stats["surfels_no_camera"] = cb.n_empty
-        # view extrapolation (paper Fig. 12): surfels whose best camera looks at them from more
-        # than EXTRAPOLATION_DEG away from the wanted direction
-        c0 = cb.cam[:, 0] if cb.cam.shape[1] else np.full(len(a), -1)
-        seen = c0 >= 0
-        if seen.any():
-            d = self.rig.centers[c0[seen]] - sf.p0[a][seen]
-            cosang = np.einsum("ij,ij->i", d, v_acq[seen]) / np.maximum(
-                np.linalg.norm(d, axis=1) * np.linalg.norm(v_acq[seen], axis=1), 1e-30)
-            ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
-            stats["surfels_extrapolated"] = int(np.count_nonzero(ang > EXTRAPOLATION_DEG))
-            stats["extrapolation_max_deg"] = float(ang.max())
-        else:
-            stats["surfels_extrapolated"], stats["extrapolation_max_deg"] = 0, 0.0
         if opt.viz == "blend-cameras":
             return _blend_colors(cb.cam, cb.w, palette(self.rig.n_views, opt.seed))
         if opt.viz == "blend-lights":
@@ -401,12 +526,35 @@ class Renderer:
         stats["ms_ops"] = 1e3 * (time.perf_counter() - t0) - stats.get("ms_light_weights", 0.0)
 
         t0 = time.perf_counter()
-        radiance, es = shading.execute(ops, self.source, len(a), order=opt.order, cache=self.cache)
+        radiance, es = shading.execute(ops, self.source, len(a), order=opt.order, cache=self.cache,
+                                       simulate_naive=opt.naive_stats)
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
         for name in ("ops", "merged_ops", "chunks_needed", "chunk_reads", "bytes_read", "cache_hits",
                      "naive_chunk_reads", "naive_bytes_read"):
             stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))
         return radiance
+
+    def _camera_blend(self, a, v_acq, stats) -> ulr.CameraBlend:
+        """The ULR camera blend of the active surfels a (n,) with view directions v_acq (n, 3)
+        f8 (acquisition space), cameras as indices of the full rig; sets ms_camera_weights and
+        the view-extrapolation statistics (paper Fig. 12: surfels whose best camera looks at
+        them from more than EXTRAPOLATION_DEG away from the wanted direction)."""
+        sf = self.surfels
+        a = np.ascontiguousarray(a, np.int64)
+        t0 = time.perf_counter()
+        # the queries gathered in one pass, already in the layout camera_weights wants
+        p0a, visa = _kf.gather_query(sf.p0, np.ascontiguousarray(self.ulr_vis), a)
+        cb = ulr.camera_weights(p0a, v_acq, self.ulr_rig, visa, k=self.options.k_cameras)
+        if self.view_map is not None:
+            cb.cam = np.where(cb.cam >= 0, self.view_map[np.maximum(cb.cam, 0)], -1).astype(np.int32)
+        stats["ms_camera_weights"] = 1e3 * (time.perf_counter() - t0)
+        c0 = cb.cam[:, 0] if cb.cam.shape[1] else np.full(len(a), -1, np.int32)
+        _, n_ext, max_deg = _kf.extrapolation(
+            np.ascontiguousarray(self.rig.centers, np.float64), sf.p0, a,
+            np.ascontiguousarray(c0, np.int32), np.ascontiguousarray(v_acq, np.float64),
+            EXTRAPOLATION_DEG)
+        stats["surfels_extrapolated"], stats["extrapolation_max_deg"] = int(n_ext), float(max_deg)
+        return cb
 
     def _blend_lights(self, pa, L, lights, env, cb) -> np.ndarray:
         """The light blending field of the first light (paper Fig. 16): each acquisition light a

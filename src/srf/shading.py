@@ -23,8 +23,8 @@ at most ``min_coverage`` contributes nothing.
 
 A decoded chunk (a cache slot, ``srf._kernels.shading``) holds, per pixel, the code-space row
 values already folded with the codec tile's color rotation and scales,
-``Z[i, j, k, c] = sum_c' color[c', c] scale[c', k] q[i, j, c', k]``, the tile's basis rows as
-float32 and the coverage: an operation's corner costs O(K) per channel, the light sum O(K) per
+``Z[i, j, c, k] = sum_c' color[c', c] scale[c', k] q[i, j, c', k]``, the tile's basis rows as
+float32 (transposed, k innermost) and the coverage: an operation's corner costs O(K) per channel, the light sum O(K) per
 light entry and codec tile. Slots have a fixed size (the store's largest rank Ke), so the budget
 is a number of slots.
 """
@@ -33,8 +33,10 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numba
@@ -327,8 +329,9 @@ class ChunkSource(Protocol):
 
     geometry: ChunkGeometry
 
-    def read_many(self, chunks) -> CodeChunks:
-        """Read the chunks with ids ``chunks`` (n,), in that order."""
+    def read_many(self, chunks, reuse: bool = False) -> CodeChunks:
+        """Read the chunks with ids ``chunks`` (n,), in that order. ``reuse``: the result may
+        live in buffers that the source's next call overwrites (what :func:`execute` asks)."""
         ...
 
 
@@ -347,19 +350,27 @@ class SourceStats:
 _CALL_CHUNKS = 6
 _SOURCE_ARRAYS = {"coef": True, "basis": False, "scale": False, "color": False, "rank": False,
                   "wide": False, "mask": True}
+# decoded coverage masks kept by a direct reader (one chunk per view: 0.5 MB at 512 x 512)
+_MASK_VIEWS_KEPT = 32
+# zstd threads decompressing a batch of direct reads (one per core)
+_READ_THREADS = max(1, os.cpu_count() or 1)
 
 
 class CodeChunkSource:
-    """Reads (view, ty, tx) chunks of a store's codes and coverage through zarr.
+    """Reads (view, ty, tx) chunks of a store's codes and coverage.
 
-    ``read_many`` groups the requested chunks by view and reads each view's bounding rectangle of
-    them (split into row bands when the rectangle is mostly unrequested) with one zarr call per
-    array: a zarr call costs about 0.3 to 1 ms, far more than the bytes of one chunk. Slots
-    beyond the store's largest rank (empty everywhere) are not delivered. ``preload=True``
-    reads all codes into memory first (reads then only slice), the "codes cached" case.
+    A local store in srf's own layout is read **directly** (``srf.shardio``: each chunk's
+    inner chunks by the shard index and crc32c, zstd on its own threads): about 0.2 ms per
+    chunk instead of 7 to 9 ms through zarr's array API. Otherwise (a URL, another layout,
+    ``direct=False``) ``read_many`` groups the requested chunks by view and reads each view's
+    bounding rectangle of them (split into row bands when the rectangle is mostly unrequested)
+    with one zarr call per array: a zarr call costs about 0.3 to 1 ms, far more than the bytes
+    of one chunk. Both deliver the same arrays (tested). Slots beyond the store's largest rank
+    (empty everywhere) are not delivered. ``preload=True`` reads all codes into memory first
+    (reads then only slice), the "codes cached" case.
     """
 
-    def __init__(self, store: SrfStore, preload: bool = False):
+    def __init__(self, store: SrfStore, preload: bool = False, direct: bool = True):
         if not isinstance(store, SrfStore):
             raise InputError(f"CodeChunkSource: expected an SrfStore, got {type(store).__name__}")
         if not (store.stage("codes") or {}).get("complete") or not store.has("codes/coef"):
@@ -368,17 +379,18 @@ class CodeChunkSource:
         self.store = store
         self._arr = {name: g[f"codes/{name}"] for name in _SOURCE_ARRAYS if name != "mask"}
         self._arr["mask"] = g["masks"]
-        rank = np.asarray(self._arr["rank"][...])
         K = int(self._arr["coef"].shape[-1])
         self.geometry = ChunkGeometry(
             n_views=store.n_views, height=store.height, width=store.width, tile=store.tile,
             code_tile=store.code_tile, n_lights=store.n_lights, k_max=K,
-            k_eff=max(1, int(rank.max(initial=0))),
+            k_eff=max(1, store.max_rank()),
         )
         if self.geometry.tile % self.geometry.code_tile:
             raise StoreError(f"{store.path}: codec tile {store.code_tile} does not divide the chunk tile {store.tile}")
         self.stats = SourceStats(calls=1)
         self._mem: dict[str, np.ndarray] | None = None
+        self._direct = self._direct_readers(store) if direct and not preload else None
+        self._staging: dict[str, np.ndarray] | None = None
         if preload:
             t0 = time.perf_counter()
             V = self.geometry.n_views
@@ -388,6 +400,85 @@ class CodeChunkSource:
             self._mem = mem
             self.stats.calls += len(_SOURCE_ARRAYS) * V
             self.stats.seconds += time.perf_counter() - t0
+
+    @property
+    def direct(self) -> bool:
+        """True when chunks are read directly (``srf.shardio``), not through zarr."""
+        return self._direct is not None
+
+    def _direct_readers(self, store: SrfStore) -> dict | None:
+        """Direct readers of the source arrays, or None unless every one of them is in a
+        layout ``srf.shardio`` reads and each store chunk lies inside one of its chunks."""
+        from srf import shardio
+        from srf.store import _is_url
+
+        if _is_url(store.path):
+            return None
+        g = self.geometry
+        readers = {}
+        for name, pix in _SOURCE_ARRAYS.items():
+            arr = self._arr[name]
+            # a view's coverage is one chunk that serves all its tiles: keep a few decoded
+            label = "masks" if name == "mask" else f"codes/{name}"
+            r = shardio.ChunkReader.open(Path(store.path) / label, label=label,
+                                         keep=_MASK_VIEWS_KEPT if name == "mask" else 0)
+            side = g.tile if pix else g.nc
+            if (r is None or r.shape != tuple(arr.shape) or r.dtype != np.dtype(arr.dtype).newbyteorder("<")
+                    or r.chunk[0] != 1 or r.chunk[1] % side or r.chunk[2] % side
+                    or r.chunk[3:] != tuple(arr.shape[3:])):
+                return None
+            readers[name] = r
+        return readers
+
+    def _read_direct(self, ids: np.ndarray, out: dict) -> None:
+        """Fill ``out`` (read_many's arrays) with the chunks ``ids`` by direct reads: every
+        chunk's zstd frames first (index, pread, crc32c), then all decompressed at once on
+        zstd's threads, then sliced into place."""
+        from srf import shardio
+
+        g = self.geometry
+        view, cy, cx = g.split_id(ids)
+        # (output array, row, reader, coords, y offset, x offset, side) of each frame to decode
+        todo, frames, sizes = [], [], []
+        for i in range(len(ids)):
+            v, y, x = int(view[i]), int(cy[i]), int(cx[i])
+            for name, pix in _SOURCE_ARRAYS.items():
+                r = self._direct[name]
+                side = g.tile if pix else g.nc
+                cs = r.chunk
+                y0, x0 = y * side, x * side
+                coords = (v, y0 // cs[1], x0 // cs[2]) + (0,) * (len(cs) - 3)
+                at = (name, i, y0 % cs[1], x0 % cs[2], side)
+                if name == "mask":  # one chunk serves a view's tiles: decoded and kept
+                    self._place(out, at, r.read(coords))
+                    continue
+                fr = r.frame(coords)
+                if fr is None:
+                    self._place(out, at, r.filled())
+                    continue
+                todo.append((at, r, coords))
+                frames.append(fr)
+                sizes.append(r._chunk_bytes)
+        try:
+            bufs = shardio.decompress_many(frames, sizes, _READ_THREADS)
+        except Exception:
+            # name the bad chunk: decode one by one (a checksum-valid frame zstd rejects)
+            bufs = [r._decode(fr, coords) for (_, r, coords), fr in zip(todo, frames)]
+        for (at, r, coords), buf in zip(todo, bufs):
+            self._place(out, at, buf if isinstance(buf, np.ndarray) else r.array(buf, coords))
+        if ids.size:
+            self.stats.calls += 1
+
+    def _place(self, out: dict, at: tuple, block: np.ndarray) -> None:
+        """Put the part of a read chunk that is store chunk ``at`` into read_many's arrays."""
+        name, i, oy, ox, side = at
+        block = block[0, oy:oy + side, ox:ox + side]
+        Ke = self.geometry.k_eff
+        if name in ("coef", "scale"):
+            block = block[..., :Ke]
+        elif name == "basis":
+            block = block[:, :, :Ke]
+        out[name][i] = block
 
     def _selection(self, name: str, v: int, ys: slice, xs: slice) -> tuple:
         """The zarr selection of array ``name`` of view v over (ys, xs): code slots beyond the
@@ -446,22 +537,37 @@ class CodeChunkSource:
                              f"{g.n_views} views x {g.nty} x {g.ntx} tiles")
         return self.read_many(g.chunk_id(view, ty, tx).reshape(1))
 
-    def read_many(self, chunks) -> CodeChunks:
-        """Read chunks by id (n,) (any order, no repeats needed), few zarr calls per view."""
+    def _buffers(self, n: int, reuse: bool) -> dict[str, np.ndarray]:
+        """read_many's output arrays for n chunks: fresh, or (``reuse``) views of staging
+        buffers kept across calls. Reusing matters: a batch's ~75 MB of fresh pages cost more
+        to map than its reads (glibc returns blocks that large to the system on free)."""
+        g = self.geometry
+        T, nc, Ke, L = g.tile, g.nc, g.k_eff, g.n_lights
+        shapes = {
+            "coef": ((T, T, 3, Ke), np.int8), "basis": ((nc, nc, Ke, L), np.int8),
+            "scale": ((nc, nc, 3, Ke), np.float32), "color": ((nc, nc, 3, 3), np.float32),
+            "rank": ((nc, nc, 3), np.uint8), "wide": ((nc, nc, 3), np.uint8), "mask": ((T, T), np.float32),
+        }
+        if not reuse:
+            return {name: np.empty((n,) + sh, dt) for name, (sh, dt) in shapes.items()}
+        if self._staging is None or len(self._staging["coef"]) < n:
+            self._staging = {name: np.empty((n,) + sh, dt) for name, (sh, dt) in shapes.items()}
+        return {name: a[:n] for name, a in self._staging.items()}
+
+    def read_many(self, chunks, reuse: bool = False) -> CodeChunks:
+        """Read chunks by id (n,) (any order, no repeats needed), few zarr calls per view.
+        ``reuse``: deliver them in staging buffers that the next ``reuse`` call overwrites."""
         t0 = time.perf_counter()
         g = self.geometry
         ids = np.asarray(chunks, np.int64).reshape(-1)
         n = len(ids)
-        T, nc, Ke, L = g.tile, g.nc, g.k_eff, g.n_lights
-        out = {
-            "coef": np.empty((n, T, T, 3, Ke), np.int8),
-            "basis": np.empty((n, nc, nc, Ke, L), np.int8),
-            "scale": np.empty((n, nc, nc, 3, Ke), np.float32),
-            "color": np.empty((n, nc, nc, 3, 3), np.float32),
-            "rank": np.empty((n, nc, nc, 3), np.uint8),
-            "wide": np.empty((n, nc, nc, 3), np.uint8),
-            "mask": np.empty((n, T, T), np.float32),
-        }
+        T, nc = g.tile, g.nc
+        out = self._buffers(n, reuse)
+        if self._direct is not None:
+            self._read_direct(ids, out)
+            self.stats.chunks += n
+            self.stats.seconds += time.perf_counter() - t0
+            return CodeChunks(**out, nbytes=n * g.chunk_bytes)
         view, cy, cx = g.split_id(ids)
         jobs = [(int(v), idx, rect, name, pix)
                 for v in np.unique(view)
@@ -522,10 +628,16 @@ class ChunkCache:
                                  f"(one takes {g.slot_bytes} bytes)")
         self.n_slots = S
         T, nc, Ke, L = g.tile, g.nc, g.k_eff, g.n_lights
-        self.Z = np.zeros((S, T, T, Ke, 3), np.float32)
-        self.B = np.zeros((S, nc, nc, Ke, L), np.float32)
+        self.Z = np.zeros((S, T, T, 3, Ke), np.float32)
+        self.B = np.zeros((S, nc, nc, L, Ke), np.float32)
         self.M = np.zeros((S, T, T), np.float32)
         self.R = np.zeros((S, nc, nc), np.int32)
+        if not self.unlimited:
+            # reserve the budget now: the pages of a fresh allocation are mapped on first write,
+            # which would otherwise land in the first frame's decode (measured 0.7 s for 256 MB
+            # in a VM whose host maps guest memory lazily; ~0.1 s elsewhere)
+            for a in (self.Z, self.B):
+                a.fill(0)
         self.clear()
 
     def grow(self, n_slots: int) -> None:
@@ -655,6 +767,24 @@ def _fragments(impl, geom: ChunkGeometry, cam, x, y, chunks_only: bool = False):
     return ch[valid], mk[valid], np.repeat(np.arange(len(cam), dtype=np.int64), cnt), start
 
 
+def _resident_first(cache: "ChunkCache", pos_frag, access, run_start):
+    """Reorder a sorted access sequence so that the chunks already resident come first.
+
+    In plain chunk order, a frame evicts chunks the last frame left resident before it reaches
+    them (an LRU scan); visiting them first makes each a hit. Still every needed chunk is
+    accessed once. Returns (pos_frag, access, run_start) reordered."""
+    res = cache.chunk_slot[access] >= 0
+    if not res.any() or res.all():
+        return pos_frag, access, run_start
+    ro = np.concatenate([np.flatnonzero(res), np.flatnonzero(~res)])
+    length = np.diff(run_start)[ro]
+    new_start = np.zeros(len(ro) + 1, np.int64)
+    np.cumsum(length, out=new_start[1:])
+    # position p of new run r takes old position run_start[ro[r]] + (p - new_start[r])
+    src = np.repeat(run_start[ro] - new_start[:-1], length) + np.arange(new_start[-1], dtype=np.int64)
+    return pos_frag[src], access[ro], new_start
+
+
 def _runs(seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Runs of equal chunk ids in an access sequence: (chunk of each run, run starts (A + 1,))."""
     if len(seq) == 0:
@@ -726,6 +856,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
         nz = np.flatnonzero(np.diff(bins))
         access = nz.astype(np.int32)
         run_start = np.concatenate([bins[nz], [F]]).astype(np.int64)
+        if not cache.unlimited:
+            pos_frag, access, run_start = _resident_first(cache, pos_frag, access, run_start)
     else:
         pos_frag = np.arange(F, dtype=np.int64)
         access, run_start = _runs(frag_chunk)
@@ -769,7 +901,7 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
             load = np.flatnonzero(run_miss[a0:a1]) + a0
             if len(load):
                 t0 = time.perf_counter()
-                ch = source.read_many(access[load])
+                ch = source.read_many(access[load], reuse=True)
                 t1 = time.perf_counter()
                 decode = kern.decode_chunks if len(load) >= _SERIAL_CHUNKS else kern.decode_chunks_serial
                 decode(ch.coef, ch.basis, ch.scale, ch.color, ch.rank, ch.wide, ch.mask,

@@ -395,6 +395,25 @@ class SrfStore:
             code_bytes=int(cg["code_bytes"][v]),
         )
 
+    def max_rank(self) -> int:
+        """The largest rank of any codec tile (``codes/rank``), 0 without codes: from the codes
+        stage's record, else read (directly when the layout allows: a full zarr read of the
+        ranks takes 18 s at the doll preset, the direct one 0.3 s)."""
+        info = self.stage("codes") or {}
+        if "max_rank" in info:
+            return int(info["max_rank"])
+        if not self.has("codes/rank"):
+            return 0
+        from srf import shardio
+
+        r = None if _is_url(self.path) else shardio.ChunkReader.open(Path(self.path) / "codes" / "rank",
+                                                                     label="codes/rank")
+        if r is not None:
+            m = shardio.array_max(r)
+            r.close()
+            return int(m) if m is not None else 0
+        return int(np.asarray(self.group["codes/rank"][...]).max(initial=0))
+
     def codec_stats(self) -> dict[str, float] | None:
         if not self.has("codes/psnr_db"):
             return None

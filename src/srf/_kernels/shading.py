@@ -9,13 +9,14 @@ nc x nc codec tiles of side t = T // nc; nty = H // T, ntx = W // T. A chunk is 
 
 Decoded chunks live in the slots of a cache (S slots; Ke = the store's largest rank)::
 
-    Zp (S, T, T, Ke, 3)   f32  Z[i, j, k, c] = sum_{c': k < rank[c']} color[c', c] scale[c', k] q[i, j, c', k]
-    Bp (S, nc, nc, Ke, L) f32  the codec tiles' basis rows (zero beyond the tile's rows)
+    Zp (S, T, T, 3, Ke)   f32  Z[i, j, c, k] = sum_{c': k < rank[c']} color[c', c] scale[c', k] q[i, j, c', k]
+    Bp (S, nc, nc, L, Ke) f32  the codec tiles' basis rows, transposed: B[l, k] (zero beyond the
+                               tile's rows); both keep k innermost, the loop the kernels run
     Mp (S, T, T)          f32  coverage
     Rp (S, nc, nc)        i4   basis rows the codec tile uses (max over c' of its ranks)
 
 which regroups ``srf.codec``'s decoder: pixel (i, j) of the chunk under light weights w (L, 3) is
-``R(i, j, c) = sum_{k < Rp} Z[i, j, k, c] * sum_l B[k, l] w[l, c]``.
+``R(i, j, c) = sum_{k < Rp} Z[i, j, c, k] * sum_l B[l, k] w[l, c]``.
 
 Operations (after merging): op m looks up view cam[m] at continuous image position
 (x[m], y[m]) (pixel (i, j) has its center at (j + 0.5, i + 0.5)) with the light entries
@@ -496,7 +497,7 @@ def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp,
     T = coef.shape[1]
     nc = basis.shape[1]
     L = basis.shape[4]
-    Ke = Zp.shape[3]
+    Ke = Zp.shape[4]
     t = T // nc
     s = slots[b]
     cb = coef[b]
@@ -504,9 +505,9 @@ def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp,
         for cx in range(nc):
             R = max(rank[b, cy, cx, 0], rank[b, cy, cx, 1], rank[b, cy, cx, 2])
             Rp[s, cy, cx] = R
-            for k in range(Ke):
-                for l in range(L):
-                    Bp[s, cy, cx, k, l] = np.float32(basis[b, cy, cx, k, l]) if k < R else np.float32(0.0)
+            for l in range(L):
+                for k in range(Ke):
+                    Bp[s, cy, cx, l, k] = np.float32(basis[b, cy, cx, k, l]) if k < R else np.float32(0.0)
             # F[c', k, c] = color[c', c] scale[c', k] on the rows c' uses
             for cc in range(3):
                 for k in range(Ke):
@@ -516,19 +517,17 @@ def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp,
             for i in range(cy * t, cy * t + t):
                 for j in range(cx * t, cx * t + t):
                     Mp[s, i, j] = mask[b, i, j]
-                    for k in range(Ke):
-                        Zp[s, i, j, k, 0] = 0.0
-                        Zp[s, i, j, k, 1] = 0.0
-                        Zp[s, i, j, k, 2] = 0.0
+                    for c in range(3):
+                        for k in range(Ke):
+                            Zp[s, i, j, c, k] = 0.0
                     for cc in range(3):
                         r = rank[b, cy, cx, cc]
                         if r == 0:
                             continue
                         _row_coefs(cb, i, j, cc, r, wide[b, cy, cx, cc], q)
-                        for k in range(r):
-                            Zp[s, i, j, k, 0] += F[cc, k, 0] * q[k]
-                            Zp[s, i, j, k, 1] += F[cc, k, 1] * q[k]
-                            Zp[s, i, j, k, 2] += F[cc, k, 2] * q[k]
+                        for c in range(3):
+                            for k in range(r):
+                                Zp[s, i, j, c, k] += F[cc, k, c] * q[k]
 
 
 @numba.njit(cache=True, parallel=True)
@@ -539,7 +538,7 @@ def decode_chunks(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp
     (n, nc, nc, 3, 3) f4, rank / wide (n, nc, nc, 3) u1, mask (n, T, T) f4, with Kc = Ke slots
     (the store's slots beyond its largest rank are empty, so readers trim them); slots (n,) i4.
     """
-    Ke = Zp.shape[3]
+    Ke = Zp.shape[4]
     for b in prange(coef.shape[0]):
         q = np.zeros(Ke, np.float32)
         F = np.zeros((3, Ke, 3), np.float32)
@@ -550,7 +549,7 @@ def decode_chunks(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp
 def decode_chunks_serial(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp):
     """:func:`decode_chunks` on one thread (the same per-chunk code), for a batch too small to
     pay a parallel launch."""
-    Ke = Zp.shape[3]
+    Ke = Zp.shape[4]
     q = np.zeros(Ke, np.float32)
     F = np.zeros((3, Ke, 3), np.float32)
     for b in range(coef.shape[0]):
@@ -571,13 +570,13 @@ def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp
     q = unpack_slots(coef, per_pixel(rank), per_pixel(wide)).astype(np.float32)  # (n, T, T, 3, Kc)
     live = np.arange(Kc) < rank[..., None]  # (n, nc, nc, 3, Kc)
     F = np.where(live[..., None], scale[..., None] * color[:, :, :, :, None, :], 0.0)  # (.., 3, Kc, 3)
-    Z = np.einsum("nijdk,nijdkc->nijkc", q, per_pixel(F).astype(np.float32))
+    Z = np.einsum("nijdk,nijdkc->nijck", q, per_pixel(F).astype(np.float32))
     R = rank.max(axis=3).astype(np.int32)
     B = np.where(np.arange(Kc)[:, None] < R[..., None, None], basis, 0).astype(np.float32)
     Zp[slots] = 0.0
-    Zp[slots, :, :, :Kc] = Z
+    Zp[slots, :, :, :, :Kc] = Z
     Bp[slots] = 0.0
-    Bp[slots, :, :, :Kc] = B
+    Bp[slots, :, :, :, :Kc] = np.swapaxes(B, 3, 4)
     Mp[slots] = mask
     Rp[slots] = R
 
@@ -587,10 +586,10 @@ def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp
 # --------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=True)
 def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
                 ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den, P):
-    """Execute the fragments at sorted positions a0 <= p < a1; P (Ke, 3) f8 is scratch."""
+    """Execute the fragments at sorted positions a0 <= p < a1; P (3, Ke) f8 is scratch."""
     T = Zp.shape[1]
     nc = Bp.shape[1]
     t = T // nc
@@ -621,21 +620,21 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
             R = Rp[s, ty, tx]
             if R == 0:
                 continue
-            # the light sum of this codec tile, P[k, c] = sum_e B[k, l_e] w[e, c]
+            # the light sum of this codec tile, P[c, k] = sum_e B[l_e, k] w[e, c]
             for k in range(R):
-                P[k, 0] = 0.0
-                P[k, 1] = 0.0
-                P[k, 2] = 0.0
+                P[0, k] = np.float32(0.0)
+                P[1, k] = np.float32(0.0)
+                P[2, k] = np.float32(0.0)
             for e in range(ent_start[m], ent_start[m + 1]):
                 lt = ent_light[e]
                 w0 = ent_w[e, 0]
                 w1 = ent_w[e, 1]
                 w2 = ent_w[e, 2]
                 for k in range(R):
-                    bl = Bp[s, ty, tx, k, lt]
-                    P[k, 0] += bl * w0
-                    P[k, 1] += bl * w1
-                    P[k, 2] += bl * w2
+                    bl = Bp[s, ty, tx, lt, k]
+                    P[0, k] += bl * w0
+                    P[1, k] += bl * w1
+                    P[2, k] += bl * w2
             # this corner and every later one of the fragment in the same codec tile use P
             for q2 in range(q, 4):
                 if not (msk >> q2) & 1 or (done >> q2) & 1:
@@ -646,13 +645,15 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
                     continue
                 done |= 1 << q2
                 b = _corner_weight(q2, fy, fx)
-                z0 = 0.0
-                z1 = 0.0
-                z2 = 0.0
+                z0 = np.float32(0.0)
+                z1 = np.float32(0.0)
+                z2 = np.float32(0.0)
                 for k in range(R):
-                    z0 += Zp[s, li2, lj2, k, 0] * P[k, 0]
-                    z1 += Zp[s, li2, lj2, k, 1] * P[k, 1]
-                    z2 += Zp[s, li2, lj2, k, 2] * P[k, 2]
+                    z0 += Zp[s, li2, lj2, 0, k] * P[0, k]
+                for k in range(R):
+                    z1 += Zp[s, li2, lj2, 1, k] * P[1, k]
+                for k in range(R):
+                    z2 += Zp[s, li2, lj2, 2, k] * P[2, k]
                 n0 += b * z0
                 n1 += b * z1
                 n2 += b * z2
@@ -671,12 +672,12 @@ def exec_fragments(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, fr
     pos_frag (F,) fragment at each position, pos_slot (F,) the slot of its chunk; frag_op,
     frag_chunk (F,), frag_mask (F,) u1; op_x, op_y (G,) f4; entries as in the module docstring.
     Writes num[f] (F, 3) f8 and den[f] (F,) f8 of every executed fragment f. Corners of one
-    fragment in one codec tile share the light sum ``P[k, c] = sum_e B[k, l_e] w[e, c]``.
+    fragment in one codec tile share the light sum ``P[c, k] = sum_e B[l_e, k] w[e, c]``.
     """
-    Ke = Zp.shape[3]
+    Ke = Zp.shape[4]
     total = p1 - p0
     for blk in prange(n_blocks):
-        P = np.empty((Ke, 3), np.float64)
+        P = np.empty((3, Ke), np.float32)
         _exec_range(p0 + total * blk // n_blocks, p0 + total * (blk + 1) // n_blocks, pos_frag, pos_slot,
                     frag_op, frag_chunk, frag_mask, op_x, op_y, ent_start, ent_light, ent_w,
                     Zp, Bp, Mp, Rp, nty, ntx, num, den, P)
@@ -686,7 +687,7 @@ def exec_fragments(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, fr
 def exec_fragments_serial(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
                           ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
     """:func:`exec_fragments` on one thread (the same per-fragment code; n_blocks is ignored)."""
-    P = np.empty((Zp.shape[3], 3), np.float64)
+    P = np.empty((3, Zp.shape[4]), np.float32)
     _exec_range(p0, p1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
                 ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den, P)
 
@@ -717,9 +718,9 @@ def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk
     ne = ent_start[ma + 1] - ent_start[ma]
     pair = np.repeat(np.arange(len(a)), ne)
     e = np.arange(len(pair)) - np.repeat(np.cumsum(ne) - ne, ne) + np.repeat(ent_start[ma], ne)
-    Z = Zp[sa[pair], li[pair], lj[pair]].astype(np.float64)  # (n3, Ke, 3)
-    B = Bp[sa[pair], li[pair] // t, lj[pair] // t, :, ent_light[e]].astype(np.float64)  # (n3, Ke)
-    v = np.einsum("nkc,nk->nc", Z, B) * ent_w[e].astype(np.float64) * b[pair][:, None]
+    Z = Zp[sa[pair], li[pair], lj[pair]].astype(np.float64)  # (n3, 3, Ke)
+    B = Bp[sa[pair], li[pair] // t, lj[pair] // t, ent_light[e]].astype(np.float64)  # (n3, Ke)
+    v = np.einsum("nck,nk->nc", Z, B) * ent_w[e].astype(np.float64) * b[pair][:, None]
     nn = np.zeros((len(f), 3))
     np.add.at(nn, a[pair], v)
     num[f] = nn

@@ -1,0 +1,576 @@
+"""Fused per-frame kernels of the renderer (``srf.render``), each with a NumPy twin (``_ref``).
+
+One pass over the surfels per stage, instead of a chain of NumPy temporaries:
+
+- ``cull_flags``: back-face and off-screen test of every surfel (``Renderer._active``);
+  ``gather_rows``, ``gather_query``: the active surfels' rows, and the camera-weight queries.
+- ``rotation_view``: the look-up rotation L of each active surfel (DESIGN 9, ``srf.lookup``),
+  its view direction toward the eye and that direction mapped through L.
+- ``view_dirs``: the view directions alone, mapped through given maps (inverse Jacobians) or
+  not at all.
+- ``light_dense``: the per-surfel weights over the shared acquisition lights of all new lights
+  (point and directional, DESIGN 11) through their ULR light weights (DESIGN 10): light
+  direction and intensity, map L, top-k selection, weights and the scatter, in one pass.
+- ``extrapolation``: the view-extrapolation statistics of the camera blend.
+
+Frames: surfel positions p and tangent axes u, v are object space (the deformed object when a
+warp is given); rest axes u0, v0 and everything the ULR weights see are acquisition space; L
+maps object-space directions to acquisition space.
+
+The kernels reproduce the NumPy formulations they replace operation for operation where that
+decides a discrete outcome (culling, light selection); elsewhere they agree to float rounding.
+The light selection is that of :func:`srf._kernels.ulr.light_select` (and, bit for bit, of
+``light_select_fast``): the k + 1 smallest float64 keys ``-l . d_j`` by (key, index) (ties keep
+the lower index) among the direction index's candidates, exact atan2 penalties and
+:func:`srf._kernels.ulr.blend_weights`; the weights are rounded to float32 before the scatter,
+as the old path stored them, so the dense weights come out the same bits.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import prange
+
+from srf._kernels.ulr import (
+    LL_MAX,
+    LL_MIN,
+    _angle,
+    _angle_ref,
+    _rank_insert_by_id,
+    _take_ranked,
+    blend_weights,
+    blend_weights_ref,
+    cube_cell,
+    cube_cells,
+    light_table,
+)
+
+# surfels per parallel task of the kernels that need scratch buffers (allocated once per task)
+_BLOCK = 128
+# light source kinds of light_dense
+POINT, DIRECTIONAL = 0, 1
+# a mapped light direction with |l|^2 below this is "zero-length" (srf.ulr's test)
+ZERO_LL = 1e-24
+_INV_SQRT2 = 1.0 / np.sqrt(2.0)
+_DEG = 180.0 / np.pi
+
+
+# --------------------------------------------------------------------------------------------
+# Culling
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def cull_flags(p, u, v, C, R, t, K, width, height, keep):
+    """Which surfels face the camera and project near its image.
+
+    p, u, v (N, 3) f4 object-space positions and tangent axes; C (3,) f8 the camera center,
+    R (3, 3), t (3,) f8 its pose (x_cam = R x + t), K (3, 3) f8 its intrinsics; width, height
+    the image size (px); keep (N,) bool surfels that may be rendered at all (all True when the
+    frame has no such mask). Returns (N,) bool: keep, ``(u x v) . (C - p) > 0`` (front
+    facing), z > 1e-6 and the projection inside the image grown by the margin
+    ``2 + K[0, 0] max(|u|, |v|) / z`` (px, the splat's radius), as ``Renderer._active``.
+    """
+    N = p.shape[0]
+    out = np.zeros(N, np.bool_)
+    k00, k01, k02, k11, k12 = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
+    for i in prange(N):
+        if not keep[i]:
+            continue
+        # u x v in float32 (np.cross of the f4 axes), the dot in float64
+        n0 = u[i, 1] * v[i, 2] - u[i, 2] * v[i, 1]
+        n1 = u[i, 2] * v[i, 0] - u[i, 0] * v[i, 2]
+        n2 = u[i, 0] * v[i, 1] - u[i, 1] * v[i, 0]
+        X = np.float64(p[i, 0])
+        Y = np.float64(p[i, 1])
+        Z = np.float64(p[i, 2])
+        front = (np.float64(n0) * (C[0] - X) + np.float64(n1) * (C[1] - Y)
+                 + np.float64(n2) * (C[2] - Z))
+        if not front > 0.0:
+            continue
+        xc = X * R[0, 0] + Y * R[0, 1] + Z * R[0, 2] + t[0]
+        yc = X * R[1, 0] + Y * R[1, 1] + Z * R[1, 2] + t[1]
+        z = X * R[2, 0] + Y * R[2, 1] + Z * R[2, 2] + t[2]
+        if not z > 1e-6:
+            continue
+        x = k00 * xc / z + k01 * yc / z + k02
+        y = k11 * yc / z + k12
+        ru = math.sqrt(u[i, 0] * u[i, 0] + u[i, 1] * u[i, 1] + u[i, 2] * u[i, 2])
+        rv = math.sqrt(v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2])
+        r = np.float64(max(np.float32(ru), np.float32(rv)))
+        margin = 2.0 + k00 * r / max(z, 1e-9)
+        out[i] = x > -margin and x < width + margin and y > -margin and y < height + margin
+    return out
+
+
+def cull_flags_ref(p, u, v, C, R, t, K, width, height, keep):
+    """NumPy twin of :func:`cull_flags` (the formulation of ``Renderer._active``)."""
+    p = np.asarray(p, np.float32)
+    u = np.asarray(u, np.float32)
+    v = np.asarray(v, np.float32)
+    n = np.cross(u, v)
+    front = np.einsum("ij,ij->i", n.astype(np.float64), np.asarray(C)[None, :] - p.astype(np.float64)) > 0
+    Xc = p.astype(np.float64) @ np.asarray(R).T + np.asarray(t)
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = K[0, 0] * Xc[:, 0] / z + K[0, 1] * Xc[:, 1] / z + K[0, 2]
+        y = K[1, 1] * Xc[:, 1] / z + K[1, 2]
+    r = np.maximum(np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1)).astype(np.float64)
+    margin = 2.0 + K[0, 0] * r / np.maximum(z, 1e-9)
+    inside = ((z > 1e-6) & (x > -margin) & (x < width + margin) & (y > -margin)
+              & (y < height + margin))
+    return np.asarray(keep, bool) & front & inside
+
+
+@numba.njit(cache=True, parallel=True)
+def gather_rows(p, u, v, a):
+    """(p[a], u[a], v[a]): rows a (n,) i8 of the (N, 3) arrays p, u, v, as new contiguous
+    arrays (n, 3) of their dtype."""
+    n = a.shape[0]
+    pa = np.empty((n, 3), p.dtype)
+    ua = np.empty((n, 3), u.dtype)
+    va = np.empty((n, 3), v.dtype)
+    for i in prange(n):
+        s = a[i]
+        for c in range(3):
+            pa[i, c] = p[s, c]
+            ua[i, c] = u[s, c]
+            va[i, c] = v[s, c]
+    return pa, ua, va
+
+
+def gather_rows_ref(p, u, v, a):
+    """NumPy twin of :func:`gather_rows`."""
+    return p[a], u[a], v[a]
+
+
+@numba.njit(cache=True, parallel=True)
+def gather_query(p0, vis, a):
+    """The camera-weight queries of the active surfels a (n,) i8: their rest positions
+    p0[a] (n, 3) as float64 (p0 (N, 3) f4, acquisition space) and packed visibility rows
+    vis[a] (n, B) u1, new contiguous arrays."""
+    n = a.shape[0]
+    B = vis.shape[1]
+    pa = np.empty((n, 3))
+    va = np.empty((n, B), np.uint8)
+    for i in prange(n):
+        s = a[i]
+        for c in range(3):
+            pa[i, c] = np.float64(p0[s, c])
+        for c in range(B):
+            va[i, c] = vis[s, c]
+    return pa, va
+
+
+def gather_query_ref(p0, vis, a):
+    """NumPy twin of :func:`gather_query`."""
+    return np.asarray(p0)[a].astype(np.float64), np.asarray(vis)[a]
+
+
+# --------------------------------------------------------------------------------------------
+# Look-up and view directions
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, inline="always")
+def _frame(ux, uy, uz, vx, vy, vz, M):
+    """The symmetric orthonormal frame of axes u, v (srf.lookup.frame_from_axes) into M (3, 3)
+    (columns u_bar, v_bar, n), float64."""
+    nx = uy * vz - uz * vy
+    ny = uz * vx - ux * vz
+    nz = ux * vy - uy * vx
+    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+    nx /= nn
+    ny /= nn
+    nz /= nn
+    lu = math.sqrt(ux * ux + uy * uy + uz * uz)
+    lv = math.sqrt(vx * vx + vy * vy + vz * vz)
+    bx = ux / lu + vx / lv
+    by = uy / lu + vy / lv
+    bz = uz / lu + vz / lv
+    lb = math.sqrt(bx * bx + by * by + bz * bz)
+    bx /= lb
+    by /= lb
+    bz /= lb
+    cx = by * nz - bz * ny  # b x n
+    cy = bz * nx - bx * nz
+    cz = bx * ny - by * nx
+    s = _INV_SQRT2
+    M[0, 0] = (bx + cx) * s
+    M[1, 0] = (by + cy) * s
+    M[2, 0] = (bz + cz) * s
+    M[0, 1] = (bx - cx) * s
+    M[1, 1] = (by - cy) * s
+    M[2, 1] = (bz - cz) * s
+    M[0, 2] = nx
+    M[1, 2] = ny
+    M[2, 2] = nz
+
+
+@numba.njit(cache=True, inline="always")
+def _view(C, p, i, vo):
+    """Unit direction (3,) from surfel p[i] toward the eye C into vo (float64)."""
+    dx = C[0] - np.float64(p[i, 0])
+    dy = C[1] - np.float64(p[i, 1])
+    dz = C[2] - np.float64(p[i, 2])
+    d = math.sqrt(dx * dx + dy * dy + dz * dz)
+    vo[0] = dx / d
+    vo[1] = dy / d
+    vo[2] = dz / d
+
+
+@numba.njit(cache=True, inline="always")
+def _map_unit(Li, x0, x1, x2):
+    """L x, renormalized (srf.render.Renderer._map): L (3, 3) f8, x (3,) -> 3 floats."""
+    y0 = Li[0, 0] * x0 + Li[0, 1] * x1 + Li[0, 2] * x2
+    y1 = Li[1, 0] * x0 + Li[1, 1] * x1 + Li[1, 2] * x2
+    y2 = Li[2, 0] * x0 + Li[2, 1] * x1 + Li[2, 2] * x2
+    yn = max(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2), 1e-30)
+    return y0 / yn, y1 / yn, y2 / yn
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def rotation_view(u0, v0, a, u, v, p, C):
+    """The rotation look-up and the view directions of the active surfels.
+
+    u0, v0 (N, 3) f4 rest tangent axes (acquisition space) of all surfels; a (n,) i8 the active
+    ones; u, v, p (n, 3) f4 their deformed axes and positions (object space); C (3,) f8 the
+    eye. Returns L (n, 3, 3) f8 ``R0 M^T`` (srf.lookup.lookup_rotation: R0 the rest frame, M
+    the deformed one), v_obj (n, 3) f8 unit directions toward the eye (object space) and
+    v_acq (n, 3) f8 = L v_obj renormalized (acquisition space).
+    """
+    n = a.shape[0]
+    L = np.empty((n, 3, 3))
+    v_obj = np.empty((n, 3))
+    v_acq = np.empty((n, 3))
+    nblk = (n + _BLOCK - 1) // _BLOCK
+    for b in prange(nblk):
+        R0 = np.empty((3, 3))
+        M = np.empty((3, 3))
+        for i in range(b * _BLOCK, min(n, (b + 1) * _BLOCK)):
+            s = a[i]
+            _frame(np.float64(u0[s, 0]), np.float64(u0[s, 1]), np.float64(u0[s, 2]),
+                   np.float64(v0[s, 0]), np.float64(v0[s, 1]), np.float64(v0[s, 2]), R0)
+            _frame(np.float64(u[i, 0]), np.float64(u[i, 1]), np.float64(u[i, 2]),
+                   np.float64(v[i, 0]), np.float64(v[i, 1]), np.float64(v[i, 2]), M)
+            for r in range(3):
+                for c in range(3):  # L_rc = sum_j R0_rj M_cj
+                    L[i, r, c] = R0[r, 0] * M[c, 0] + R0[r, 1] * M[c, 1] + R0[r, 2] * M[c, 2]
+            _view(C, p, i, v_obj[i])
+            v_acq[i, 0], v_acq[i, 1], v_acq[i, 2] = _map_unit(L[i], v_obj[i, 0], v_obj[i, 1],
+                                                              v_obj[i, 2])
+    return L, v_obj, v_acq
+
+
+def _view_ref(C, p):
+    v_obj = np.asarray(C, np.float64)[None, :] - np.asarray(p, np.float64)
+    return v_obj / np.linalg.norm(v_obj, axis=1, keepdims=True)
+
+
+def _map_unit_ref(L, x):
+    y = np.einsum("nij,nj->ni", L, np.asarray(x, np.float64))
+    return y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), 1e-30)
+
+
+def rotation_view_ref(u0, v0, a, u, v, p, C):
+    """NumPy twin of :func:`rotation_view` (srf.lookup.lookup_rotation and Renderer._map)."""
+    from srf.lookup import lookup_rotation
+
+    a = np.asarray(a)
+    L = lookup_rotation(np.asarray(u0)[a], np.asarray(v0)[a], u, v)
+    v_obj = _view_ref(C, p)
+    return L, v_obj, _map_unit_ref(L, v_obj)
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def view_dirs(p, C, L, has_L):
+    """View directions of surfels p (n, 3) f4 toward the eye C (3,) f8: v_obj (n, 3) f8 unit,
+    object space, and v_acq (n, 3) f8 = L v_obj renormalized with the maps L (n, 3, 3) f8 where
+    has_L (else v_acq is v_obj; L is not read)."""
+    n = p.shape[0]
+    v_obj = np.empty((n, 3))
+    v_acq = np.empty((n, 3)) if has_L else v_obj
+    for i in prange(n):
+        _view(C, p, i, v_obj[i])
+        if has_L:
+            v_acq[i, 0], v_acq[i, 1], v_acq[i, 2] = _map_unit(L[i], v_obj[i, 0], v_obj[i, 1],
+                                                              v_obj[i, 2])
+    return v_obj, v_acq
+
+
+def view_dirs_ref(p, C, L, has_L):
+    """NumPy twin of :func:`view_dirs`."""
+    v_obj = _view_ref(C, p)
+    return v_obj, (_map_unit_ref(L, v_obj) if has_L else v_obj)
+
+
+# --------------------------------------------------------------------------------------------
+# Light weights
+# --------------------------------------------------------------------------------------------
+
+
+def light_candidates(D, n_face, k):
+    """The light candidates of the direction index for one light set (those of
+    :func:`srf._kernels.ulr.light_table`), ordered for :func:`light_dense`.
+
+    D (3, Lr) f8 light directions, n_face cells per cube face side, k lights per query.
+    Returns cand (G, Kc) i4 the lights that can be among the k + 1 best for a direction in each
+    cell (G = 6 n_face^2), -1 padding, count (G,) i4, and cand_dir (G, 3, Kc) f8 their
+    directions as contiguous rows (0 at padding). Each cell lists its candidates by increasing
+    angle from the cell's center (ties by index), not in index order: a query's keys then
+    arrive nearly sorted, and the insertion of the k + 1 best rarely mispredicts. The
+    selection does not depend on the order (it ranks by (key, index)).
+    """
+    D = np.asarray(D, np.float64)
+    cand, count = light_table(D, n_face, k)
+    centers, _ = cube_cells(n_face)
+    Dp = np.concatenate([D, np.zeros((3, 1))], axis=1)  # padding (-1) -> 0
+    cd = Dp[:, cand]  # (3, G, Kc)
+    key = -np.einsum("gc,cgq->gq", centers, cd)
+    key[cand < 0] = np.inf
+    order = np.lexsort((np.where(cand < 0, np.iinfo(np.int32).max, cand), key), axis=1)
+    cand = np.take_along_axis(cand, order, axis=1)
+    cand_dir = np.ascontiguousarray(np.transpose(Dp[:, cand], (1, 0, 2)))
+    return np.ascontiguousarray(cand, np.int32), np.ascontiguousarray(count, np.int32), cand_dir
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _top_by_key(kb, ib, nc, kk, sk, sc):
+    """The min(nc, kk) entries of smallest (key, id) among keys kb[:nc] of ids ib[:nc]
+    (finite keys), in that order, into sk (keys) and sc (ids). Returns the count.
+
+    The ranking of :func:`srf._kernels.ulr.light_select` (all lights in index order, strict
+    test: ties keep the lower index), for candidates in any order: the insertion compares
+    (key, id) pairs."""
+    m = 0
+    worst = np.inf
+    wid = np.iinfo(np.int64).max
+    for r in range(nc):
+        kj = kb[r]
+        j = np.int64(ib[r])
+        if not (kj < worst or (kj == worst and j < wid)):
+            continue
+        m = _rank_insert_by_id(sk, sc, m, kk, kj, j)
+        if m == kk:
+            worst = sk[kk - 1]
+            wid = sc[kk - 1]
+    return m
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count, cand_dir,
+                out):
+    """Per-surfel RGB weights over the shared acquisition lights of a set of new lights.
+
+    p (n, 3) f4 surfel positions (object space); L (n, 3, 3) f8 per-surfel maps object ->
+    acquisition space, applied (and the result renormalized) where has_L, else not read.
+    New lights, in order, S of them: kind (S,) i4 POINT or DIRECTIONAL; vec (S, 3) f8 the point
+    light's position (object space) or the directional light's unit direction toward the light
+    (object space, as the caller rounds it); rgb (S, 3) f8 the point light's intensity, or the
+    directional light's (float32 values: the old path's); att (S, 3) f8 a point light's
+    attenuation (c, lin, q): A(d) = 1 / (c + lin d + q d^2). base (Lr, 3) f8 weights every
+    surfel starts from (the lights with one acquisition-space direction for all surfels).
+    D (3, Lr) f8 the acquisition light directions; k lights per query; n_face, cand (G, Kc) i4,
+    count (G,) i4 and cand_dir (G, 3, Kc) f8 the light candidates of D for k of each cube-map
+    cell of the direction index, and their directions (:func:`light_candidates`); out
+    (n, Lr, 3) f4 C-contiguous receives the weights (every entry is written: it may be a
+    reused buffer, which spares the page faults of a fresh 30 MB array every frame).
+
+    Per surfel and light: l and the intensity e as ``PointLight.directions_at`` gives them
+    (float32; a surfel at the light itself has l = 0, e = 0), l mapped through L, the k best
+    acquisition lights and their ULR weights w (float32), and ``dense[j] += w_j e`` (float64
+    sums, as the scatter of the old path). A zero-length direction (|l|^2 < 1e-24) contributes
+    nothing if its intensity is 0 and is flagged otherwise; so is a non-finite one.
+    Returns bad (n,) bool (the flagged surfels).
+    """
+    n = p.shape[0]
+    S = kind.shape[0]
+    Lr = D.shape[1]
+    kk = k + 1
+    dense_f = out.reshape((n, Lr * 3))
+    base_f = np.ascontiguousarray(base).reshape(Lr * 3)
+    bad = np.zeros(n, np.bool_)
+    all_ids = np.arange(Lr).astype(cand.dtype)
+    nblk = (n + _BLOCK - 1) // _BLOCK
+    for b in prange(nblk):
+        acc = np.empty(Lr * 3)
+        kb = np.empty(Lr)
+        sk = np.empty(kk)
+        sc = np.empty(kk, np.int64)
+        pen = np.empty(kk)
+        wb = np.empty(k)
+        for s in range(b * _BLOCK, min(n, (b + 1) * _BLOCK)):
+            for e in range(Lr * 3):
+                acc[e] = base_f[e]
+            px = np.float64(p[s, 0])
+            py = np.float64(p[s, 1])
+            pz = np.float64(p[s, 2])
+            for q in range(S):
+                if kind[q] == POINT:
+                    dx = vec[q, 0] - px
+                    dy = vec[q, 1] - py
+                    dz = vec[q, 2] - pz
+                    d = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    if d > 0.0:
+                        # float32 like directions_at's outputs
+                        lx = np.float64(np.float32(dx / d))
+                        ly = np.float64(np.float32(dy / d))
+                        lz = np.float64(np.float32(dz / d))
+                        A = 1.0 / (att[q, 0] + att[q, 1] * d + att[q, 2] * d * d)
+                        e0 = np.float64(np.float32(A * rgb[q, 0]))
+                        e1 = np.float64(np.float32(A * rgb[q, 1]))
+                        e2 = np.float64(np.float32(A * rgb[q, 2]))
+                    else:
+                        lx = ly = lz = 0.0
+                        e0 = e1 = e2 = 0.0
+                else:
+                    lx, ly, lz = vec[q, 0], vec[q, 1], vec[q, 2]
+                    e0, e1, e2 = rgb[q, 0], rgb[q, 1], rgb[q, 2]
+                if has_L:
+                    lx, ly, lz = _map_unit(L[s], lx, ly, lz)
+                ll = lx * lx + ly * ly + lz * lz
+                if not (ll >= ZERO_LL and ll <= 1e300):  # zero, inf or nan
+                    if ll < ZERO_LL and e0 == 0.0 and e1 == 0.0 and e2 == 0.0:
+                        continue
+                    bad[s] = True
+                    continue
+                # the k + 1 best lights by (key, index), keys -l.d_j as light_select's; the
+                # candidates: the index's list of the direction's cell, or all lights (an
+                # extreme |l|, as light_select_fast)
+                if ll > LL_MIN and ll < LL_MAX:
+                    g = cube_cell(lx, ly, lz, n_face)
+                    nc = count[g]
+                    Dg = cand_dir[g]
+                    ig = cand[g]
+                else:
+                    nc = Lr
+                    Dg = D
+                    ig = all_ids
+                for r in range(nc):  # contiguous rows: vectorizes
+                    kb[r] = -(lx * Dg[0, r] + ly * Dg[1, r] + lz * Dg[2, r])
+                m = _top_by_key(kb, ig, nc, kk, sk, sc)
+                for r in range(m):
+                    j = sc[r]
+                    pen[r] = _angle(lx, ly, lz, D[0, j], D[1, j], D[2, j])
+                blend_weights(pen, m, k, wb)
+                for r in range(min(m, k)):
+                    j = sc[r]
+                    w = np.float64(np.float32(wb[r]))  # the light weights are float32
+                    acc[3 * j] += w * e0
+                    acc[3 * j + 1] += w * e1
+                    acc[3 * j + 2] += w * e2
+            row = dense_f[s]
+            for e in range(Lr * 3):
+                row[e] = np.float32(acc[e])
+    return bad
+
+
+def light_dense_ref(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face=None, cand=None,
+                    count=None, cand_dir=None, out=None):
+    """NumPy twin of :func:`light_dense` (same arguments; the index arguments are not needed;
+    returns (dense, bad), into out where given):
+    directions and intensities as ``PointLight.directions_at``, the map as ``Renderer._map``,
+    the selection and weights of :func:`srf._kernels.ulr.light_select_ref` (dense over all
+    lights, stable argsort) and the scatter of ``scatter_light_weights_ref``."""
+    p = np.asarray(p, np.float32)
+    n = p.shape[0]
+    Lr = D.shape[1]
+    kk = k + 1
+    acc = np.broadcast_to(np.asarray(base, np.float64), (n, Lr, 3)).copy()
+    bad = np.zeros(n, bool)
+    Dt = np.asarray(D, np.float64).T  # (Lr, 3)
+    for q in range(len(kind)):
+        if kind[q] == POINT:
+            dv = np.asarray(vec[q], np.float64)[None, :] - p.astype(np.float64)
+            d = np.linalg.norm(dv, axis=1)
+            at = d > 0
+            l = np.zeros_like(dv)
+            l[at] = dv[at] / d[at, None]
+            with np.errstate(divide="ignore"):
+                A = 1.0 / (att[q][0] + att[q][1] * d + att[q][2] * d * d)
+            e = np.zeros_like(dv)
+            e[at] = A[at, None] * np.asarray(rgb[q], np.float64)[None, :]
+            l = l.astype(np.float32).astype(np.float64)
+            e = e.astype(np.float32).astype(np.float64)
+        else:
+            l = np.broadcast_to(np.asarray(vec[q], np.float64), (n, 3))
+            e = np.broadcast_to(np.asarray(rgb[q], np.float64), (n, 3))
+        if has_L:
+            l = _map_unit_ref(L, l)
+        ll = np.einsum("ij,ij->i", l, l)
+        with np.errstate(invalid="ignore"):
+            ok = (ll >= ZERO_LL) & (ll <= 1e300)
+        bad |= ~ok & ~((ll < ZERO_LL) & np.all(e == 0, axis=1))
+        l = np.where(ok[:, None], l, 1.0)
+        # the kernels' float64 key, term by term
+        key = -(l[:, 0:1] * D[0][None, :] + l[:, 1:2] * D[1][None, :] + l[:, 2:3] * D[2][None, :])
+        order, m = _take_ranked(key, kk)
+        pen = _angle_ref(l[:, None, :], Dt[order])
+        w = blend_weights_ref(pen, m, k).astype(np.float32).astype(np.float64)
+        w = np.where(ok[:, None], w, 0.0)
+        sel = np.arange(k)[None, :] < np.minimum(m, k)[:, None]
+        s, r = np.nonzero(sel & ok[:, None])
+        np.add.at(acc, (s, order[s, r]), w[s, r, None] * e[s])
+    if out is None:
+        return acc.astype(np.float32), bad
+    out[...] = acc
+    return out, bad
+
+
+# --------------------------------------------------------------------------------------------
+# Camera blend statistics
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def extrapolation(C, p0, a, cam0, v, thr_deg):
+    """View extrapolation of the camera blend (paper Fig. 12).
+
+    C (V, 3) f8 camera centers; p0 (N, 3) f4 rest positions (acquisition space); a (n,) i8
+    the active surfels; cam0 (n,) i4 their best camera (-1: none); v (n, 3) f8 the wanted view
+    directions (acquisition space); thr_deg the threshold (degrees). The angle of surfel i is
+    that between C[cam0[i]] - p0[a[i]] and v[i]. Returns (n_seen, n_above, max_deg): the
+    surfels with a camera, those whose angle exceeds thr_deg, the largest angle (0 if none).
+    """
+    n = a.shape[0]
+    ang = np.full(n, -1.0)
+    for i in prange(n):
+        c = cam0[i]
+        if c < 0:
+            continue
+        s = a[i]
+        dx = C[c, 0] - np.float64(p0[s, 0])
+        dy = C[c, 1] - np.float64(p0[s, 1])
+        dz = C[c, 2] - np.float64(p0[s, 2])
+        nd = math.sqrt(dx * dx + dy * dy + dz * dz)
+        nv = math.sqrt(v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2])
+        cs = (dx * v[i, 0] + dy * v[i, 1] + dz * v[i, 2]) / max(nd * nv, 1e-30)
+        ang[i] = math.acos(min(max(cs, -1.0), 1.0)) * _DEG
+    n_seen = 0
+    n_above = 0
+    mx = 0.0
+    for i in range(n):
+        x = ang[i]
+        if x >= 0.0:
+            n_seen += 1
+            if x > thr_deg:
+                n_above += 1
+            if x > mx:
+                mx = x
+    return n_seen, n_above, mx
+
+
+def extrapolation_ref(C, p0, a, cam0, v, thr_deg):
+    """NumPy twin of :func:`extrapolation` (the formulation of ``Renderer._shade_ulr``)."""
+    seen = np.asarray(cam0) >= 0
+    if not seen.any():
+        return 0, 0, 0.0
+    d = np.asarray(C)[cam0[seen]] - np.asarray(p0)[np.asarray(a)[seen]].astype(np.float64)
+    vs = np.asarray(v, np.float64)[seen]
+    cosang = np.einsum("ij,ij->i", d, vs) / np.maximum(
+        np.linalg.norm(d, axis=1) * np.linalg.norm(vs, axis=1), 1e-30)
+    ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    return int(seen.sum()), int(np.count_nonzero(ang > thr_deg)), float(ang.max())

@@ -1,0 +1,40 @@
+"""Numba kernel of deformation (``srf.warps``), with its reference twin ``*_ref``.
+
+A warp gives, per surfel n, the Jacobian J_n (3, 3) at its rest position; the surfel's tangent
+axes are carried by it (DESIGN 8) and det J_n flags degeneracy (``warps.check_degenerate``).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import prange
+
+
+@numba.njit(cache=True, parallel=True)
+def carry_axes(J, u0, v0):
+    """u = J u0, v = J v0 as float32 (N, 3) and det J (N,) f8, in one pass.
+
+    J (N, 3, 3) f8; u0, v0 (N, 3) f8 (object frame). Non-finite J gives non-finite outputs."""
+    n = J.shape[0]
+    u = np.empty((n, 3), np.float32)
+    v = np.empty((n, 3), np.float32)
+    det = np.empty(n, np.float64)
+    for s in prange(n):
+        for r in range(3):
+            u[s, r] = J[s, r, 0] * u0[s, 0] + J[s, r, 1] * u0[s, 1] + J[s, r, 2] * u0[s, 2]
+            v[s, r] = J[s, r, 0] * v0[s, 0] + J[s, r, 1] * v0[s, 1] + J[s, r, 2] * v0[s, 2]
+        det[s] = (J[s, 0, 0] * (J[s, 1, 1] * J[s, 2, 2] - J[s, 1, 2] * J[s, 2, 1])
+                  - J[s, 0, 1] * (J[s, 1, 0] * J[s, 2, 2] - J[s, 1, 2] * J[s, 2, 0])
+                  + J[s, 0, 2] * (J[s, 1, 0] * J[s, 2, 1] - J[s, 1, 1] * J[s, 2, 0]))
+    return u, v, det
+
+
+def carry_axes_ref(J, u0, v0):
+    """NumPy twin of :func:`carry_axes` (batched LU for the determinant)."""
+    J = np.asarray(J, np.float64)
+    u = np.einsum("nij,nj->ni", J, u0).astype(np.float32)
+    v = np.einsum("nij,nj->ni", J, v0).astype(np.float32)
+    with np.errstate(invalid="ignore", over="ignore"):
+        det = np.linalg.det(J) if len(J) else np.zeros(0)
+    return u, v, det
