@@ -39,7 +39,7 @@ from srf._kernels.ulr import (
     LL_MIN,
     _angle,
     _angle_ref,
-    _rank_insert_by_id,
+    _offer_by_id,
     _take_ranked,
     blend_weights,
     blend_weights_ref,
@@ -349,14 +349,7 @@ def _top_by_key(kb, ib, nc, kk, sk, sc):
     worst = np.inf
     wid = np.iinfo(np.int64).max
     for r in range(nc):
-        kj = kb[r]
-        j = np.int64(ib[r])
-        if not (kj < worst or (kj == worst and j < wid)):
-            continue
-        m = _rank_insert_by_id(sk, sc, m, kk, kj, j)
-        if m == kk:
-            worst = sk[kk - 1]
-            wid = sc[kk - 1]
+        m, worst, wid = _offer_by_id(sk, sc, m, kk, worst, wid, kb[r], np.int64(ib[r]))
     return m
 
 

@@ -247,6 +247,19 @@ def _rank_insert_by_id(sk, sc, m, kk, kc, c):
     return m + 1 if m < kk else m
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _offer_by_id(sk, sc, m, kk, worst, wid, kc, c):
+    """Offer key kc of id c to the top-kk lists (sk, sc) holding m entries whose worst entry
+    is (worst, wid): it enters when (kc, c) ranks before it. Returns (m, worst, wid)."""
+    if not (kc < worst or (kc == worst and c < wid)):
+        return m, worst, wid
+    m = _rank_insert_by_id(sk, sc, m, kk, kc, c)
+    if m == kk:
+        worst = sk[kk - 1]
+        wid = sc[kk - 1]
+    return m, worst, wid
+
+
 @numba.njit(cache=True, error_model="numpy")
 def _top_keys(key, cm, hi, sk, sc):
     """Pass 2: the (up to len(sk)) cameras of smallest (key, index) with key <= hi, in that
@@ -262,13 +275,7 @@ def _top_keys(key, cm, hi, sk, sc):
             continue
         for q in range(8):
             c = q * S + j
-            kc = key[c]
-            if not (kc < worst or (kc == worst and c < wid)):
-                continue
-            m = _rank_insert_by_id(sk, sc, m, kk, kc, c)
-            if m == kk:
-                worst = sk[kk - 1]
-                wid = sc[kk - 1]
+            m, worst, wid = _offer_by_id(sk, sc, m, kk, worst, wid, key[c], c)
     return m
 
 
