@@ -337,7 +337,8 @@ class ChunkSource(Protocol):
 
 @dataclass
 class SourceStats:
-    """What a source did: calls into zarr, chunks delivered, seconds spent."""
+    """What a source did: calls (zarr calls, or batches of direct reads), chunks delivered,
+    seconds spent."""
 
     calls: int = 0
     chunks: int = 0
