@@ -51,6 +51,35 @@ def test_build_is_idempotent(store_copy):
     assert res.exit_code == 0 and "nothing to build" in res.output
 
 
+def test_build_reencodes_at_a_new_codec_target(store_copy):
+    """`srf build --codec-psnr` re-encodes every view from the raw images at that target: the
+    codes meet it, cost more bytes, and the store records it."""
+    from srf.store import SrfStore
+
+    before = SrfStore.open(store_copy).codec_stats()
+    res = run("build", store_copy, "--codec-psnr", 48)
+    assert res.exit_code == 0 and "codes" in res.output, res.output
+    s = SrfStore.open(store_copy, require=("acquire", "codes", "impostor"))
+    after = s.codec_stats()
+    assert s.settings["target_psnr_db"] == 48.0 and s.stage("codes")["target_psnr_db"] == 48.0
+    assert after["codec_psnr_min_db"] >= 47.9 > before["codec_psnr_db"]
+    assert after["compression_ratio"] < before["compression_ratio"]
+    assert s.stage("codes")["max_rank"] == int(np.max(np.asarray(s.group["codes"]["rank"][:])))
+
+
+def test_codec_target_bad_input(store_copy, tmp_path):
+    for bad in ("99", "-3", "nan"):
+        assert_user_error(run("build", store_copy, "--codec-psnr", bad), "codec PSNR target")
+        assert_user_error(run("acquire", "--preset", "tiny", "-o", tmp_path / "a.srf",
+                              "--codec-psnr", bad), "codec PSNR target")
+    assert not (tmp_path / "a.srf").exists() and not (tmp_path / "a.srf.partial").exists()
+    shutil.rmtree(store_copy / "images")
+    from srf.store import SrfStore
+
+    assert not SrfStore.open(store_copy).has("images")
+    assert_user_error(run("build", store_copy, "--codec-psnr", 45), "no raw images")
+
+
 def test_info_on_non_store(tmp_path):
     assert_user_error(run("info", tmp_path / "nope.srf"), "no such store")
     (tmp_path / "dir").mkdir()

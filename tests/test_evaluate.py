@@ -152,6 +152,7 @@ def test_subset_and_size(tiny_store):
     assert [r["case"] for r in recs] == ["novel_view", "captured"]
     assert recs[1]["camera"]["width"] == 48 and recs[1]["camera"]["height"] == 32
     assert all(math.isfinite(r["psnr_db"]) for r in recs)
+    assert "codes_vs_truth" not in recs[1]  # not the acquisition size: no acquisition image
 
 
 def test_error_map():
@@ -191,3 +192,30 @@ def test_deform_suite_on_the_tiny_store(tiny_store, tmp_path):
     assert (tmp_path / "deform_doll_twist.png").exists()
     with pytest.raises(InputError, match="unknown warp case"):
         ed.run_deform_suite(tiny_store, warps=["wobble"])
+
+
+def test_captured_record_splits_codec_and_registration(tiny_records, tiny_store):
+    """The captured case scores the acquisition image decoded from the codes against the truth
+    and the render against that image; the first matches the store's raw image decoded the
+    same way, and the three distances obey the triangle inequality (all three images are compared
+    with the same mask and exposure)."""
+    from srf import codec
+    from srf.metrics import compare, exposure_of
+    from srf.store import SrfStore
+
+    recs = {r["case"]: r for r in tiny_records[0]}
+    cap = recs["captured"]
+    assert all("codes_vs_truth" not in r for n, r in recs.items() if n != "captured")
+    cv, rv = cap["codes_vs_truth"], cap["render_vs_codes"]
+    assert set(cv) == set(rv) == {"psnr_db", "ssim", "flip"}
+    st = SrfStore.open(tiny_store)
+    v, j = cap["camera"]["view"], cap["lights"][0]["acquisition_light"]
+    rgb = st.rig.light_rgb[v, j].astype(np.float32)
+    raw = st.images(v)[j].astype(np.float32) * rgb  # the stage renders exactly this (same spp)
+    dec = codec.decode_view(st.code(v))[j] * rgb
+    mask = st.mask(v).astype(np.float32)
+    k = exposure_of(raw, mask)
+    assert compare(raw, dec, mask, k=k).psnr_db == pytest.approx(cv["psnr_db"], abs=0.5)
+    rms = {n: 10.0 ** (-p / 20.0) for n, p in
+           (("all", cap["psnr_db"]), ("codec", cv["psnr_db"]), ("render", rv["psnr_db"]))}
+    assert abs(rms["codec"] - rms["render"]) - 1e-9 <= rms["all"] <= rms["codec"] + rms["render"] + 1e-9

@@ -110,6 +110,22 @@ def test_corrupted_chunk_is_detected(store_copy):
         build(str(store_copy), force=True)
 
 
+def test_forced_reencode_records_the_new_max_rank(store_copy):
+    """A forced re-encode at another target must not keep the old record's max_rank (the
+    renderer sizes its decoded slots from it)."""
+    s = SrfStore.open(store_copy, mode="r+")
+    old = s.max_rank()
+    settings = dict(s.attrs["settings"])
+    settings["target_psnr_db"] = 60.0
+    s.group.attrs["settings"] = settings
+    build(str(store_copy), force=True, evaluate=False)
+    s = SrfStore.open(store_copy, require=("acquire", "codes", "impostor"))
+    true_rank = int(np.max(np.asarray(s.group["codes"]["rank"][:])))
+    assert true_rank > old
+    assert s.stage("codes")["max_rank"] == s.max_rank() == true_rank
+    assert s.stage("codes")["target_psnr_db"] == 60.0
+
+
 def test_wrong_shape_is_named(store_copy):
     meta_p = store_copy / "impostor" / "p0" / "zarr.json"
     meta = json.loads(meta_p.read_text())
@@ -211,3 +227,19 @@ def test_build_with_an_unreachable_scheduler_is_a_clear_error(store_copy):
 
     with pytest.raises(InputError, match="127.0.0.1:9"):
         build(str(store_copy), force=True, scheduler="tcp://127.0.0.1:9")
+
+
+def test_reflectance_images_do_not_depend_on_the_lamps_intensity(tiny_store, tmp_path):
+    """A reflectance image is radiance per unit light intensity: a rig whose lamps are coloured
+    and brighter acquires the same images as the white rig (the renderer applies the new
+    lights' intensities, so the lamps' must not be baked in)."""
+    from dataclasses import replace
+
+    white = SrfStore.open(tiny_store)
+    rig = replace(white.rig, light_rgb=np.broadcast_to([2.0, 1.0, 0.5], white.rig.light_rgb.shape).copy())
+    acquire(tmp_path / "lamps.srf", scene="doll", preset="tiny", rig=rig, keep_raw=True)
+    lamps = SrfStore.open(tmp_path / "lamps.srf")
+    assert np.allclose(lamps.rig.light_rgb[..., 0], 2.0)
+    for v in (0, white.n_views // 2):
+        a, b = white.images(v).astype(np.float32), lamps.images(v).astype(np.float32)
+        assert a.max() > 0 and np.array_equal(a, b), v

@@ -26,6 +26,23 @@ from srf.store import SrfStore, commit, partial_path, remove
 ProgressFn = Callable[[int, int], None]
 
 
+#: The codec targets a store may ask for (dB, the codec's PSNR): below, the codes are useless;
+#: above, int8 codes fall short of the target (from about 55 dB at 30 lights).
+CODEC_PSNR_RANGE = (20.0, 60.0)
+
+
+def check_codec_psnr(db) -> float:
+    """A codec PSNR target (dB) checked against :data:`CODEC_PSNR_RANGE`; StoreError otherwise."""
+    lo, hi = CODEC_PSNR_RANGE
+    try:
+        x = float(db)
+    except (TypeError, ValueError):
+        raise StoreError(f"codec PSNR target must be a number of dB, got {db!r}") from None
+    if not (lo <= x <= hi):
+        raise StoreError(f"codec PSNR target must be in [{lo:g}, {hi:g}] dB, got {db!r}")
+    return x
+
+
 @dataclass(frozen=True)
 class AcquireSettings:
     """What an acquisition does beyond the rig; stored in the store's ``settings`` attribute."""
@@ -40,10 +57,12 @@ class AcquireSettings:
     keep_raw: bool = False
 
     @staticmethod
-    def from_preset(p: Preset, keep_raw: bool = False) -> "AcquireSettings":
+    def from_preset(p: Preset, keep_raw: bool = False,
+                    codec_psnr_db: float | None = None) -> "AcquireSettings":
+        extra = {} if codec_psnr_db is None else {"target_psnr_db": check_codec_psnr(codec_psnr_db)}
         return AcquireSettings(spp=p.spp, hull_resolution=p.hull_resolution,
                                surfel_spacing_px=p.surfel_spacing_px, tile=p.tile,
-                               keep_raw=keep_raw)
+                               keep_raw=keep_raw, **extra)
 
     def as_attrs(self) -> dict:
         return {"spp": self.spp, "hull_resolution": self.hull_resolution,
@@ -76,10 +95,13 @@ def acquire(
     progress: ProgressFn | None = None,
     max_views: int | None = None,
     encode: bool = True,
+    codec_psnr_db: float | None = None,
 ) -> AcquireResult:
     """Acquire ``scene`` with ``rig`` (or the preset's rig) into the store ``out``.
 
     ``encode=False`` (needs ``keep_raw``) leaves compression to ``srf build``.
+    ``codec_psnr_db``: the codec's PSNR target (default 40.5 dB; higher keeps more detail and
+    costs more bytes, see docs/store.md).
 
     ``max_views`` stops after rendering that many views (leaving a resumable partial store);
     tests use it to simulate an interruption.
@@ -92,7 +114,8 @@ def acquire(
         if p is None:
             raise StoreError("acquire needs a preset or a rig")
         rig = p.rig()
-    settings = AcquireSettings.from_preset(p or PRESETS["demo"], keep_raw=keep_raw)
+    settings = AcquireSettings.from_preset(p or PRESETS["demo"], keep_raw=keep_raw,
+                                           codec_psnr_db=codec_psnr_db)
     if rig.height % settings.tile or rig.width % settings.tile:
         raise StoreError(f"image size {rig.width}x{rig.height} must be a multiple of {settings.tile}")
     the_scene = builtin_scene(scene)  # SceneError for unknown names, before touching the disk
@@ -142,7 +165,9 @@ def acquire(
         if max_views is not None and rendered >= max_views:
             break
         cam = rig.camera(int(v))
-        lights = DirectionalLights(rig.light_dir[v], rig.light_rgb[v])
+        # a reflectance image is the radiance per unit light intensity (docs/rig.md): the rig's
+        # light_rgb describes the scanner's lamps, the renderer applies the new lights' own
+        lights = DirectionalLights(rig.light_dir[v], np.ones_like(rig.light_rgb[v]))
         img = stage.render(cam, lights)
         rays += int(img.stats.get("primary_rays", 0)) + int(img.stats.get("shadow_rays", 0))
         # the codes are made from the float16 raw a store keeps, so `srf build` reproduces them

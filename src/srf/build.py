@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from srf import codec
+from srf.acquire import check_codec_psnr
 from srf.errors import StoreError
 from srf.store import SrfStore
 
@@ -33,16 +34,27 @@ class BuildResult:
 def build(path: str, force: bool = False, progress: ProgressFn | None = None,
           evaluate: bool = True, spacing_px: float | None = None,
           hull_resolution: int | None = None, max_views: int | None = None,
-          scheduler: str | None = None, workers: int | None = None) -> BuildResult:
+          scheduler: str | None = None, workers: int | None = None,
+          codec_psnr_db: float | None = None) -> BuildResult:
     """Run the missing build stages of the store at ``path`` (all of them with ``force``).
 
     ``spacing_px`` (surfel spacing in acquisition pixels) and ``hull_resolution`` override the
     store's settings; giving either rebuilds the impostor. ``max_views`` stops the codes stage
     after coding that many views (tests use it to simulate an interruption). ``scheduler`` /
     ``workers``: compress the views on a Dask cluster (srf.cluster; each worker reads its views
-    from the store, this process writes the codes).
+    from the store, this process writes the codes). ``codec_psnr_db``: re-encode every view at
+    this codec target (the store must keep its raw images).
     """
     store = SrfStore.open(path, mode="r+", require=("acquire",))
+    if codec_psnr_db is not None:
+        target = check_codec_psnr(codec_psnr_db)
+        if not store.has("images"):
+            raise StoreError(f"{path}: no raw images to re-encode from (acquire with --keep-raw)")
+        s = store.settings
+        s["target_psnr_db"] = target
+        store.group.attrs["settings"] = s
+        store.clear_stage("codes")
+        store.group.attrs["codes_done"] = []
     if spacing_px is not None or hull_resolution is not None:
         if spacing_px is not None and not (0.05 <= spacing_px <= 20):
             raise StoreError(f"surfel spacing must be in [0.05, 20] pixels, got {spacing_px}")
@@ -66,6 +78,8 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         if not store.has("images"):
             raise StoreError(f"{path}: no codes and no raw images to make them from")
         t0 = time.perf_counter()
+        # a new encode invalidates what the old record says of the codes (its max_rank above all)
+        store.clear_stage("codes")
         cg_done = store.group.attrs.get("codes_done", [])
         done = set(int(v) for v in cg_done) if not force else set()
         V = store.n_views

@@ -85,6 +85,7 @@ def acquire(
     rig: Optional[Path] = typer.Option(None, "--rig", help="Rig JSON replacing the preset's rig (see docs/rig.md)."),
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Also store the raw float16 images."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store or partial acquisition."),
+    codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help="Codec PSNR target in dB (default 40.5; higher: more detail, more bytes)."),
 ):
     """Render a builtin scene in the virtual light stage into a new SRF store (resumable)."""
     from srf.acquire import acquire as run
@@ -98,7 +99,7 @@ def acquire(
             prog.update(f"acquire {scene}/{preset}", done, total)
 
         res = run(output, scene=scene, preset=preset, rig=the_rig, keep_raw=keep_raw,
-                  overwrite=overwrite, progress=cb)
+                  overwrite=overwrite, progress=cb, codec_psnr_db=codec_psnr)
     rate = ""
     if res.seconds > 0 and res.rays:
         rate = f", {res.rays / res.seconds / 1e6:.1f} Mrays/s"
@@ -116,6 +117,7 @@ def build(
     hull_resolution: Optional[int] = typer.Option(None, "--hull-resolution", help="Voxels along the longest side of the carving grid."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address: compress views on that cluster."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Compress views on a local Dask cluster of N processes."),
+    codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help="Re-encode every view at this codec PSNR target in dB (needs the raw images)."),
 ):
     """Build the impostor (visual hull surfels with visibility) and the codes of a store."""
     from srf.build import build as run
@@ -128,7 +130,8 @@ def build(
         cb = prog.update
 
         res = run(store, force=force, progress=cb, evaluate=not no_eval, spacing_px=spacing_px,
-                  hull_resolution=hull_resolution, scheduler=scheduler, workers=workers)
+                  hull_resolution=hull_resolution, scheduler=scheduler, workers=workers,
+                  codec_psnr_db=codec_psnr)
     if res.stages_run:
         out.print("built " + ", ".join(f"{s} ({res.seconds[s]:.1f} s)" for s in res.stages_run),
                   highlight=False)

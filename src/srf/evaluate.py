@@ -5,7 +5,10 @@ must hold a builtin scene (``attrs["scene"]["name"]``), so the virtual light sta
 ground truth of any camera and lights. Cases, on the store's rig:
 
 - ``captured``: an acquisition camera under an acquisition light (a frontal-ish, well-lit pair).
-  Reproduces captured data, so it checks that every stage is registered exactly;
+  Reproduces captured data, so it checks that every stage is registered exactly; its record
+  splits the error: the acquisition image decoded from the codes against the truth
+  (``codes_vs_truth``, the codec's loss) and the render against that decoded image
+  (``render_vs_codes``, the renderer's registration);
 - ``novel_view``: a camera midway between acquisition cameras (turntable azimuth midway between
   two steps, elevation midway between two camera arcs, same distance and field of view) under
   the captured case's acquisition light;
@@ -441,6 +444,9 @@ def run_static_suite(store_path, size: tuple[int, int] | None = None, cases=None
             "timing": {"gt_s": gt_s, "render_s": render_s, "warmup_s": warmup_s if i == 0 else 0.0},
             "gt_stats": gt_stats, "stats": _num_dict(frame.stats),
         })
+        split = _codec_split(store, case, ref_img, frame.rgb, mask, k)
+        if split is not None:
+            rec.update(split)
         if case.name == "env_paths":
             mp, ms = _mean_radiance(ref_img, mask), _mean_radiance(frame.rgb, mask)
             rec["mean_radiance_project"] = _num(mp)
@@ -459,6 +465,29 @@ def run_static_suite(store_path, size: tuple[int, int] | None = None, cases=None
     if progress:
         progress("done", len(todo), len(todo))
     return records
+
+
+def _codec_split(store, case: Case, ref, test, mask, k) -> dict | None:
+    """For a case that is one acquisition image (an acquisition camera at the acquisition size
+    under one acquisition light): that image decoded straight from the store's codes, scored
+    against the ground truth (``codes_vs_truth``: what the codec alone loses) and as the reference
+    for the render (``render_vs_codes``: what camera selection, look-up, shading and splatting
+    lose, i.e. how exactly the stages are registered). Same protocol and k as the case. None for
+    any other case."""
+    from srf.codec import relight_view
+    from srf.metrics import compare
+
+    cam, v = case.cam.camera, case.cam.view
+    info = case.light_info
+    if (v is None or len(info) != 1 or "acquisition_light" not in info[0]
+            or (cam.width, cam.height) != (store.width, store.height)):
+        return None
+    j = int(info[0]["acquisition_light"])
+    w = np.zeros((store.n_lights, 3), np.float32)
+    w[j] = store.rig.light_rgb[v, j]
+    decoded = relight_view(store.code(v), w)
+    return {"codes_vs_truth": compare(ref, decoded, mask, k=k).as_dict(),
+            "render_vs_codes": compare(decoded, test, mask, k=k).as_dict()}
 
 
 def _per_material(ref, test, mask, material, k, scene) -> dict:
@@ -566,4 +595,8 @@ def format_table(records: list[dict]) -> str:
             extra = f"  (mean radiance {100 * r['mean_radiance_rel_diff']:.2f} %)"
         lines.append(f"{r['case']:<14} {r['psnr_db']:>8.2f} {r['ssim']:>7.4f} {r['flip']:>7.4f}"
                      f"  {met}{extra}")
+    for r in records:
+        if "codes_vs_truth" in r:
+            lines.append(f"{r['case']}: codes alone {r['codes_vs_truth']['psnr_db']:.2f} dB vs truth; "
+                         f"render vs its codes {r['render_vs_codes']['psnr_db']:.2f} dB (registration)")
     return "\n".join(lines)
