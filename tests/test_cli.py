@@ -67,6 +67,16 @@ def test_build_reencodes_at_a_new_codec_target(store_copy):
     assert s.stage("codes")["max_rank"] == int(np.max(np.asarray(s.group["codes"]["rank"][:])))
 
 
+def test_acquire_at_a_codec_target(tmp_path):
+    from srf.store import SrfStore
+
+    res = run("acquire", "--preset", "tiny", "-o", tmp_path / "a.srf", "--codec-psnr", 46)
+    assert res.exit_code == 0, res.output
+    s = SrfStore.open(tmp_path / "a.srf")
+    assert s.settings["target_psnr_db"] == 46.0 and s.stage("codes")["target_psnr_db"] == 46.0
+    assert s.codec_stats()["codec_psnr_min_db"] >= 45.9
+
+
 def test_codec_target_bad_input(store_copy, tmp_path):
     for bad in ("99", "-3", "nan"):
         assert_user_error(run("build", store_copy, "--codec-psnr", bad), "codec PSNR target")

@@ -78,6 +78,13 @@ def test_report_json(tiny_records, tmp_path):
     assert doc["records"][0]["ssim"] == 1.0 and doc["records"][0]["arr"] == [0, 1, 2]
     assert "captured" in format_table(recs)
     assert "MISSED" in format_table([dict(recs[0], meets_targets=False)])
+    cap = recs[0]
+    assert f"render vs codes {cap['render_vs_codes']['psnr_db']:.2f} dB" in format_table(recs)
+    assert doc_has_split(json.loads(path.read_text())["records"][0])
+
+
+def doc_has_split(rec: dict) -> bool:
+    return all(isinstance(rec[k]["psnr_db"], float) for k in ("codes_vs_truth", "render_vs_codes"))
 
 
 def test_summary_and_targets():

@@ -597,6 +597,6 @@ def format_table(records: list[dict]) -> str:
                      f"  {met}{extra}")
     for r in records:
         if "codes_vs_truth" in r:
-            lines.append(f"{r['case']}: codes alone {r['codes_vs_truth']['psnr_db']:.2f} dB vs truth; "
-                         f"render vs its codes {r['render_vs_codes']['psnr_db']:.2f} dB (registration)")
+            lines.append(f"{r['case']}: codes alone {r['codes_vs_truth']['psnr_db']:.2f} dB; "
+                         f"render vs codes {r['render_vs_codes']['psnr_db']:.2f} dB (registration)")
     return "\n".join(lines)
