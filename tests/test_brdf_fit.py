@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from srf import brdf_fit as bf
+from srf._kernels import brdf_fit as kb
 from srf.errors import InputError
 
 
@@ -161,7 +162,7 @@ def test_box_lsq2_is_the_exact_box_minimum():
     r = rng.normal(size=(m, 2))
     yy = rng.uniform(0, 1, m)
     ub1, ub2 = 1.0, 0.5
-    x1, x2, J = bf._box_lsq2(A[:, 0, 0], A[:, 0, 1], A[:, 1, 1], r[:, 0], r[:, 1], yy, ub1, ub2)
+    x1, x2, J = kb.box_lsq2_ref(A[:, 0, 0], A[:, 0, 1], A[:, 1, 1], r[:, 0], r[:, 1], yy, ub1, ub2)
     assert np.all((x1 >= 0) & (x1 <= ub1) & (x2 >= 0) & (x2 <= ub2))
     g1, g2 = np.meshgrid(np.linspace(0, ub1, 151), np.linspace(0, ub2, 151), indexing="ij")
     grid = (yy[:, None, None] - 2 * (r[:, 0, None, None] * g1 + r[:, 1, None, None] * g2)
@@ -365,7 +366,7 @@ def test_gathered_samples_are_the_decoded_pixels(tiny_fit):
 def _diffuse_psnr(store, fit, classes=("wood", "fabric")):
     """PSNR of the fit's splatted re-renders of every captured (view, light) against the raw
     images, over fully covered pixels of the given material classes (peak: 99.5th percentile)."""
-    from srf import splat
+    from srf.render import splat
 
     names, cls = bf.surfel_material_classes(store)
     rig = store.rig

@@ -165,7 +165,7 @@ def test_rig_export_round_trip(tmp_path):
 def test_render_png_and_exr(tiny_store, tmp_path):
     from PIL import Image
 
-    from srf.viz import read_exr
+    from srf.files import read_exr
 
     png = tmp_path / "a.png"
     res = run("render", tiny_store, "-o", png, "--camera", "orbit:az=40,el=20", "--size", "48x32",
@@ -223,7 +223,7 @@ def test_render_env_not_hdr_or_not_2_to_1(tiny_store, tmp_path):
     png = tmp_path / "fake.exr"
     Image.fromarray(np.zeros((8, 16, 3), np.uint8)).save(png, format="PNG")
     assert_user_error(run("render", tiny_store, "-o", tmp_path / "x.png", "--env", png), "fake.exr")
-    from srf.viz import write_exr
+    from srf.files import write_exr
 
     sq = tmp_path / "square.exr"
     write_exr(sq, np.ones((16, 16, 3), np.float32))

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import zarr
 
-from srf import shading, shardio
+from srf import shardio
+from srf.render import source as rsource
 from srf.errors import StoreError
 from srf.store import SrfStore
 
@@ -43,7 +44,7 @@ def test_every_chunk_equals_zarr(tiny_store, name):
 
 def test_source_direct_equals_zarr(tiny_store):
     st = SrfStore.open(tiny_store, require=("codes",))
-    direct, via_zarr = shading.CodeChunkSource(st), shading.CodeChunkSource(st, direct=False)
+    direct, via_zarr = rsource.CodeChunkSource(st), rsource.CodeChunkSource(st, direct=False)
     assert direct.direct and not via_zarr.direct
     g = direct.geometry
     rng = np.random.default_rng(3)
@@ -59,7 +60,7 @@ def test_source_direct_equals_zarr(tiny_store):
 
 def test_reused_buffers_are_overwritten_not_shared(tiny_store):
     st = SrfStore.open(tiny_store, require=("codes",))
-    src = shading.CodeChunkSource(st)
+    src = rsource.CodeChunkSource(st)
     g = src.geometry
     m = st.masks().reshape(g.n_views, g.nty, g.tile, g.ntx, g.tile).max(axis=(2, 4)).reshape(-1)
     obj = np.flatnonzero(m > 0)
@@ -89,7 +90,7 @@ def _shard_of_first_written_inner_chunk(store: Path, name: str):
 
 def _read_all(store: Path):
     st = SrfStore.open(store, require=("codes",))
-    src = shading.CodeChunkSource(st)
+    src = rsource.CodeChunkSource(st)
     assert src.direct
     src.read_many(np.arange(src.geometry.n_chunks))
 
@@ -122,7 +123,7 @@ def test_truncated_shard_is_a_store_error(store_copy):
 def test_other_layouts_fall_back_to_zarr(store_copy):
     # an array written with another codec (gzip) is not read directly; the source uses zarr
     st = SrfStore.open(store_copy, require=("codes",))
-    before = shading.CodeChunkSource(st, direct=False).read_many(np.arange(5))
+    before = rsource.CodeChunkSource(st, direct=False).read_many(np.arange(5))
     z = zarr.open_array(str(store_copy / "codes" / "wide"), mode="r")
     data = np.asarray(z[...])
     meta = json.loads((store_copy / "codes" / "wide" / "zarr.json").read_text())
@@ -134,7 +135,7 @@ def test_other_layouts_fall_back_to_zarr(store_copy):
                        compressors=zarr.codecs.GzipCodec())
     a[...] = data
     assert shardio.ChunkReader.open(store_copy / "codes" / "wide") is None
-    src = shading.CodeChunkSource(SrfStore.open(store_copy, require=("codes",)))
+    src = rsource.CodeChunkSource(SrfStore.open(store_copy, require=("codes",)))
     assert not src.direct
     after = src.read_many(np.arange(5))
     np.testing.assert_array_equal(after.wide, before.wide)
@@ -172,4 +173,4 @@ def test_max_rank_is_recorded_and_recomputed(store_copy):
     w.set_stage("codes", info)
     again = SrfStore.open(store_copy, require=("codes",))
     assert "max_rank" not in again.stage("codes") and again.max_rank() == want
-    assert shading.CodeChunkSource(again).geometry.k_eff == want
+    assert rsource.CodeChunkSource(again).geometry.k_eff == want

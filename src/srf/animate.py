@@ -318,7 +318,7 @@ class Animation:
         return Camera.look_at(k["eye"](t), k["target"](t), c.up, k["fov"](t), W, H)
 
     def lights(self, t: float) -> list:
-        from srf.lights import DirectionalLight, PointLight
+        from srf.render.lights import DirectionalLight, PointLight
 
         out = []
         for spec, where, rgb, inten in self._lights:
@@ -332,7 +332,7 @@ class Animation:
         return out
 
     def environment(self, t: float):
-        from srf.lights import EnvironmentMap
+        from srf.render.envmap import EnvironmentMap
 
         if self._env is None:
             return None
@@ -403,7 +403,7 @@ def _ldr(anim: Animation, rgb, alpha, exposure_ev: float) -> np.ndarray:
 
 def write_frame(anim: Animation, out_dir: Path, frame: int, exposure_ev: float) -> float:
     """Render and write one frame (each file atomically); returns the render milliseconds."""
-    from srf.viz import write_exr, write_png
+    from srf.files import write_exr, write_png
 
     f, _ = render_frame(anim, frame)
     paths = frame_paths(out_dir, frame, anim.scene.output.formats)
@@ -484,7 +484,7 @@ def _write_manifest(anim: Animation, out_dir: Path, exposure_ev: float) -> None:
     doc = {"digest": anim.digest, "scene_file": str(anim.path), "store": anim.store_path,
            "frames": [anim.frames.start, anim.frames.stop], "fps": anim.scene.output.fps,
            "exposure_ev": exposure_ev, "scene": anim.scene.model_dump(mode="json")}
-    from srf.viz import write_text
+    from srf.files import write_text
 
     write_text(out_dir / MANIFEST, json.dumps(doc, indent=2) + "\n")
 
@@ -603,7 +603,7 @@ def encode_video(anim: Animation, out_dir: Path) -> Path:
 
 def write_contact_sheet(anim: Animation, out_dir: Path, count: int = 8, cols: int = 4, gap: int = 4) -> Path:
     """A grid of ``count`` frames spread over the animation (PNG)."""
-    from srf.viz import write_png
+    from srf.files import write_png
 
     idx = [anim.frames[int(round(k))] for k in np.linspace(0, len(anim.frames) - 1, min(count, len(anim.frames)))]
     imgs = [_read_png(frame_paths(out_dir, i, ["png"])["png"]).astype(np.float32) / 255.0 for i in idx]

@@ -78,7 +78,7 @@ def _rss_mb() -> float:
 
 
 def _lights(center, radius):
-    from srf.lights import PointLight
+    from srf.render.lights import PointLight
 
     out = []
     for i in range(LIGHTS):
@@ -115,8 +115,9 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
     frames >= 1 frames of the orbit; size (W, H); cache_mb the cold runs' budget; views: blend
     over these acquisition views only (the scaling table). ``progress(what, done, total)``.
     """
-    from srf import shading, warps
+    from srf import warps
     from srf.render import Renderer, RenderOptions
+    from srf.render.source import CodeChunkSource
     from srf.rig import Camera
     from srf.store import SrfStore
 
@@ -131,7 +132,7 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
     warp = warps.parse_warp(WARP)
     fps = 24.0
 
-    geom = shading.CodeChunkSource(store).geometry
+    geom = CodeChunkSource(store).geometry
     # the code arrays as read (int8 coefficients and bases, ...), before any compression on disk
     codes_mb = geom.n_chunks * geom.chunk_bytes / 2**20
 

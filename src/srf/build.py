@@ -160,7 +160,7 @@ def _encode_stored_view(path: str, v: int, tile: int, k_max: int, target_psnr_db
 def evaluate_impostor(store: SrfStore, surfels) -> dict:
     """Hull error and visibility agreement against the builtin scene's true mesh."""
     from srf.capture.scenes import builtin_scene
-    from srf.impostor.evaluate import hull_error, visibility_agreement
+    from srf.eval.impostor import hull_error, visibility_agreement
 
     t0 = time.perf_counter()
     scene = builtin_scene(store.attrs["scene"]["name"])

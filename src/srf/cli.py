@@ -175,7 +175,8 @@ def sheet(
 ):
     """Write a tone-mapped contact sheet of reflectance images (decoded) and masks."""
     from srf.store import SrfStore
-    from srf.viz import contact_sheet, write_png
+    from srf.files import write_png
+    from srf.viz import contact_sheet
 
     s = SrfStore.open(store, require=("acquire", "codes"))
     img = contact_sheet(s, views=views, lights=min(lights, s.n_lights))
@@ -225,11 +226,13 @@ def render(
 ):
     """Render a stored reflectance field from a new viewpoint under new light, optionally deformed."""
     from srf.errors import InputError
-    from srf.lights import EnvironmentMap, parse_light
+    from srf.render.envmap import EnvironmentMap
+    from srf.render.lights import parse_light
     from srf.render import Renderer, RenderOptions
     from srf.rig import camera_from_spec
     from srf.store import SrfStore
-    from srf.viz import auto_exposure, tonemap, write_exr, write_png
+    from srf.files import write_exr, write_png
+    from srf.viz import auto_exposure, tonemap
 
     suffix = output.suffix.lower()
     if suffix not in (".exr", ".png"):
@@ -305,7 +308,7 @@ def eval_cmd(
     from srf.errors import InputError
 
     if suite == "static":
-        from srf.evaluate import format_table, run_static_suite, write_report
+        from srf.eval.static import format_table, run_static_suite, write_report
 
         if len(stores) != 1:
             raise InputError(f"the static suite takes one store, got {len(stores)}")
@@ -316,7 +319,7 @@ def eval_cmd(
             write_report(recs, json_out)
         out.print(format_table(recs), highlight=False)
     elif suite == "deform":
-        from srf import evaluate_deform as ed
+        from srf.eval import deform as ed
 
         with _LazyProgress() as prog:
             recs = ed.run_deform_suite(stores, size=_parse_size(size), warps=cases or None,
@@ -392,7 +395,7 @@ def bench(
         res = run_bench(path, frames=frames, size=_parse_size(size), cache_mb=cache_mb, views=sub,
                         cold=cold, progress=prog.update)
     if json_out is not None:
-        from srf.viz import write_text
+        from srf.files import write_text
 
         write_text(json_out, _json.dumps(res, indent=2) + "\n")
     out.print(format_report(res), highlight=False)

@@ -1,6 +1,6 @@
 """Direct reads of a local store's zarr v3 chunks: the shard index, a byte range, zstd, crc32c.
 
-The renderer's chunk source (``srf.shading.CodeChunkSource``) reads a frame's code chunks one
+The renderer's chunk source (``srf.render.source.CodeChunkSource``) reads a frame's code chunks one
 store chunk (pixel tile) at a time. Through zarr's array API each inner chunk of a shard costs
 about a millisecond of bookkeeping (selection, event loop, codec pipeline), many times the
 0.1-0.2 ms that decompressing it takes; a cold doll-preset frame spent 13 of its 14 seconds

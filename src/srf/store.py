@@ -49,13 +49,13 @@ IMPOSTOR_ARRAYS = ("p0", "u0", "v0", "r0", "vis", "hull_vertices", "hull_faces")
 CODE_STATS = ("psnr_db", "raw_bytes", "code_bytes")
 
 
-def _is_url(path: str | os.PathLike) -> bool:
+def is_url(path: str | os.PathLike) -> bool:
     return "://" in str(path)
 
 
 def dir_bytes(path: str | os.PathLike) -> int:
     """Total size in bytes of the files below ``path`` (0 for URLs)."""
-    if _is_url(path):
+    if is_url(path):
         return 0
     total = 0
     for root, _dirs, files in os.walk(path):
@@ -135,7 +135,7 @@ class SrfStore:
              require: tuple[str, ...] = ("acquire",)) -> "SrfStore":
         """Open and validate a store. ``require`` names the stages that must be complete."""
         spath = str(path)
-        if not _is_url(spath):
+        if not is_url(spath):
             p = Path(spath)
             if not p.exists():
                 raise StoreError(f"{spath}: no such store")
@@ -406,7 +406,7 @@ class SrfStore:
             return 0
         from srf import shardio
 
-        r = None if _is_url(self.path) else shardio.ChunkReader.open(Path(self.path) / "codes" / "rank",
+        r = None if is_url(self.path) else shardio.ChunkReader.open(Path(self.path) / "codes" / "rank",
                                                                      label="codes/rank")
         if r is not None:
             m = shardio.array_max(r)

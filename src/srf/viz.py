@@ -1,8 +1,10 @@
-"""Tone mapping and picture output (contact sheets of a store's reflectance images)."""
+"""Pictures: tone mapping, contact sheets of a store's reflectance images, and the colours of
+the renderer's visualizations (blending fields, splat anisotropy; paper Figs. 15 and 16).
+
+Image files are written by :mod:`srf.files`."""
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 
@@ -33,41 +35,6 @@ def to_ldr(hdr: np.ndarray, k: float = 1.0) -> np.ndarray:
 
 def to_uint8(ldr: np.ndarray) -> np.ndarray:
     return np.clip(np.round(ldr * 255.0), 0, 255).astype(np.uint8)
-
-
-def write_text(path: str | Path, text: str) -> Path:
-    """Write a text file (a report, a manifest) atomically: a temporary sibling, then a rename;
-    the folder is created. InputError with one line when it cannot be written."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(text)
-        tmp.replace(path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"cannot write {path}: {e.strerror or e}") from None
-    return path
-
-
-def write_png(path: str | Path, ldr: np.ndarray, alpha: np.ndarray | None = None) -> None:
-    """Write an LDR image (H, W, 3) in [0, 1] (optionally with alpha (H, W)) as 8-bit PNG.
-
-    Written to a temporary sibling and renamed, so a failed write leaves no valid-looking file.
-    """
-    from PIL import Image
-
-    path = Path(path)
-    img = to_uint8(ldr)
-    if alpha is not None:
-        img = np.concatenate([img, to_uint8(alpha)[..., None]], axis=-1)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        Image.fromarray(img).save(tmp, format="PNG")
-        tmp.replace(path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"cannot write {path}: {e.strerror or e}") from None
 
 
 def contact_sheet(store, views: int = 4, lights: int = 6, gap: int = 2) -> np.ndarray:
@@ -128,37 +95,48 @@ def tonemap(hdr: np.ndarray, exposure_ev: float = 0.0, curve: str = "clip") -> n
     return srgb_encode(x).astype(np.float32)
 
 
-def write_exr(path: str | Path, rgb: np.ndarray, alpha: np.ndarray | None = None,
-              depth: np.ndarray | None = None) -> None:
-    """Write linear HDR (H, W, 3) (+ alpha, + depth as channel Z) as a float32 ZIP EXR.
-
-    Written to a temporary sibling and renamed, so a failed write leaves no valid-looking file.
-    """
-    import OpenEXR
-
-    path = Path(path)
-    rgb = np.ascontiguousarray(rgb, np.float32)
-    channels: dict[str, np.ndarray] = {}
-    if alpha is not None:
-        channels["RGBA"] = np.ascontiguousarray(np.concatenate([rgb, alpha[..., None]], -1), np.float32)
-    else:
-        channels["RGB"] = rgb
-    if depth is not None:
-        channels["Z"] = np.ascontiguousarray(np.where(np.isfinite(depth), depth, 0.0), np.float32)
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with OpenEXR.File(header, channels) as f:
-            f.write(str(tmp))
-        tmp.replace(path)
-    except Exception as e:
-        tmp.unlink(missing_ok=True)
-        raise InputError(f"cannot write {path}: {e}") from None
+# --------------------------------------------------------------------------------------------
+# Visualizations
+# --------------------------------------------------------------------------------------------
 
 
-def read_exr(path: str | Path) -> dict[str, np.ndarray]:
-    """Channels of an EXR file by name (e.g. 'RGBA' (H, W, 4), 'Z' (H, W)), float32."""
-    import OpenEXR
+def palette(n: int, seed: int = 0) -> np.ndarray:
+    """n random, well-saturated colors (n, 3) f32 in [0, 1]: random hues, saturation 0.6-1."""
+    rng = np.random.default_rng(seed)
+    h = rng.random(n)
+    s = rng.uniform(0.6, 1.0, n)
+    # HSV -> RGB with value 1
+    k = (np.array([5.0, 3.0, 1.0])[None, :] + 6.0 * h[:, None]) % 6.0
+    rgb = 1.0 - s[:, None] * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+    return rgb.astype(np.float32)
 
-    with OpenEXR.File(str(path)) as f:
-        return {k: np.asarray(v.pixels, np.float32) for k, v in f.channels().items()}
+
+def blend_colors(idx: np.ndarray, w: np.ndarray, colors: np.ndarray) -> np.ndarray:
+    """sum_k w[n, k] colors[idx[n, k]] over valid (idx >= 0) entries: (n, 3) f32."""
+    valid = idx >= 0
+    c = colors[np.where(valid, idx, 0)] * np.where(valid, w, 0.0)[..., None]
+    return c.sum(axis=1).astype(np.float32)
+
+
+#: Anisotropy color ramp over log2(ratio): 1:1 blue, 1:2 green, 1:4 and above red.
+_ANISO_RAMP = np.array([[0.1, 0.25, 1.0], [0.1, 0.85, 0.2], [1.0, 0.1, 0.1]], np.float32)
+
+
+def anisotropy_ratio(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Ratio (n,) >= 1 of the principal axes of splats spanned by tangent axes u, v (n, 3):
+    the singular values of [u v], from the eigenvalues of its 2 x 2 Gram matrix."""
+    u = np.asarray(u, np.float64)
+    v = np.asarray(v, np.float64)
+    a, b, c = (u * u).sum(1), (u * v).sum(1), (v * v).sum(1)
+    m, d = 0.5 * (a + c), np.sqrt(np.maximum(0.25 * (a - c) ** 2 + b * b, 0.0))
+    lo = np.maximum(m - d, 0.0)
+    return np.sqrt((m + d) / np.maximum(lo, 1e-300))
+
+
+def anisotropy_colors(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(n, 3) f32 colors of the splats' anisotropy: blue 1:1, green 1:2, red 1:4 and above,
+    interpolated in log2 of the ratio."""
+    x = np.clip(np.log2(anisotropy_ratio(u, v)), 0.0, 2.0)
+    i = np.minimum(np.floor(x).astype(int), 1)
+    t = (x - i)[:, None].astype(np.float32)
+    return _ANISO_RAMP[i] * (1 - t) + _ANISO_RAMP[i + 1] * t

@@ -4,7 +4,7 @@ One pass over the surfels per stage, instead of a chain of NumPy temporaries:
 
 - ``cull_flags``: back-face and off-screen test of every surfel (``Renderer._active``);
   ``gather_rows``, ``gather_query``: the active surfels' rows, and the camera-weight queries.
-- ``rotation_view``: the look-up rotation L of each active surfel (DESIGN 9, ``srf.lookup``),
+- ``rotation_view``: the look-up rotation L of each active surfel (design §9, ``srf.render.lookup``),
   its view direction toward the eye and that direction mapped through L.
 - ``view_dirs``: the view directions alone, mapped through given maps (inverse Jacobians) or
   not at all.
@@ -52,7 +52,7 @@ from srf._kernels.ulr import (
 _BLOCK = 128
 # light source kinds of light_dense
 POINT, DIRECTIONAL = 0, 1
-# a mapped light direction with |l|^2 below this is "zero-length" (srf.ulr's test)
+# a mapped light direction with |l|^2 below this is "zero-length" (srf.render.ulr's test)
 ZERO_LL = 1e-24
 _INV_SQRT2 = 1.0 / np.sqrt(2.0)
 _DEG = 180.0 / np.pi
@@ -177,7 +177,7 @@ def gather_query_ref(p0, vis, a):
 
 @numba.njit(cache=True, inline="always")
 def _frame(ux, uy, uz, vx, vy, vz, M):
-    """The symmetric orthonormal frame of axes u, v (srf.lookup.frame_from_axes) into M (3, 3)
+    """The symmetric orthonormal frame of axes u, v (srf.render.lookup.frame_from_axes) into M (3, 3)
     (columns u_bar, v_bar, n), float64."""
     nx = uy * vz - uz * vy
     ny = uz * vx - ux * vz
@@ -238,7 +238,7 @@ def rotation_view(u0, v0, a, u, v, p, C):
 
     u0, v0 (N, 3) f4 rest tangent axes (acquisition space) of all surfels; a (n,) i8 the active
     ones; u, v, p (n, 3) f4 their deformed axes and positions (object space); C (3,) f8 the
-    eye. Returns L (n, 3, 3) f8 ``R0 M^T`` (srf.lookup.lookup_rotation: R0 the rest frame, M
+    eye. Returns L (n, 3, 3) f8 ``R0 M^T`` (srf.render.lookup.lookup_rotation: R0 the rest frame, M
     the deformed one), v_obj (n, 3) f8 unit directions toward the eye (object space) and
     v_acq (n, 3) f8 = L v_obj renormalized (acquisition space).
     """
@@ -276,8 +276,8 @@ def _map_unit_ref(L, x):
 
 
 def rotation_view_ref(u0, v0, a, u, v, p, C):
-    """NumPy twin of :func:`rotation_view` (srf.lookup.lookup_rotation and Renderer._map)."""
-    from srf.lookup import lookup_rotation
+    """NumPy twin of :func:`rotation_view` (srf.render.lookup.lookup_rotation and srf.render.lookup.map_directions)."""
+    from srf.render.lookup import lookup_rotation
 
     a = np.asarray(a)
     L = lookup_rotation(np.asarray(u0)[a], np.asarray(v0)[a], u, v)

@@ -1,4 +1,4 @@
-"""Numba kernels of deferred shading (``srf.shading``), each with a reference twin ``*_ref``.
+"""Numba kernels of deferred shading (``srf.render.execute``), each with a reference twin ``*_ref``.
 
 The twins are plain NumPy, except those of the two inherently sequential kernels (the LRU cache
 simulation and the batch planner), which are plain Python loops. The tests compare them.

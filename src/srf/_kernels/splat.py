@@ -1,4 +1,4 @@
-"""Kernels of EWA surface splatting (``srf.splat``), each with a plain-NumPy twin ``*_ref``.
+"""Kernels of EWA surface splatting (``srf.render.splat``), each with a plain-NumPy twin ``*_ref``.
 
 Three stages, all in the camera's pixel grid (pixel (i, j) has its center at (j + 0.5, i + 0.5)):
 

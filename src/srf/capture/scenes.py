@@ -35,6 +35,7 @@ from importlib import resources
 import numpy as np
 import trimesh
 
+from srf.capture import doll
 from srf.capture.materials import MATERIAL_CLASSES, Material, builtin_materials
 from srf.errors import InputError, SceneError
 
@@ -501,15 +502,12 @@ def _build_doll() -> Scene:
     # z levels as modelled (lifted by 0.05 below): base -0.80..-0.62, hem braid ~-0.575,
     # waist (gold belt) 0.0, shoulders ~0.27, head center 0.53 (top 0.70)
     base = _rounded_cylinder(0.40, -0.80, -0.62, 0.03, sections=96)
-    body = _profile_revolve(
-        np.array([-0.64, -0.55, -0.40, -0.22, -0.08, 0.0, 0.10, 0.19, 0.26, 0.31, 0.35, 0.44]),
-        np.array([0.335, 0.318, 0.265, 0.195, 0.14, 0.125, 0.138, 0.148, 0.138, 0.10, 0.055, 0.05]),
-        n=72, sections=96,
-    )
+    body = _profile_revolve(doll.BODY_Z, doll.BODY_R, n=72, sections=96)
     head = _sphere(0.17, (0.0, 0.0, 0.53), rings=36, sections=72)
     # arms hang from the shoulders, slightly forward (+X) and outward; left = +Y
-    arm_l = _capsule((0.0, 0.14, 0.25), (0.05, 0.255, -0.07), 0.052, 0.04)
-    arm_r = _capsule((0.0, -0.14, 0.25), (0.05, -0.255, -0.07), 0.052, 0.04)
+    # (the measurements and the skinning rig that lifts the arms: srf.capture.doll)
+    arm_l = _capsule(*doll.arm("left"), *doll.ARM_RADII)
+    arm_r = _capsule(*doll.arm("right"), *doll.ARM_RADII)
     gold = _cord(radius=0.162, z0=0.0, strand_radius=0.027, twists=6)
     # a gold circlet around the head (more specular pixels at 128 x 128)
     gold += _cord(radius=0.168, z0=0.6, strand_radius=0.02, twists=8)
@@ -519,8 +517,7 @@ def _build_doll() -> Scene:
     parts += [("braid_gold", "gold", p) for p in gold]
     parts += [("braid_brushed", "brushed", p) for p in brushed]
     # center the bounding box (z spans -0.80..0.70 as modelled)
-    lift = np.array([0.0, 0.0, 0.05])
-    parts = [(pn, mn, p.transformed(np.eye(3), lift)) for pn, mn, p in parts]
+    parts = [(pn, mn, p.transformed(np.eye(3), doll.LIFT)) for pn, mn, p in parts]
     return _assemble("doll", parts, mats)
 
 

@@ -1,0 +1,88 @@
+"""Output files written atomically, and EXR reading.
+
+Every writer renders into a temporary sibling ``NAME.tmp`` and renames it over ``NAME`` only
+when complete, so a failed or interrupted write never leaves a file that looks valid; a write
+that fails is an InputError with one line.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from srf.errors import InputError
+
+__all__ = ["atomic", "write_text", "write_png", "write_exr", "read_exr"]
+
+
+@contextmanager
+def atomic(path: str | Path, mkdir: bool = False):
+    """Yield a temporary sibling of ``path`` to write; rename it over ``path`` on success,
+    delete it on failure (an OSError, or any error of an image codec, becomes an InputError
+    naming the path). ``mkdir``: create the folder first."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        if mkdir:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        yield tmp
+        tmp.replace(path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"cannot write {path}: {e.strerror or e}") from None
+    except InputError:
+        tmp.unlink(missing_ok=True)
+        raise
+    except Exception as e:  # image codecs raise their own types on bad data
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"cannot write {path}: {e}") from None
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """Write a text file (a report, a manifest) atomically; the folder is created."""
+    with atomic(path, mkdir=True) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def write_png(path: str | Path, ldr: np.ndarray, alpha: np.ndarray | None = None) -> None:
+    """Write an LDR image (H, W, 3) in [0, 1] (optionally with alpha (H, W)) as 8-bit PNG."""
+    from PIL import Image
+
+    from srf.viz import to_uint8
+
+    img = to_uint8(ldr)
+    if alpha is not None:
+        img = np.concatenate([img, to_uint8(alpha)[..., None]], axis=-1)
+    with atomic(path) as tmp:
+        Image.fromarray(img).save(tmp, format="PNG")
+
+
+def write_exr(path: str | Path, rgb: np.ndarray, alpha: np.ndarray | None = None,
+              depth: np.ndarray | None = None) -> None:
+    """Write linear HDR (H, W, 3) (+ alpha (H, W), + depth (H, W) as channel Z, 0 where
+    infinite) as a float32 ZIP EXR."""
+    import OpenEXR
+
+    rgb = np.ascontiguousarray(rgb, np.float32)
+    channels: dict[str, np.ndarray] = {}
+    if alpha is not None:
+        channels["RGBA"] = np.ascontiguousarray(np.concatenate([rgb, alpha[..., None]], -1), np.float32)
+    else:
+        channels["RGB"] = rgb
+    if depth is not None:
+        channels["Z"] = np.ascontiguousarray(np.where(np.isfinite(depth), depth, 0.0), np.float32)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    with atomic(path) as tmp:
+        with OpenEXR.File(header, channels) as f:
+            f.write(str(tmp))
+
+
+def read_exr(path: str | Path) -> dict[str, np.ndarray]:
+    """Channels of an EXR file by name (e.g. 'RGBA' (H, W, 4), 'Z' (H, W)), float32."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        return {k: np.asarray(v.pixels, np.float32) for k, v in f.channels().items()}

@@ -1,0 +1,232 @@
+"""Shading operations (paper Table II, design §12): what a frame asks of the reflectance field.
+
+A shading operation is one reflectance look-up: (surfel, acquisition camera, acquisition
+light, pixel position (x, y) in that camera, RGB weight), the weight folding in
+``w_camera * w_light * A * I``. :class:`ShadingOps` holds them unmerged; :class:`MergedOps`
+holds them merged in code space (the operations of one (surfel, camera, x, y) that differ only
+in the light become one operation with several light entries: the codec is linear in the light
+weights). ``srf.render.execute`` runs either against the chunk cache.
+
+Builders: :func:`collect_ops` (queries with their camera and light blends, any light sets),
+:func:`merged_from_dense` (dense per-surfel light weights over one shared light set, straight
+to merged form), :func:`ops_from_dense` (the same as unmerged operations: the naive order's
+input) and :func:`ops_per_camera` (per-view light sets: light weights per selected camera).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from srf._kernels import shading as _k
+from srf.errors import InputError
+
+__all__ = ["ShadingOps", "MergedOps", "collect_ops", "merged_from_dense", "ops_from_dense",
+           "ops_per_camera"]
+
+
+@dataclass
+class ShadingOps:
+    """M shading operations (paper Table II), structure of arrays.
+
+    surfel (M,) i4, cam (M,) i4 acquisition camera (view), light (M,) i4 index into that view's
+    light set, x, y (M,) f4 continuous image position in camera cam, rgb (M, 3) f4 weight
+    (``w_c * w_l * A * I``). Arrays are converted to these dtypes on construction.
+    """
+
+    surfel: np.ndarray
+    cam: np.ndarray
+    light: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    rgb: np.ndarray
+
+    def __post_init__(self):
+        for name, dt in (("surfel", np.int32), ("cam", np.int32), ("light", np.int32),
+                         ("x", np.float32), ("y", np.float32), ("rgb", np.float32)):
+            setattr(self, name, np.ascontiguousarray(getattr(self, name), dt))
+        M = self.surfel.shape[0] if self.surfel.ndim == 1 else -1
+        for name in ("surfel", "cam", "light", "x", "y"):
+            if getattr(self, name).shape != (M,):
+                raise InputError(f"ShadingOps: {name} must be (M,), got {getattr(self, name).shape} (M = {M})")
+        if self.rgb.shape != (M, 3):
+            raise InputError(f"ShadingOps: rgb must be ({M}, 3), got {self.rgb.shape}")
+
+    def __len__(self) -> int:
+        return int(self.surfel.shape[0])
+
+    @classmethod
+    def empty(cls) -> "ShadingOps":
+        z = np.zeros(0)
+        return cls(z, z, z, z, z, np.zeros((0, 3)))
+
+    @classmethod
+    def concat(cls, parts: "list[ShadingOps]") -> "ShadingOps":
+        """The operations of several collections (e.g. of several new lights), in order."""
+        if not parts:
+            return cls.empty()
+        return cls(*(np.concatenate([getattr(p, n) for p in parts])
+                     for n in ("surfel", "cam", "light", "x", "y", "rgb")))
+
+    def take(self, idx) -> "ShadingOps":
+        """The operations at idx (an index array or a boolean mask)."""
+        return ShadingOps(self.surfel[idx], self.cam[idx], self.light[idx], self.x[idx], self.y[idx],
+                          self.rgb[idx])
+
+    def check(self, n_surfels: int, n_views: int, n_lights: int) -> None:
+        """Raise :class:`InputError` unless indices are in range and values finite."""
+        for name, hi in (("surfel", n_surfels), ("cam", n_views), ("light", n_lights)):
+            a = getattr(self, name)
+            if a.size and (int(a.min()) < 0 or int(a.max()) >= hi):
+                raise InputError(f"shading ops: {name} indices must lie in 0..{hi - 1}, "
+                                 f"got {int(a.min())}..{int(a.max())}")
+        for name in ("x", "y", "rgb"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise InputError(f"shading ops: {name} contains non-finite values")
+
+
+@dataclass
+class MergedOps:
+    """Operations already merged in code space (what :func:`execute` merges ShadingOps into):
+    G ops with surfel, cam (G,) i4 and x, y (G,) f4, and light entries ``ent_start[g] <= e <
+    ent_start[g + 1]`` (ent_start (G + 1,) i8): light ent_light (E,) i4, RGB weight ent_w (E, 3)
+    f4. ``len()`` is E, the number of (surfel, camera, light) look-ups they stand for."""
+
+    surfel: np.ndarray
+    cam: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    ent_start: np.ndarray
+    ent_light: np.ndarray
+    ent_w: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.ent_light.shape[0])
+
+    @property
+    def n_ops(self) -> int:
+        return int(self.surfel.shape[0])
+
+    def check(self, n_surfels: int, n_views: int, n_lights: int) -> None:
+        """Raise :class:`InputError` unless indices are in range, values finite and the entry
+        ranges consistent."""
+        G = self.n_ops
+        if self.ent_start.shape != (G + 1,) or int(self.ent_start[-1]) != len(self) or \
+                np.any(np.diff(self.ent_start) < 0):
+            raise InputError("merged ops: ent_start must be (G + 1,), non-decreasing, ending at E")
+        for name, a, hi in (("surfel", self.surfel, n_surfels), ("cam", self.cam, n_views),
+                            ("light", self.ent_light, n_lights)):
+            if a.size and (int(a.min()) < 0 or int(a.max()) >= hi):
+                raise InputError(f"merged ops: {name} indices must lie in 0..{hi - 1}")
+        for name in ("x", "y", "ent_w"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise InputError(f"merged ops: {name} contains non-finite values")
+
+
+def merged_from_dense(dense, cam, w, xy, impl: str = "numba") -> MergedOps:
+    """Merged operations of n surfels from their dense light weights (n, L, 3) (one light set
+    shared by all views) and camera blends cam, w (n, kc), xy (n, kc, 2): one op per surfel and
+    selected camera, its entries the surfel's lit lights (``ent_w = dense * w_camera``). The
+    same operations :func:`execute` would merge from the (surfel, camera, light) ShadingOps,
+    without making and sorting those."""
+    k = _k.dense_merged_ops_ref if impl == "ref" else _k.dense_merged_ops
+    args = (np.ascontiguousarray(dense, np.float32), np.ascontiguousarray(cam, np.int32),
+            np.ascontiguousarray(w, np.float32), np.ascontiguousarray(xy, np.float32))
+    return MergedOps(*k(*args))
+
+
+def collect_ops(surfel, cams, cam_w, xy, lights, light_w, rgb) -> ShadingOps:
+    """The shading operations of N queries (one surfel under one new light, in acquisition space).
+
+    surfel (N,) i4; cams (N, kc) i4 selected acquisition cameras (-1: none), cam_w (N, kc) f4
+    their weights, xy (N, kc, 2) f4 the surfel's projection in each (continuous image
+    coordinates); lights (N, kl) (one light set for all views) or (N, kc, kl) (per selected
+    camera) i4 acquisition lights (-1: none), light_w the same shape f4; rgb (N, 3) f4 the
+    query's RGB weight (``A * I``). Operation (n, c, j) has weight ``rgb[n] * cam_w[n, c] *
+    light_w[n, (c,) j]``; entries with a -1 index or zero weight are dropped. Operations come in
+    query-major order (then camera slot, then light slot). The caller concatenates the
+    operations of all new lights (:meth:`ShadingOps.concat`) or passes all queries at once.
+    """
+    surfel = np.asarray(surfel)
+    N = surfel.shape[0] if surfel.ndim == 1 else -1
+    cams = np.asarray(cams)
+    if surfel.ndim != 1 or cams.ndim != 2 or cams.shape[0] != N:
+        raise InputError(f"collect_ops: surfel must be (N,) and cams (N, kc), got {surfel.shape}, {cams.shape}")
+    kc = cams.shape[1]
+    cam_w = np.asarray(cam_w, np.float32)
+    xy = np.asarray(xy, np.float32)
+    lights = np.asarray(lights)
+    light_w = np.asarray(light_w, np.float32)
+    rgb = np.asarray(rgb, np.float32)
+    if cam_w.shape != (N, kc) or xy.shape != (N, kc, 2):
+        raise InputError(f"collect_ops: cam_w must be ({N}, {kc}) and xy ({N}, {kc}, 2), got {cam_w.shape}, {xy.shape}")
+    if lights.ndim == 2:
+        if lights.shape[0] != N:
+            raise InputError(f"collect_ops: lights must be ({N}, kl) or ({N}, {kc}, kl), got {lights.shape}")
+        lights = np.broadcast_to(lights[:, None, :], (N, kc, lights.shape[1]))
+        if light_w.shape != (N, lights.shape[2]):
+            raise InputError(f"collect_ops: light_w must have the shape of lights, got {light_w.shape}")
+        light_w = np.broadcast_to(light_w[:, None, :], lights.shape)
+    elif lights.ndim != 3 or lights.shape[:2] != (N, kc) or light_w.shape != lights.shape:
+        raise InputError(f"collect_ops: lights must be ({N}, kl) or ({N}, {kc}, kl) with light_w alike, "
+                         f"got {lights.shape}, {light_w.shape}")
+    if rgb.shape != (N, 3):
+        raise InputError(f"collect_ops: rgb must be ({N}, 3), got {rgb.shape}")
+    for name, a in (("surfel", surfel), ("cams", cams), ("lights", lights)):
+        if a.size and not np.issubdtype(a.dtype, np.integer):
+            raise InputError(f"collect_ops: {name} must be integers, got {a.dtype}")
+    for name, a in (("cam_w", cam_w), ("light_w", light_w), ("rgb", rgb)):
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"collect_ops: {name} contains non-finite values")
+    w = cam_w[:, :, None] * light_w  # (N, kc, kl)
+    keep = (cams[:, :, None] >= 0) & (lights >= 0) & (w != 0) & np.any(rgb != 0, axis=1)[:, None, None]
+    n, c, j = np.nonzero(keep)
+    pos = xy[n, c]
+    if not np.all(np.isfinite(pos)):
+        raise InputError("collect_ops: xy contains non-finite values at selected cameras")
+    return ShadingOps(surfel=surfel[n], cam=cams[n, c], light=lights[n, c, j], x=pos[:, 0], y=pos[:, 1],
+                      rgb=rgb[n] * w[n, c, j][:, None])
+
+
+
+
+def ops_from_dense(cam, w, xy, dense) -> ShadingOps:
+    """Unmerged operations from dense per-surfel light weights ``dense`` (n, L, 3) (one light
+    set shared by all views) and camera blends cam, w (n, kc), xy (n, kc, 2): one operation per
+    (surfel, selected camera, lit light), in surfel order. The naive order's input; the sorted
+    order uses :func:`merged_from_dense`."""
+    kc = cam.shape[1]
+    nz_s, nz_j = np.nonzero(np.abs(dense).max(axis=2) > 0)
+    # for every nonzero (surfel, light) pair, one op per selected camera
+    cams = cam[nz_s]                      # (P, kc)
+    valid = cams >= 0
+    s_rep = np.repeat(nz_s, kc).reshape(-1, kc)[valid]
+    j_rep = np.repeat(nz_j, kc).reshape(-1, kc)[valid]
+    slot = np.broadcast_to(np.arange(kc), cams.shape)[valid]
+    wc = w[s_rep, slot]
+    keep = wc > 0
+    s_rep, j_rep, slot, wc = s_rep[keep], j_rep[keep], slot[keep], wc[keep]
+    p = xy[s_rep, slot]
+    return ShadingOps(surfel=s_rep.astype(np.int32), cam=cam[s_rep, slot].astype(np.int32),
+                      light=j_rep.astype(np.int32), x=p[:, 0].astype(np.float32),
+                      y=p[:, 1].astype(np.float32),
+                      rgb=(dense[s_rep, j_rep] * wc[:, None]).astype(np.float32))
+
+
+def ops_per_camera(sources, L, rig, cam, w, xy, k: int) -> ShadingOps:
+    """Operations where every view has its own light set: light weights per selected camera.
+
+    sources: per new light (l_obj (n, 3) object-space unit directions toward it, rgb (n, 3)
+    its intensity at each surfel); L (n, 3, 3) the direction maps or None; rig the store's rig;
+    cam, w (n, kc), xy (n, kc, 2) the camera blends; k lights per query."""
+    from srf.render import ulr
+    from srf.render.lookup import map_directions
+
+    idx = np.arange(len(cam), dtype=np.int32)
+    parts = []
+    for l_obj, rgb in sources:
+        lb = ulr.light_weights(map_directions(L, np.asarray(l_obj, np.float64)), rig, cams=cam, k=k)
+        li, lw = lb.for_cameras(cam.shape[1])
+        parts.append(collect_ops(idx, cam, w, xy, li, lw, np.asarray(rgb, np.float32)))
+    return ShadingOps.concat(parts)

@@ -1,0 +1,129 @@
+"""The renderer's options: the one place where render defaults and their valid ranges live.
+
+:class:`RenderOptions` is frozen; every field carries its documentation and constraints in its
+metadata (``doc``, and ``choices`` or ``ge``/``gt``/``le``). The scene-file schema
+(``srf.animate``'s ``[render]`` table, :func:`scene_fields`), the CLI's ``srf render`` options
+and ``srf bench`` take their defaults and help texts from here, and a test fails if any of them
+disagrees. Change a default here and nowhere else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+from srf.errors import InputError
+
+__all__ = ["RenderOptions", "DEFAULTS", "LOOKUPS", "VIZ", "ENV_PATHS", "SAMPLINGS", "ORDERS",
+           "EXTRAPOLATION_DEG", "option_doc", "scene_fields"]
+
+#: Look-up methods (``--lookup``): the paper's rotation L (design §9), and the evaluation's
+#: baselines.
+LOOKUPS = ("rotation", "none", "inverse-jacobian", "fitted-brdf")
+#: Visualizations (``--viz``, paper Figs. 15 and 16).
+VIZ = ("blend-cameras", "blend-lights", "anisotropy")
+#: How an environment map lights the object (design §11).
+ENV_PATHS = ("auto", "project", "sample")
+#: How reflectance images are sampled at a surfel's projection (design §12).
+SAMPLINGS = ("auto", "nearest", "bilinear")
+#: Execution orders of the shading operations (design §12).
+ORDERS = ("sorted", "naive")
+#: A surfel whose best acquisition camera is farther than this from the wanted view direction
+#: (degrees) is counted as view extrapolation (``surfels_extrapolated``).
+EXTRAPOLATION_DEG = 20.0
+
+
+def _opt(default, doc: str, *, scene: bool = False, **constraint):
+    """A field with its doc, its constraint (choices, ge, gt, le) and whether scene files set it."""
+    return field(default=default, metadata={"doc": doc, "scene": scene, **constraint})
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Knobs of the renderer (:class:`srf.render.Renderer`); each field's doc is in its
+    metadata (:func:`option_doc`). Construct with keywords; :func:`dataclasses.replace` makes a
+    variant. Values are checked on construction (InputError)."""
+
+    # 4, not 3: on a regular light grid a query at a cell center ties its 3rd and 4th lights,
+    # which zeroes the 3rd weight (+2.3 dB on novel_light, demo doll)
+    k_cameras: int = _opt(4, "acquisition cameras blended per surfel (ULR neighbours)",
+                          scene=True, ge=1, le=16)
+    k_lights: int = _opt(4, "acquisition lights blended per new light direction (ULR neighbours)",
+                         scene=True, ge=1, le=16)
+    cache_mb: float = _opt(256.0, "byte budget of the decoded-chunk cache (MB; inf: unbounded)",
+                           scene=True, gt=0)
+    # 0.3 px: +3.5 dB on the captured case and a tighter silhouette than 1 px
+    lowpass_px: float = _opt(0.3, "screen-space low-pass radius of the splats (pixels)",
+                             scene=True, ge=0, le=4)
+    env_samples: int = _opt(512, "directional lights an environment map is sampled into "
+                                 "(the deformed object's path)", scene=True, ge=1, le=4096)
+    env_path: str = _opt("auto", "environment lighting: project onto the acquisition lights "
+                                 "(undeformed), sample into directional lights, or auto",
+                         scene=True, choices=ENV_PATHS)
+    order: str = _opt("sorted", "shading-operation order: sorted (deferred, cache-ordered) or "
+                                "naive (the baseline)", choices=ORDERS)
+    # nearest snaps each look-up to its pixel's center (one tap, no bilinear blur: better where
+    # surfels are denser than pixels, +0.5-3 dB on the demo doll at 0.3 px spacing); auto picks
+    # nearest when the impostor's spacing is at most half an acquisition pixel (even when a
+    # frame magnifies the captures: at 5x nearest still scores +0.55 dB over bilinear)
+    sampling: str = _opt("auto", "look-ups at the nearest pixel, bilinear, or auto (nearest "
+                                 "when surfels are at most half an acquisition pixel apart)",
+                         scene=True, choices=SAMPLINGS)
+    lookup: str = _opt("rotation", "how deformed directions map to acquisition space: the "
+                                   "paper's rotation L, none, inverse-jacobian, or fitted-brdf",
+                       scene=True, choices=LOOKUPS)
+    viz: str | None = _opt(None, "a visualization instead of shading: blend-cameras, "
+                                 "blend-lights or anisotropy", choices=VIZ + (None,))
+    seed: int = _opt(0, "seed of the visualizations' random colours", ge=0)
+    views: tuple[int, ...] | None = _opt(None, "blend over these acquisition views only "
+                                               "(None: all; the scaling benchmark)")
+    # a what-if figure, not rendering work (~20 ms a frame at the doll preset)
+    naive_stats: bool = _opt(True, "also simulate the naive order's cache traffic for the frame "
+                                   "statistics (naive_chunk_reads, naive_bytes_read)")
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            _check(f, getattr(self, f.name))
+        if self.views is not None:
+            object.__setattr__(self, "views", tuple(int(v) for v in self.views))
+
+    def check(self) -> None:
+        """Raise InputError for an invalid value (construction already checks)."""
+        for f in dataclasses.fields(self):
+            _check(f, getattr(self, f.name))
+
+
+def _check(f: dataclasses.Field, x) -> None:
+    m = f.metadata
+    if "choices" in m:
+        if x not in m["choices"]:
+            names = ", ".join(str(c) for c in m["choices"] if c is not None)
+            raise InputError(f"{f.name} must be one of {names}, got {x!r}")
+        return
+    bounds = [k for k in ("ge", "gt", "le") if k in m]
+    if not bounds:
+        return
+    want_int = f.type in ("int", int)
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or (want_int and not float(x).is_integer()):
+        raise InputError(f"{f.name} must be {'an integer' if want_int else 'a number'}, got {x!r}")
+    ok = not math.isnan(x) and all({"ge": x >= m.get("ge", 0), "gt": x > m.get("gt", 0),
+                                   "le": x <= m.get("le", 0)}[k] for k in bounds)
+    if not ok:
+        lo = f">= {m['ge']:g}" if "ge" in m else f"> {m['gt']:g}" if "gt" in m else ""
+        hi = f"<= {m['le']:g}" if "le" in m else ""
+        raise InputError(f"{f.name} must be {' and '.join(s for s in (lo, hi) if s)}, got {x!r}")
+
+
+#: The defaults, as an instance.
+DEFAULTS = RenderOptions()
+
+
+def option_doc(name: str) -> str:
+    """The documentation of field ``name`` (CLI help, scene-file docs)."""
+    return RenderOptions.__dataclass_fields__[name].metadata["doc"]
+
+
+def scene_fields() -> dict[str, dataclasses.Field]:
+    """The fields a scene file's ``[render]`` table sets, by name."""
+    return {f.name: f for f in dataclasses.fields(RenderOptions) if f.metadata.get("scene")}

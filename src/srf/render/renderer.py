@@ -1,0 +1,385 @@
+"""One frame: the renderer composes the stages (design §1); the mathematics lives in them.
+
+    deformed surfels (p*, u, v)           the rest surfels when no warp is given
+      -> cull back faces / off-screen      (srf._kernels.frame.cull_flags)
+      -> look-up L: object-space directions -> acquisition space   (srf.render.lookup)
+      -> ULR camera weights (view direction, visibility bits)      (srf.render.ulr)
+      -> light weights of the new lights   (srf.render.lights, srf.render.envmap, ulr)
+      -> shading operations (surfel, camera, acquisition light, pixel, RGB weight)  (ops)
+      -> deferred execution against the chunk cache -> per-surfel radiance  (execute)
+      -> EWA splatting -> HDR image, alpha, depth                  (srf.render.splat)
+
+Every reflectance query goes through the surfel's acquisition-space position p0 and
+acquisition-space directions, so deformation only changes the first two steps.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from srf import viz
+from srf._kernels import frame as _kf
+from srf.errors import InputError
+from srf.render import lookup, ops, splat, ulr
+from srf.render.cache import ChunkCache
+from srf.render.envmap import EnvironmentMap
+from srf.render.execute import execute
+from srf.render.lights import Light, pack_lights
+from srf.render.options import EXTRAPOLATION_DEG, RenderOptions
+from srf.render.source import CodeChunkSource
+from srf.rig import Camera
+from srf.store import SrfStore
+
+__all__ = ["Renderer", "Frame"]
+
+# the fused kernels' stand-in for "no per-surfel map" (never read)
+_NO_MAP = np.zeros((1, 3, 3))
+
+
+@dataclass
+class Frame:
+    """A rendered frame: rgb (H, W, 3) f32 linear HDR, alpha (H, W) f32, depth (H, W) f32
+    (camera z, inf where empty), and the frame statistics (counts and per-stage milliseconds)."""
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+    depth: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+
+
+class Renderer:
+    """Renders a built store. Keeps the surfels and a warm chunk cache across frames."""
+
+    def __init__(self, store: SrfStore, options: RenderOptions | None = None):
+        self.store = store
+        self.options = options if options is not None else RenderOptions()
+        if not isinstance(self.options, RenderOptions):
+            raise InputError(f"options must be RenderOptions, got {type(self.options).__name__}")
+        self.rig = store.rig
+        self.surfels = store.surfels()
+        self.source = CodeChunkSource(store)
+        budget = self.options.cache_mb
+        # an infinite budget: a cache that grows to what the frames touch
+        self.cache = ChunkCache(self.source.geometry,
+                                        int(budget * 2**20) if np.isfinite(budget) else None)
+        sampling = self.options.sampling
+        if sampling == "auto":
+            px = float(store.settings.get("surfel_spacing_px", 1.0))
+            sampling = "nearest" if px <= 0.5 else "bilinear"
+        self.sampling = sampling
+        self._fit = None  # the fitted-brdf baseline's parameters, loaded on first use
+        self._keep_all = None  # (N,) all-True keep mask of the cull, made on first use
+        self._light_cand = ulr.LightCandidates()  # kept across frames
+        self._dense_buf = None  # the buffer of the dense light weights (_dense_out)
+        # the cameras ULR chooses from: all views, or a subset (its own rig and visibility bits)
+        self.ulr_rig, self.ulr_vis, self.view_map = self.rig, self.surfels.vis, None
+        if self.options.views is not None:
+            self.ulr_rig, self.ulr_vis, self.view_map = ulr.restrict_views(
+                self.rig, self.surfels.vis, self.options.views)
+
+    def check_camera(self, camera: Camera, deformed=None) -> None:
+        """InputError for a camera inside the object or one that does not see it at all (the
+        deformed object when ``deformed`` is given)."""
+        p = self._geometry(deformed)[0]
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        C = camera.center
+        if np.all(C > lo) and np.all(C < hi):
+            raise InputError(f"camera at {np.round(C, 3).tolist()} is inside the object's bounding box")
+        xy, z = camera.project(p)
+        seen = (z > 0) & (xy[:, 0] >= 0) & (xy[:, 0] < camera.width) & (xy[:, 1] >= 0) & (xy[:, 1] < camera.height)
+        if not seen.any():
+            raise InputError("camera looks away from the object: no surfel projects into its image")
+
+    # ------------------------------------------------------------------ pieces
+    def _active(self, camera: Camera, p, u, v, keep=None) -> np.ndarray:
+        """Indices (n,) i8 of the surfels facing the camera and projecting near its image (and
+        kept, ``keep`` (N,) bool, where given): p, u, v (N, 3) f4 object space. One fused pass
+        (:func:`srf._kernels.frame.cull_flags`)."""
+        p, u, v = (np.ascontiguousarray(x, np.float32) for x in (p, u, v))
+        if keep is None:
+            if self._keep_all is None or len(self._keep_all) != len(p):
+                self._keep_all = np.ones(len(p), np.bool_)
+            keep = self._keep_all
+        f = _kf.cull_flags(p, u, v, np.ascontiguousarray(camera.center, np.float64),
+                           np.ascontiguousarray(camera.R, np.float64),
+                           np.ascontiguousarray(camera.t, np.float64),
+                           np.ascontiguousarray(camera.K, np.float64), float(camera.width),
+                           float(camera.height), np.ascontiguousarray(keep, np.bool_))
+        return np.flatnonzero(f)
+
+    def _light_dense(self, a, p, L, lights, env_dirs, env_rgb, stats):
+        """Per-surfel weights over the (shared) acquisition lights, (n, L, 3) f4, of the point
+        and directional ``lights`` and an environment's sampled lights (env_dirs, env_rgb (M, 3)
+        or None): :func:`srf.render.ulr.dense_light_weights`. a (n,) the active surfels, p
+        (n, 3) f4 their positions (object space), L (n, 3, 3) f8 the maps or None."""
+        t0 = time.perf_counter()
+        packed = pack_lights(lights, env_dirs, env_rgb, mapped=L is not None)
+        dense = ulr.dense_light_weights(p, L, packed, self.rig, self.options.k_lights,
+                                        self._light_cand, self._dense_out(len(p), self.rig.n_lights))
+        stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
+        return dense
+
+    def _dense_out(self, n, Lr):
+        """An (n, Lr, 3) f4 array for the dense light weights, in a buffer kept across frames:
+        a fresh ~30 MB array every frame costs its page faults (measured 10-12 ms a frame on the
+        benchmark whenever the kernel cannot map it with huge pages). The frame consumes the
+        weights before the next one, so one buffer serves; it grows by 25% when too small."""
+        size = n * Lr * 3
+        buf = self._dense_buf
+        if buf is None or buf.size < size:
+            buf = self._dense_buf = np.empty(int(size * 1.25) + 1, np.float32)
+        return buf[:size].reshape(n, Lr, 3)
+
+    # ------------------------------------------------------------------ deformation
+    def deform(self, warp, t: float = 0.0, allow_degenerate: bool = False, warn=None):
+        """The store's surfels deformed by ``warp`` at time ``t`` (srf.warps): positions and
+        tangent axes by the warp and its Jacobian (DESIGN 8). A Jacobian singular or flipping
+        orientation at some surfels is an InputError naming the warp and the fraction affected;
+        with ``allow_degenerate`` a warning, and those surfels are not rendered.
+        Returns a :class:`srf.warps.Deformed` to pass as ``render(..., deformed=)``."""
+        from srf import warps
+
+        sf = self.surfels
+        d = warps.deform_surfels(warp, sf.p0, sf.u0, sf.v0, t)
+        d.keep = warps.check_degenerate(d, warps.describe(warp), allow=allow_degenerate, warn=warn)
+        return d
+
+    def _geometry(self, deformed):
+        """(p, u, v, J, keep) of the surfels to render: rest surfels or the deformed ones."""
+        sf = self.surfels
+        if deformed is None:
+            return sf.p0, sf.u0, sf.v0, None, None
+        if isinstance(deformed, (tuple, list)):
+            p, u, v = deformed[:3]
+            J = deformed[3] if len(deformed) > 3 else None
+            keep = None
+        else:
+            p, u, v = deformed.p, deformed.u, deformed.v
+            J, keep = getattr(deformed, "J", None), getattr(deformed, "keep", None)
+        N = len(sf.p0)
+        out = []
+        for name, x in (("p", p), ("u", u), ("v", v)):
+            x = np.ascontiguousarray(x, np.float32)  # the fused kernels' layout
+            if x.shape != (N, 3):
+                raise InputError(f"deformed {name} must have shape ({N}, 3), got {x.shape}")
+            out.append(x)
+        if J is not None:
+            J = np.asarray(J, np.float64)
+            if J.shape != (N, 3, 3):
+                raise InputError(f"deformed J must have shape ({N}, 3, 3), got {J.shape}")
+        if keep is not None:
+            keep = np.asarray(keep, bool)
+            if keep.shape != (N,):
+                raise InputError(f"deformed keep must have shape ({N},), got {keep.shape}")
+        # whole-array tests first: the per-row reduction over 3 columns is the slow part, and
+        # is only needed where something is not finite
+        if not (np.isfinite(out[0]).all() and np.isfinite(out[1]).all() and np.isfinite(out[2]).all()):
+            bad = ~np.isfinite(out[0]).all(axis=1) | ~np.isfinite(out[1]).all(axis=1) | ~np.isfinite(out[2]).all(axis=1)
+            if keep is None:
+                raise InputError(f"deformed surfels are not finite: {100 * bad.mean():.2f}% of them")
+            keep = keep & ~bad
+        return out[0], out[1], out[2], J, keep
+
+    def _lookup(self, a, ua, va, J, deformed: bool):
+        """Per-surfel direction maps (n, 3, 3) object -> acquisition space for the options'
+        look-up method (:func:`srf.render.lookup.direction_maps`), or None where directions are
+        used as they are."""
+        if not deformed:
+            return None
+        sf = self.surfels
+        return lookup.direction_maps(self.options.lookup, sf.u0[a], sf.v0[a], ua, va,
+                                     None if J is None else J[a])
+
+    def _lookup_view(self, camera: Camera, a, pa, ua, va, J, deformed: bool):
+        """(L, v_obj, v_acq): the direction maps of :meth:`_lookup` ((n, 3, 3) f8 or None), the
+        unit view directions (n, 3) f8 toward the camera (object space) and those mapped
+        through L (acquisition space; v_obj itself without a map). Fused kernels of
+        srf._kernels.frame for the rotation (L and directions in one pass) and the others."""
+        C = np.ascontiguousarray(camera.center, np.float64)
+        pa = np.ascontiguousarray(pa, np.float32)
+        if deformed and self.options.lookup == "rotation":
+            sf = self.surfels
+            return _kf.rotation_view(sf.u0, sf.v0, np.ascontiguousarray(a, np.int64),
+                                     np.ascontiguousarray(ua, np.float32),
+                                     np.ascontiguousarray(va, np.float32), pa, C)
+        L = self._lookup(a, ua, va, J, deformed)
+        if L is None:
+            v_obj, v_acq = _kf.view_dirs(pa, C, _NO_MAP, False)
+        else:
+            L = np.ascontiguousarray(L, np.float64)
+            v_obj, v_acq = _kf.view_dirs(pa, C, L, True)
+        return L, v_obj, v_acq
+
+    # ------------------------------------------------------------------ frame
+    def render(self, camera: Camera, lights: list[Light] = (), env: EnvironmentMap | None = None,
+               deformed=None) -> Frame:
+        """Render ``camera``'s view under ``lights`` (point/directional) and ``env``.
+
+        deformed: None renders the undeformed object; else the deformed surfels, a
+        :class:`srf.warps.Deformed` (from :meth:`deform`; carries the Jacobians and the surfels
+        to keep) or a tuple (p, u, v[, J]) of (N, 3) object-space positions and tangent axes.
+        """
+        opt = self.options
+        lights = list(lights)
+        if not lights and env is None and opt.viz in (None, "blend-lights"):
+            raise InputError("nothing lights the scene: give at least one light or an environment map")
+        stats: dict = {"lookup": opt.lookup if deformed is not None else "identity"}
+        t_all = time.perf_counter()
+        t0 = time.perf_counter()
+        p, u, v, J, keep = self._geometry(deformed)
+        a = self._active(camera, p, u, v, keep)
+        if keep is not None:
+            stats["surfels_dropped"] = int(np.count_nonzero(~keep))
+        pa, ua, va = _kf.gather_rows(p, u, v, a)
+        stats["surfels"] = len(p)
+        stats["surfels_active"] = len(a)
+        stats["ms_cull"] = 1e3 * (time.perf_counter() - t0)
+
+        t0 = time.perf_counter()
+        L, v_obj, v_acq = self._lookup_view(camera, a, pa, ua, va, J, deformed is not None)
+        stats["ms_lookup"] = 1e3 * (time.perf_counter() - t0)
+
+        if opt.viz == "anisotropy":
+            radiance = viz.anisotropy_colors(ua, va)
+        elif opt.lookup == "fitted-brdf" and opt.viz is None:
+            radiance = self._shade_fitted(a, pa, ua, va, v_obj, lights, env, stats)
+        else:
+            radiance = self._shade_ulr(a, pa, L, v_acq, lights, env, deformed is not None, stats)
+
+        if not np.all(np.isfinite(radiance)):
+            bad = int(np.count_nonzero(~np.isfinite(radiance).all(axis=1)))
+            raise InputError(f"the store's reflectance data is not finite: {bad} surfels got NaN or inf")
+        # the codec's reconstruction can dip slightly below zero where the data is dark;
+        # radiance cannot
+        np.maximum(radiance, 0.0, out=radiance)
+        t0 = time.perf_counter()
+        img = splat.splat(camera, pa, ua, va, radiance, lowpass_px=opt.lowpass_px)
+        stats["ms_splat"] = 1e3 * (time.perf_counter() - t0)
+        stats["ms_total"] = 1e3 * (time.perf_counter() - t_all)
+        return Frame(rgb=img.rgb, alpha=img.alpha, depth=img.depth, stats=stats)
+
+    def _shade_ulr(self, a, pa, L, v_acq, lights, env, deformed: bool, stats) -> np.ndarray:
+        """Per-surfel radiance (n, 3) f32 from the reflectance field: ULR over cameras and
+        lights, deferred shading against the chunk cache (or a blending-field visualization)."""
+        opt = self.options
+        cb = self._camera_blend(a, v_acq, stats)
+        stats["sampling"] = self.sampling
+        if self.sampling == "nearest":
+            # bilinear interpolation at a pixel center is exactly that pixel
+            cb.xy = np.floor(cb.xy) + np.float32(0.5)
+        stats["surfels_fallback"] = cb.n_fallback
+        stats["surfels_no_camera"] = cb.n_empty
+        if opt.viz == "blend-cameras":
+            return viz.blend_colors(cb.cam, cb.w, viz.palette(self.rig.n_views, opt.seed))
+        if opt.viz == "blend-lights":
+            return self._blend_lights(pa, L, lights, env, cb)
+
+        env_dirs = env_rgb = None
+        project_env = None
+        if env is not None:
+            path = opt.env_path
+            if path == "auto":
+                path = "project" if not deformed else "sample"
+            if path == "project":
+                if not self.rig.shared_lights:
+                    raise InputError("env_path 'project' needs one light set shared by all views")
+                # soft ULR sharing beats hard Voronoi cells by 1-3 dB at ~30 acquisition lights
+                project_env = env.project_onto(self.rig.light_dir[0], soft="ulr", k=opt.k_lights)
+            else:
+                env_dirs, env_rgb = env.to_directional(opt.env_samples)
+            stats["env_path"] = path
+
+        t0 = time.perf_counter()
+        if self.rig.shared_lights:
+            dense = self._light_dense(a, pa, L, lights, env_dirs, env_rgb, stats)
+            if project_env is not None:
+                dense += np.asarray(project_env, np.float32)[None]
+            if opt.order == "sorted":
+                frame_ops = ops.merged_from_dense(dense, cb.cam, cb.w, cb.xy)
+            else:
+                # the baseline executes the raw (surfel, camera, light) operations one by one
+                frame_ops = ops.ops_from_dense(cb.cam, cb.w, cb.xy, dense)
+        else:
+            frame_ops = self._ops_per_camera(pa, L, lights, env_dirs, env_rgb, cb, stats)
+        # the light weights are timed on their own
+        stats["ms_ops"] = 1e3 * (time.perf_counter() - t0) - stats.get("ms_light_weights", 0.0)
+
+        t0 = time.perf_counter()
+        radiance, es = execute(frame_ops, self.source, len(a), order=opt.order, cache=self.cache,
+                                       simulate_naive=opt.naive_stats)
+        stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
+        for name in ("ops", "merged_ops", "chunks_needed", "chunk_reads", "bytes_read", "cache_hits",
+                     "naive_chunk_reads", "naive_bytes_read"):
+            stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))
+        return radiance
+
+    def _camera_blend(self, a, v_acq, stats) -> ulr.CameraBlend:
+        """The ULR camera blend of the active surfels a (n,) with view directions v_acq (n, 3)
+        f8 (acquisition space), cameras as indices of the full rig; sets ms_camera_weights and
+        the view-extrapolation statistics (paper Fig. 12: surfels whose best camera looks at
+        them from more than EXTRAPOLATION_DEG away from the wanted direction)."""
+        sf = self.surfels
+        a = np.ascontiguousarray(a, np.int64)
+        t0 = time.perf_counter()
+        # the queries gathered in one pass, already in the layout camera_weights wants
+        p0a, visa = _kf.gather_query(sf.p0, np.ascontiguousarray(self.ulr_vis), a)
+        cb = ulr.camera_weights(p0a, v_acq, self.ulr_rig, visa, k=self.options.k_cameras)
+        if self.view_map is not None:
+            cb.cam = np.where(cb.cam >= 0, self.view_map[np.maximum(cb.cam, 0)], -1).astype(np.int32)
+        stats["ms_camera_weights"] = 1e3 * (time.perf_counter() - t0)
+        c0 = cb.cam[:, 0] if cb.cam.shape[1] else np.full(len(a), -1, np.int32)
+        _, n_ext, max_deg = _kf.extrapolation(
+            np.ascontiguousarray(self.rig.centers, np.float64), sf.p0, a,
+            np.ascontiguousarray(c0, np.int32), np.ascontiguousarray(v_acq, np.float64),
+            EXTRAPOLATION_DEG)
+        stats["surfels_extrapolated"], stats["extrapolation_max_deg"] = int(n_ext), float(max_deg)
+        return cb
+
+    def _blend_lights(self, pa, L, lights, env, cb) -> np.ndarray:
+        """The light blending field of the first light (paper Fig. 16): each acquisition light a
+        random color, blended by the ULR light weights of the light's mapped direction."""
+        if lights:
+            l_obj, _ = lights[0].directions_at(pa)
+        else:
+            # an environment alone: its brightest direction
+            d, c = env.to_directional(64)
+            l_obj = np.broadcast_to(d[int(np.argmax(c.sum(axis=1)))], pa.shape)
+        l_acq = lookup.map_directions(L, np.asarray(l_obj, np.float64))
+        lb = ulr.light_weights(l_acq, self.rig, cams=cb.cam, k=self.options.k_lights)
+        light, w = (lb.light, lb.w) if not lb.per_camera else (lb.light[:, 0], lb.w[:, 0])
+        return viz.blend_colors(light, w, viz.palette(self.rig.n_lights, self.options.seed + 1))
+
+    def _shade_fitted(self, a, pa, ua, va, v_obj, lights, env, stats) -> np.ndarray:
+        """Per-surfel radiance from the fitted parametric BRDF, shaded with the deformed normal
+        (the explicit-model baseline; no shadows, no interreflections)."""
+        from srf import brdf_fit
+
+        t0 = time.perf_counter()
+        if self._fit is None:
+            self._fit = brdf_fit.fitted_for(self.store)
+        stats["ms_fit_load"] = 1e3 * (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        n = np.cross(ua.astype(np.float64), va.astype(np.float64))
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+        srcs = [light.directions_at(pa) for light in lights]
+        if env is not None:
+            d, c = env.to_directional(self.options.env_samples)
+            srcs += [(np.broadcast_to(dj, pa.shape), np.broadcast_to(cj, pa.shape)) for dj, cj in zip(d, c)]
+        rad = self._fit.shade(a, n, v_obj, srcs)
+        stats["ms_fitted_brdf"] = 1e3 * (time.perf_counter() - t0)
+        return np.asarray(rad, np.float32)
+
+    def _ops_per_camera(self, pa, L, lights, env_dirs, env_rgb, cb, stats):
+        """Operations where every view has its own light set (:func:`srf.render.ops.ops_per_camera`)."""
+        t0 = time.perf_counter()
+        sources = [light.directions_at(pa) for light in lights]
+        if env_dirs is not None:
+            sources += [(np.broadcast_to(d, pa.shape), np.broadcast_to(c, pa.shape))
+                        for d, c in zip(env_dirs, env_rgb)]
+        out = ops.ops_per_camera(sources, L, self.rig, cb.cam, cb.w, cb.xy, self.options.k_lights)
+        stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
+        return out

@@ -1,0 +1,125 @@
+"""Point and directional lights: falloff, attenuation, normalization, the --light syntax, and
+malformed inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from srf.errors import InputError
+from srf.render.lights import DirectionalLight, PointLight, parse_light
+
+
+def _one_line_error(fn, *args, match=None, **kw):
+    with pytest.raises(InputError, match=match) as ei:
+        fn(*args, **kw)
+    msg = str(ei.value)
+    assert msg and "\n" not in msg
+    return msg
+
+# --------------------------------------------------------------------------------------------
+# point and directional lights
+# --------------------------------------------------------------------------------------------
+
+
+def test_point_light_inverse_square_falloff_and_direction():
+    q = np.array([0.5, -1.0, 2.0])
+    light = PointLight(q, rgb=(2.0, 3.0, 4.0))
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(50, 3))
+    l, e = light.directions_at(p)
+    assert l.dtype == np.float32 and e.shape == (50, 3)
+    d = np.linalg.norm(q - p, axis=1)
+    np.testing.assert_allclose(np.linalg.norm(l, axis=1), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(l, (q - p) / d[:, None], atol=1e-6)
+    np.testing.assert_allclose(e, np.outer(1.0 / d**2, [2.0, 3.0, 4.0]), rtol=1e-6)
+    # doubling the distance along a ray quarters the intensity
+    far = q + 2.0 * (p - q)
+    _, e2 = light.directions_at(far)
+    np.testing.assert_allclose(e2, e / 4.0, rtol=1e-5)
+
+
+def test_point_light_attenuation_coefficients():
+    p = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [3.0, 0.0, 0.0]])
+    q = np.array([0.0, 0.0, 3.0])
+    d = np.linalg.norm(q - p, axis=1)
+    for att in [(1.0, 0.0, 0.0), (0.5, 0.2, 0.1), (0.0, 1.0, 0.0)]:
+        _, e = PointLight(q, 1.0, att).directions_at(p)
+        np.testing.assert_allclose(e[:, 0], 1.0 / (att[0] + att[1] * d + att[2] * d * d), rtol=1e-6)
+    # a point at the light itself: no direction, no light
+    l, e = PointLight(q).directions_at(q[None])
+    assert np.all(l == 0) and np.all(e == 0)
+
+
+def test_directional_light_is_constant_and_normalized():
+    light = DirectionalLight((0.0, 3.0, 4.0), rgb=(1.0, 2.0, 3.0))
+    np.testing.assert_allclose(light.direction, [0.0, 0.6, 0.8])
+    l, e = light.directions_at(np.zeros((7, 3)))
+    assert l.shape == e.shape == (7, 3)
+    np.testing.assert_allclose(l, np.tile([0.0, 0.6, 0.8], (7, 1)), rtol=1e-6)
+    np.testing.assert_allclose(e, np.tile([1.0, 2.0, 3.0], (7, 1)))
+    assert not light.direction.flags.writeable
+
+
+@pytest.mark.parametrize(
+    "ctor",
+    [
+        lambda: PointLight((0, 0)),
+        lambda: PointLight((0, 0, np.nan)),
+        lambda: PointLight((0, 0, 1), rgb=(-1, 0, 0)),
+        lambda: PointLight((0, 0, 1), attenuation=(0, 0, 0)),
+        lambda: DirectionalLight((0, 0, 0)),
+    ],
+)
+def test_bad_lights_raise(ctor):
+    _one_line_error(ctor)
+
+
+# --------------------------------------------------------------------------------------------
+# light specs
+# --------------------------------------------------------------------------------------------
+
+
+def test_parse_light_specs():
+    p = parse_light("point:pos=1,0.5,2:rgb=10,8,6:atten=0,0,1")
+    assert isinstance(p, PointLight)
+    np.testing.assert_allclose(p.position, [1, 0.5, 2])
+    np.testing.assert_allclose(p.rgb, [10, 8, 6])
+    np.testing.assert_allclose(p.attenuation, [0, 0, 1])
+    q = parse_light(" point:pos=0,0,3:atten=1,0,0 ")
+    np.testing.assert_allclose(q.rgb, [1, 1, 1])
+    np.testing.assert_allclose(q.attenuation, [1, 0, 0])
+    d = parse_light("dir:dir=0,0,2:rgb=5")
+    assert isinstance(d, DirectionalLight)
+    np.testing.assert_allclose(d.direction, [0, 0, 1])
+    np.testing.assert_allclose(d.rgb, [5, 5, 5])
+    assert isinstance(parse_light("directional:dir=1,0,0"), DirectionalLight)
+
+
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ("", "unknown light kind"),
+        ("spot:pos=0,0,1", "unknown light kind"),
+        ("point", "missing pos"),
+        ("point:rgb=1,1,1", "missing pos"),
+        ("point:pos=1,2", "3 numbers"),
+        ("point:pos=1,2,x", "comma-separated numbers"),
+        ("point:pos=1,2,3:rgb", "not key=value"),
+        ("point:pos=1,2,3:color=1,1,1", "unknown key 'color'"),
+        ("point:pos=1,2,3:pos=1,2,3", "given twice"),
+        ("point:pos=1,2,nan", "finite"),
+        ("point:pos=1,2,3:rgb=-1,0,0", "non-negative"),
+        ("point:pos=1,2,3:atten=0,0,0", "attenuation"),
+        ("dir:dir=0,0,0", "nonzero"),
+        ("dir:pos=0,0,1", "unknown key 'pos'"),
+        ("dir:dir=0,0,1:rgb=1,1", "3 numbers"),
+        ("point:pos=1,2,3::rgb=1,1,1", "not key=value"),
+        ("point:pos=1,,3", "comma-separated numbers"),
+    ],
+)
+def test_parse_light_rejects_malformed(spec, match):
+    msg = _one_line_error(parse_light, spec, match=match)
+    assert "light spec" in msg
+
+

@@ -1,0 +1,69 @@
+"""The renderer's composition laws on a real store."""
+
+import numpy as np
+import pytest
+from scipy.ndimage import binary_erosion
+
+from srf import codec
+from srf.errors import InputError
+from srf.render.lights import DirectionalLight, PointLight
+from srf.render import Renderer, RenderOptions
+from srf.rig import Camera
+from srf.store import SrfStore
+
+
+@pytest.fixture(scope="module")
+def demo_renderer(demo_store):
+    return Renderer(SrfStore.open(demo_store, require=("acquire", "codes", "impostor")))
+
+
+@pytest.mark.parametrize("v,j", [(12, 4), (77, 13)])
+def test_captured_view_reproduces_the_decoded_reflectance_image(demo_renderer, v, j):
+    """A query along an acquisition camera's own rays under an acquisition light's own
+    direction returns that reflectance image (the stored one, decoded), pixel for pixel."""
+    s = demo_renderer.store
+    f = demo_renderer.render(s.rig.camera(v), [DirectionalLight(direction=s.rig.light_dir[v, j])])
+    dec = np.maximum(codec.decode_view(s.code(v))[j], 0.0)  # the renderer clamps at 0
+    m = binary_erosion(s.mask(v) > 0.99, iterations=2) & (f.alpha > 0.99)
+    assert m.sum() > 0.9 * binary_erosion(s.mask(v) > 0.99, iterations=2).sum()
+    peak = np.percentile(dec[m], 99.5)
+    psnr = 10 * np.log10(peak**2 / np.mean((f.rgb[m] - dec[m]) ** 2))
+    assert psnr > 60.0
+    assert f.stats["surfels_fallback"] == 0
+
+
+def test_light_linearity_and_finiteness(demo_renderer):
+    cam = Camera.orbit(40, 25, 4.0, 32, 96, 96)
+    a = PointLight(position=(1.5, -1.0, 1.5), rgb=(6.0, 4.0, 2.0))
+    b = PointLight(position=(-1.0, 1.5, 1.0), rgb=(1.0, 2.0, 5.0))
+    fa = demo_renderer.render(cam, [a])
+    fb = demo_renderer.render(cam, [b])
+    fab = demo_renderer.render(cam, [a, b])
+    for f in (fa, fb, fab):
+        assert np.isfinite(f.rgb).all() and f.rgb.min() >= 0
+    m = fab.alpha > 0.99
+    # linear up to the clamp of slightly negative codec reconstructions at zero
+    diff = np.abs(fab.rgb[m] - (fa.rgb[m] + fb.rgb[m]))
+    peak = fab.rgb[m].max()
+    assert diff.max() < 0.03 * peak and diff.mean() < 1e-3 * peak
+    # doubling a light's intensity doubles the image (exactly: the clamp commutes with scaling)
+    f2 = demo_renderer.render(cam, [PointLight(position=a.position, rgb=(12.0, 8.0, 4.0))])
+    assert np.allclose(f2.rgb[m], 2 * fa.rgb[m], rtol=1e-4, atol=1e-7)
+
+
+def test_sorted_and_naive_orders_render_the_same(demo_store):
+    s = SrfStore.open(demo_store)
+    cam = Camera.orbit(200, 10, 4.0, 32, 48, 48)
+    light = [PointLight(position=(0.5, 2.0, 1.0), rgb=(5.0, 5.0, 5.0))]
+    fs = Renderer(s, RenderOptions(order="sorted", cache_mb=1)).render(cam, light)
+    # the naive order really executes op by op: give it a cache that holds the frame, or it
+    # rereads a chunk for nearly every operation (that case is covered on tiny in test_shading)
+    fn = Renderer(s, RenderOptions(order="naive", cache_mb=64)).render(cam, light)
+    assert np.allclose(fs.rgb, fn.rgb, rtol=1e-4, atol=1e-6)
+    assert fs.stats["chunk_reads"] == fs.stats["chunks_needed"]
+    assert fs.stats["naive_chunk_reads"] > fs.stats["chunk_reads"]
+
+
+def test_nothing_to_light_is_an_error(demo_renderer):
+    with pytest.raises(InputError, match="nothing lights the scene"):
+        demo_renderer.render(Camera.orbit(0, 0, 4.0), [])
