@@ -158,6 +158,7 @@ def test_other_scene_in_the_output_folder_is_refused(serial, tmp_path):
         animate(other, out)
 
 
+@pytest.mark.slow
 def test_sigkill_then_rerun_gives_the_same_frames(serial, tmp_path):
     scene, out_ref, _ = serial
     out = tmp_path / "killed"
@@ -179,6 +180,7 @@ def test_sigkill_then_rerun_gives_the_same_frames(serial, tmp_path):
     assert _frames(out) == _frames(out_ref)
 
 
+@pytest.mark.slow
 def test_two_process_cluster_equals_serial(serial, tmp_path):
     scene, out_ref, _ = serial
     res = animate(scene, tmp_path / "dask", workers=2)

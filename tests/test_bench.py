@@ -1,4 +1,4 @@
-"""`srf bench` produces every figure the issue names (speed is measured, never asserted)."""
+"""`srf bench` produces every figure it documents (speed is measured, never asserted)."""
 
 import json
 
@@ -46,3 +46,20 @@ def test_cached_store_name_follows_the_format(monkeypatch, tmp_path):
     a = store_name("doll", "doll")
     monkeypatch.setattr(srf.store, "SRF_FORMAT", 99)
     assert store_name("doll", "doll") != a
+
+
+def test_bench_on_a_fresh_machine_acquires_its_store(monkeypatch, tmp_path):
+    # nothing cached: `srf bench --preset tiny` acquires and builds the store through the same
+    # code path as the doll preset (progress bars of both stages), then measures it
+    monkeypatch.setenv("SRF_CACHE_DIR", str(tmp_path / "cache"))
+    out = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--preset", "tiny", "--frames", "1", "--size", "32x32",
+                                   "--no-cold", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "Traceback" not in res.output and "warm frame" in res.output
+    d = json.loads(out.read_text())
+    assert d["preset"] == "tiny" and d["store"] == str(tmp_path / "cache" / store_name("doll", "tiny"))
+    # the second run finds the cached store
+    res = CliRunner().invoke(app, ["bench", "--preset", "tiny", "--frames", "1", "--size", "32x32",
+                                   "--no-cold"])
+    assert res.exit_code == 0, res.output

@@ -164,6 +164,7 @@ def test_resume_with_other_settings_is_refused(tmp_path):
         acquire(out, scene="materials", preset="tiny")
 
 
+@pytest.mark.slow
 def test_killed_acquisition_process_resumes(tmp_path, tiny_store):
     """Kill a real `srf acquire` process part-way (SIGKILL), rerun it, get the same store."""
     out = tmp_path / "k.srf"
@@ -209,6 +210,7 @@ def test_build_makes_codes_from_raw_and_resumes(tmp_path, tiny_store):
         assert np.array_equal(a.code(v).basis, b.code(v).basis)
 
 
+@pytest.mark.slow
 def test_build_on_a_two_process_cluster_equals_serial(tmp_path, tiny_store):
     """`srf build --workers 2`: views compressed on a local Dask cluster, resumed part-way,
     give the same codes as the serial build."""

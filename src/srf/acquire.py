@@ -20,54 +20,11 @@ from srf import codec
 from srf.capture.scenes import builtin_scene
 from srf.capture.stage import DirectionalLights, LightStage
 from srf.errors import StoreError
-from srf.rig import PRESETS, Preset, Rig, get_preset
+from srf.rig import PRESETS, Rig, get_preset
+from srf.settings import AcquireSettings, check_codec_psnr  # noqa: F401 (re-exported)
 from srf.store import SrfStore, commit, partial_path, remove
 
 ProgressFn = Callable[[int, int], None]
-
-
-#: The codec targets a store may ask for (dB, the codec's PSNR): below, the codes are useless;
-#: above, int8 codes fall short of the target (from about 55 dB at 30 lights).
-CODEC_PSNR_RANGE = (20.0, 60.0)
-
-
-def check_codec_psnr(db) -> float:
-    """A codec PSNR target (dB) checked against :data:`CODEC_PSNR_RANGE`; StoreError otherwise."""
-    lo, hi = CODEC_PSNR_RANGE
-    try:
-        x = float(db)
-    except (TypeError, ValueError):
-        raise StoreError(f"codec PSNR target must be a number of dB, got {db!r}") from None
-    if not (lo <= x <= hi):
-        raise StoreError(f"codec PSNR target must be in [{lo:g}, {hi:g}] dB, got {db!r}")
-    return x
-
-
-@dataclass(frozen=True)
-class AcquireSettings:
-    """What an acquisition does beyond the rig; stored in the store's ``settings`` attribute."""
-
-    spp: int = 2
-    hull_resolution: int = 128
-    surfel_spacing_px: float = 1.0
-    tile: int = 16
-    codec_tile: int = codec.DEFAULT_TILE
-    k_max: int = 32
-    target_psnr_db: float = 40.5
-    keep_raw: bool = False
-
-    @staticmethod
-    def from_preset(p: Preset, keep_raw: bool = False,
-                    codec_psnr_db: float | None = None) -> "AcquireSettings":
-        extra = {} if codec_psnr_db is None else {"target_psnr_db": check_codec_psnr(codec_psnr_db)}
-        return AcquireSettings(spp=p.spp, hull_resolution=p.hull_resolution,
-                               surfel_spacing_px=p.surfel_spacing_px, tile=p.tile,
-                               keep_raw=keep_raw, **extra)
-
-    def as_attrs(self) -> dict:
-        return {"spp": self.spp, "hull_resolution": self.hull_resolution,
-                "surfel_spacing_px": self.surfel_spacing_px, "codec_tile": self.codec_tile,
-                "k_max": self.k_max, "target_psnr_db": self.target_psnr_db}
 
 
 @dataclass
@@ -100,7 +57,7 @@ def acquire(
     """Acquire ``scene`` with ``rig`` (or the preset's rig) into the store ``out``.
 
     ``encode=False`` (needs ``keep_raw``) leaves compression to ``srf build``.
-    ``codec_psnr_db``: the codec's PSNR target (default 40.5 dB; higher keeps more detail and
+    ``codec_psnr_db``: the codec's PSNR target (default :data:`srf.codec.TARGET_PSNR_DB`; higher keeps more detail and
     costs more bytes, see docs/store.md).
 
     ``max_views`` stops after rendering that many views (leaving a resumable partial store);

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator, model_validator
 
 from srf.errors import InputError, SrfError
 from srf.warps import Keyframes
@@ -98,17 +98,28 @@ class OutputSpec(_Model):
         return range(0, max(1, int(round((self.duration or 4.0) * self.fps))))
 
 
-class RenderSpec(_Model):
-    """[render]: the renderer's options (srf.render.RenderOptions)."""
+def _render_spec() -> type[BaseModel]:
+    """The ``[render]`` table's model, derived from :class:`srf.render.RenderOptions` (its
+    scene-file fields, their types, defaults and ranges: one source of defaults), plus
+    ``allow_degenerate``."""
+    from srf.render.options import scene_fields
 
-    lookup: Literal["rotation", "none", "inverse-jacobian", "fitted-brdf"] = "rotation"
-    lowpass_px: Annotated[float, Field(ge=0, le=4)] = 0.3
-    k_cameras: Annotated[int, Field(ge=1, le=16)] = 4
-    k_lights: Annotated[int, Field(ge=1, le=16)] = 4
-    cache_mb: Annotated[float, Field(gt=0)] = 256.0
-    env_samples: Annotated[int, Field(ge=1, le=4096)] = 128
-    sampling: Literal["auto", "nearest", "bilinear"] = "auto"
-    allow_degenerate: bool = False
+    types = {"int": int, "float": float, "str": str}
+    fields: dict[str, Any] = {}
+    for name, f in scene_fields().items():
+        m = f.metadata
+        if "choices" in m:
+            typ = Literal[tuple(m["choices"])]
+        else:
+            typ = Annotated[types[f.type], Field(**{k: m[k] for k in ("ge", "gt", "le") if k in m})]
+        fields[name] = (typ, Field(f.default, description=m["doc"]))
+    fields["allow_degenerate"] = (bool, Field(False, description="warn and skip surfels where the "
+                                              "warp's Jacobian is singular or flips orientation"))
+    return create_model("RenderSpec", __base__=_Model, __doc__="[render]: the renderer's options "
+                        "(srf.render.RenderOptions).", **fields)
+
+
+RenderSpec = _render_spec()
 
 
 class CameraSpec(_Model):
@@ -353,10 +364,10 @@ class Animation:
     def render_options(self):
         from srf.render import RenderOptions
 
+        from srf.render.options import SCENE_KEYS
+
         r = self.scene.render
-        return RenderOptions(lookup=r.lookup, lowpass_px=r.lowpass_px, k_cameras=r.k_cameras,
-                             k_lights=r.k_lights, cache_mb=r.cache_mb, env_samples=r.env_samples,
-                             sampling=r.sampling, naive_stats=False)
+        return RenderOptions(**{k: getattr(r, k) for k in SCENE_KEYS}, naive_stats=False)
 
 
 # --------------------------------------------------------------------------------------------

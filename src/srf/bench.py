@@ -57,8 +57,9 @@ def store_name(scene: str, preset: str) -> str:
 
 
 def ensure_store(scene: str = "doll", preset: str = "doll", progress=None) -> Path:
-    """The cached benchmark store, acquired and built on first use (the doll preset: about an
-    hour and a half on 2 cores; the acquisition resumes if interrupted)."""
+    """The cached benchmark store, acquired and built on first use (the doll preset: about 50
+    minutes on 2 cores; the acquisition resumes if interrupted). ``progress(what, done,
+    total)`` follows both stages."""
     from srf.acquire import acquire
     from srf.build import build
     from srf.store import SrfStore
@@ -66,7 +67,9 @@ def ensure_store(scene: str = "doll", preset: str = "doll", progress=None) -> Pa
     path = cache_dir() / store_name(scene, preset)
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
-        acquire(path, scene=scene, preset=preset, progress=progress)
+        # acquire reports (done, total); build and this function (what, done, total)
+        step = None if progress is None else (lambda d, t: progress(f"acquire {scene}/{preset}", d, t))
+        acquire(path, scene=scene, preset=preset, progress=step)
     s = SrfStore.open(path, require=("acquire",))
     if not all((s.stage(n) or {}).get("complete") for n in ("codes", "impostor")):
         build(str(path), progress=progress)
@@ -108,7 +111,7 @@ _STAGES = ("ms_deform", "ms_cull", "ms_lookup", "ms_camera_weights", "ms_light_w
            "ms_execute", "ms_splat")
 
 
-def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), cache_mb: float = 256.0,
+def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), cache_mb: float | None = None,
               views: tuple[int, ...] | None = None, cold: bool = True, progress=None) -> dict:
     """Run the benchmark on the store at ``store_path``; returns the figures (JSON-ready).
 
@@ -123,6 +126,8 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
 
     if frames < 1:
         raise InputError(f"frames must be at least 1, got {frames}")
+    if cache_mb is None:  # the renderer's default budget
+        cache_mb = RenderOptions().cache_mb
     store = SrfStore.open(store_path, require=("acquire", "codes", "impostor"))
     tt = (store.rig.meta or {}).get("turntable", {})
     dist, fov = float(tt.get("distance", 3.2)), float(tt.get("fov_deg", 32.0))

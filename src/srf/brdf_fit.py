@@ -1,4 +1,4 @@
-"""The ``fitted-brdf`` baseline (DESIGN section 14(c)): a per-surfel parametric BRDF fitted to
+"""The ``fitted-brdf`` baseline (design §14): a per-surfel parametric BRDF fitted to
 the reflectance data, rendered with the deformed normal.
 
 It is the explicit model the paper's data-driven look-up is compared against, so it is built to
@@ -27,7 +27,7 @@ possible where the impostor's normal is right. The model depends on the directio
 ``n.l, n.v, n.h, l.h``, so it is isotropic (no tangent).
 
 Units: a reflectance image holds radiance per unit irradiance at normal incidence
-(DESIGN section 3), so a sample's value is ``f(l, v) * max(0, n.l)`` (``rig.light_rgb`` is
+(design §3), so a sample's value is ``f(l, v) * max(0, n.l)`` (``rig.light_rgb`` is
 not applied again); a light of RGB intensity ``I`` (irradiance-scaled: ``A(d) I`` for a point
 light) contributes ``I * f * max(0, n.l)``.
 

@@ -5,7 +5,7 @@ Stages, each recorded in ``attrs["stages"]`` only once its arrays are fully writ
 - ``codes``: compress the raw images view by view (skipped when acquisition already did it);
   views already coded are skipped on a rerun.
 - ``impostor``: visual hull from the masks, surfels with their local frames and camera
-  visibility bits (DESIGN section 6), and, for builtin scenes whose true mesh is known, the hull
+  visibility bits (design §6), and, for builtin scenes whose true mesh is known, the hull
   error and the visibility agreement measured against the true surface.
 """
 
@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from srf import codec
-from srf.acquire import check_codec_psnr
 from srf.errors import StoreError
+from srf.settings import AcquireSettings, check_codec_psnr
 from srf.store import SrfStore
 
 ProgressFn = Callable[[str, int, int], None]
@@ -72,6 +72,7 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
     run: list[str] = []
     secs: dict[str, float] = {}
     st = store.settings
+    acq = AcquireSettings.from_attrs(st)
 
     codes = store.stage("codes") or {}
     if (force and store.has("images")) or not codes.get("complete"):
@@ -87,8 +88,7 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         stop = max_views is not None and len(todo) > max_views
         if max_views is not None:
             todo = todo[:max_views]
-        opts = (int(st.get("codec_tile", codec.DEFAULT_TILE)), int(st.get("k_max", 32)),
-                float(st.get("target_psnr_db", 40.5)))
+        opts = (int(acq.codec_tile), int(acq.k_max), float(acq.target_psnr_db))
 
         def wrote(v, code):
             store.write_code(v, code)
@@ -116,7 +116,7 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         if stop:
             return BuildResult(run, secs)
         store.set_stage("codes", {"complete": True,
-                                  "target_psnr_db": float(st.get("target_psnr_db", 40.5)),
+                                  "target_psnr_db": float(acq.target_psnr_db),
                                   "max_rank": store.max_rank()})
         secs["codes"] = time.perf_counter() - t0
         run.append("codes")
@@ -130,8 +130,8 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         if progress:
             progress("impostor", 0, 1)
         surfels, hv, hf = build_impostor(store.rig, store.masks(),
-                                         resolution=int(st.get("hull_resolution", 128)),
-                                         spacing_px=float(st.get("surfel_spacing_px", 1.0)))
+                                         resolution=int(acq.hull_resolution),
+                                         spacing_px=float(acq.surfel_spacing_px))
         store.write_impostor(surfels, hv, hf)
         info: dict = {"complete": True, "surfels": int(len(surfels.p0)),
                       "spacing": float(surfels.spacing), "hull_faces": int(len(hf))}

@@ -21,6 +21,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from srf.errors import SrfError
+from srf.render.options import DEFAULTS as RENDER
+from srf.render.options import option_doc
+from srf.settings import TARGET_PSNR_DB
 
 app = typer.Typer(
     add_completion=False,
@@ -85,7 +88,7 @@ def acquire(
     rig: Optional[Path] = typer.Option(None, "--rig", help="Rig JSON replacing the preset's rig (see docs/rig.md)."),
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Also store the raw float16 images."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store or partial acquisition."),
-    codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help="Codec PSNR target in dB (default 40.5; higher: more detail, more bytes)."),
+    codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help=f"Codec PSNR target in dB (default {TARGET_PSNR_DB:g}; higher: more detail, more bytes)."),
 ):
     """Render a builtin scene in the virtual light stage into a new SRF store (resumable)."""
     from srf.acquire import acquire as run
@@ -174,8 +177,8 @@ def sheet(
     lights: int = typer.Option(6, "--lights", min=1, max=64),
 ):
     """Write a tone-mapped contact sheet of reflectance images (decoded) and masks."""
-    from srf.store import SrfStore
     from srf.files import write_png
+    from srf.store import SrfStore
     from srf.viz import contact_sheet
 
     s = SrfStore.open(store, require=("acquire", "codes"))
@@ -210,28 +213,32 @@ def render(
     env: Optional[str] = typer.Option(None, "--env", help="Lat-long HDR environment map (EXR), or a builtin: studio, sunset."),
     env_rotate: float = typer.Option(0.0, "--env-rotate", help="Turn the map about +Z (degrees)."),
     env_scale: float = typer.Option(1.0, "--env-scale", help="Multiply the map's radiance."),
-    env_path: str = typer.Option("auto", "--env-path", help="auto | project | sample"),
+    env_path: str = typer.Option(RENDER.env_path, "--env-path", help=f"auto | project | sample: {option_doc('env_path')}."),
+    env_samples: int = typer.Option(RENDER.env_samples, "--env-samples", help=option_doc("env_samples").capitalize() + "."),
     size: Optional[str] = typer.Option(None, "--size", help="WxH (default: the acquisition size)."),
     exposure: Optional[float] = typer.Option(None, "--exposure", help="PNG exposure in stops (default: automatic)."),
     filmic: bool = typer.Option(False, "--filmic", help="PNG: filmic shoulder instead of clipping."),
-    lowpass: float = typer.Option(0.3, "--lowpass", help="Screen-space low-pass radius of the splats (pixels)."),
-    cache_mb: float = typer.Option(256.0, "--cache-mb", help="Chunk cache budget (MB)."),
+    lowpass: float = typer.Option(RENDER.lowpass_px, "--lowpass", help=option_doc("lowpass_px").capitalize() + "."),
+    cache_mb: float = typer.Option(RENDER.cache_mb, "--cache-mb", help=option_doc("cache_mb").capitalize() + "."),
+    sampling: str = typer.Option(RENDER.sampling, "--sampling", help=f"auto | nearest | bilinear: {option_doc('sampling')}."),
+    k_cameras: int = typer.Option(RENDER.k_cameras, "--k-cameras", help=option_doc("k_cameras").capitalize() + "."),
+    k_lights: int = typer.Option(RENDER.k_lights, "--k-lights", help=option_doc("k_lights").capitalize() + "."),
     stats: bool = typer.Option(False, "--stats", help="Print the frame statistics and stage times."),
     warp: list[str] = typer.Option([], "--warp", help="name:key=value,... (repeatable, applied in order; see docs/warps.md)."),
     warp_file: Optional[Path] = typer.Option(None, "--warp-file", help="Warp stack as a JSON or TOML file (applied after --warp)."),
     time_: float = typer.Option(0.0, "--time", help="Time t at which keyframed warp parameters are evaluated."),
-    lookup: str = typer.Option("rotation", "--lookup", help="rotation | none | inverse-jacobian | fitted-brdf"),
+    lookup: str = typer.Option(RENDER.lookup, "--lookup", help="rotation | none | inverse-jacobian | fitted-brdf"),
     viz: Optional[str] = typer.Option(None, "--viz", help="blend-cameras | blend-lights | anisotropy"),
     allow_degenerate: bool = typer.Option(False, "--allow-degenerate", help="Warn (and skip those surfels) instead of failing where the warp's Jacobian is singular or flips orientation."),
 ):
     """Render a stored reflectance field from a new viewpoint under new light, optionally deformed."""
     from srf.errors import InputError
+    from srf.files import write_exr, write_png
+    from srf.render import Renderer, RenderOptions
     from srf.render.envmap import EnvironmentMap
     from srf.render.lights import parse_light
-    from srf.render import Renderer, RenderOptions
     from srf.rig import camera_from_spec
     from srf.store import SrfStore
-    from srf.files import write_exr, write_png
     from srf.viz import auto_exposure, tonemap
 
     suffix = output.suffix.lower()
@@ -250,7 +257,8 @@ def render(
         lights = [parse_light("dir:dir=0.5,-0.6,0.62:rgb=1,1,1")]
     warp_obj = _warp_stack(warp, warp_file)
     r = Renderer(s, RenderOptions(lowpass_px=lowpass, cache_mb=cache_mb, env_path=env_path,
-                                  lookup=lookup, viz=viz))
+                                  env_samples=env_samples, sampling=sampling, k_cameras=k_cameras,
+                                  k_lights=k_lights, lookup=lookup, viz=viz))
     deformed = None
     if warp_obj is not None:
         deformed = r.deform(warp_obj, time_, allow_degenerate=allow_degenerate,
@@ -365,11 +373,11 @@ def animate(
 @user_errors
 def bench(
     store: Optional[str] = typer.Option(None, "--store", help="Benchmark this built store instead of the cached one of --preset."),
-    preset: str = typer.Option("doll", "--preset", help="Cached benchmark store: the doll scene at this preset (doll: generated once, about 1.5 h)."),
+    preset: str = typer.Option("doll", "--preset", help="Cached benchmark store: the doll scene at this preset, generated on first use (tiny: seconds; doll: about 50 min)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON."),
     frames: int = typer.Option(8, "--frames", min=1, help="Frames of the orbit (after a warm-up pass)."),
     size: str = typer.Option("512x512", "--size", help="WxH of the frames."),
-    cache_mb: float = typer.Option(256.0, "--cache-mb", help="Chunk cache budget of the cold runs (MB)."),
+    cache_mb: float = typer.Option(RENDER.cache_mb, "--cache-mb", help="Chunk cache budget of the cold runs (MB)."),
     views: Optional[int] = typer.Option(None, "--views", help="Blend over this many acquisition views (spread over the rig; the scaling table)."),
     cold: bool = typer.Option(True, "--cold/--no-cold", help="Also measure cold frames and the orbit's cache traffic at --cache-mb."),
 ):

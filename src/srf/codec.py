@@ -1,4 +1,4 @@
-"""Compression of reflectance images: tile-based adaptive-rank SVD (DESIGN section 7).
+"""Compression of reflectance images: tile-based adaptive-rank SVD (design §7).
 
 One view's reflectance images ``R_j(x)``, j < L, are cut into pixel tiles of side T (default 8;
 a store chunk, 16 or 32 pixels in the presets, holds whole codec tiles). In each tile:
@@ -81,6 +81,9 @@ LAYOUT = "tile-svd-color-v1"
 CODE_ARRAYS = ("coef", "basis", "scale", "color", "rank", "wide")
 #: Codec tile that measured best on the builtin scenes (8 divides the presets' chunk tiles).
 DEFAULT_TILE = 8
+#: The default codec target (dB, :func:`psnr_db` of a view's decoded object pixels): what
+#: ``srf acquire`` and ``srf build`` aim at unless ``--codec-psnr`` says otherwise.
+TARGET_PSNR_DB = 40.5
 
 _QMAX = 127.0  # 8-bit coefficients and basis entries, symmetric
 _QMAX4 = 7.0  # 4-bit coefficients, symmetric
@@ -323,7 +326,7 @@ def encode_view(
     mask: np.ndarray,
     tile: int = DEFAULT_TILE,
     k_max: int = 32,
-    target_psnr_db: float = 40.5,
+    target_psnr_db: float = TARGET_PSNR_DB,
 ) -> ViewCode:
     """Compress one view's reflectance images.
 

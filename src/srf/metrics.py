@@ -1,4 +1,4 @@
-"""Image comparison against ground truth (DESIGN section 14; the issues' accuracy protocol).
+"""Image comparison against ground truth (design §14: the evaluation protocol).
 
 Both images are tone-mapped the same way: ``ldr = clip(srgb(k * hdr), 0, 1)`` with k chosen so
 that the ground truth's 99.5th percentile over its object pixels maps to 1. Then

@@ -1,4 +1,4 @@
-"""Calibrated acquisition rig: pinhole cameras and directional lights (DESIGN section 3).
+"""Calibrated acquisition rig: pinhole cameras and directional lights (design §3).
 
 Conventions
 -----------

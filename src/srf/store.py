@@ -1,4 +1,4 @@
-"""The SRF store: one zarr v3 group holding a whole surface reflectance field (DESIGN section 4).
+"""The SRF store: one zarr v3 group holding a whole surface reflectance field (design §4).
 
 Layout (V views, L lights, H x W images, T pixel tile, K code components, N surfels)::
 

@@ -5,7 +5,6 @@ Image files are written by :mod:`srf.files`."""
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from srf.errors import InputError

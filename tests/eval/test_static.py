@@ -44,7 +44,7 @@ def test_env_paths_agree(tiny_records):
     r = {r["case"]: r for r in tiny_records[0]}["env_paths"]
     assert r["stats"]["env_path"] == "sample"
     assert r["gt_stats"]["reference_stats"]["env_path"] == "project"
-    # the figures hold on tiny: within 2 % in mean radiance and above 30 dB
+    # the targets hold on tiny: within 2 % in mean radiance and above 30 dB
     assert r["mean_radiance_rel_diff"] < 0.02
     assert r["psnr_db"] > 30
     mp, ms = np.array(r["mean_radiance_project"]), np.array(r["mean_radiance_sample"])

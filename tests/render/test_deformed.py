@@ -1,4 +1,4 @@
-"""Rendering deformed surfels: the look-up laws on a real store (DESIGN 9, 14), the look-up
+"""Rendering deformed surfels: the look-up laws on a real store (design §9, §14), the look-up
 baselines, the blending-field and anisotropy visualizations."""
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""Tests of srf.shading: shading operations, chunk cache and deferred execution (DESIGN 12)."""
+"""Tests of srf.shading: shading operations, chunk cache and deferred execution (design §12)."""
 
 from __future__ import annotations
 

@@ -67,3 +67,53 @@ def test_sorted_and_naive_orders_render_the_same(demo_store):
 def test_nothing_to_light_is_an_error(demo_renderer):
     with pytest.raises(InputError, match="nothing lights the scene"):
         demo_renderer.render(Camera.orbit(0, 0, 4.0), [])
+
+
+@pytest.fixture(scope="module")
+def per_view_store(tiny_store, tmp_path_factory):
+    """The tiny doll acquired again with every view's light set in its own random order: per-view
+    light sets (``rig.shared_lights`` is False) that are physically the shared set of
+    ``tiny_store``."""
+    from srf.acquire import acquire
+    from srf.build import build
+    from srf.rig import Rig
+
+    base = SrfStore.open(tiny_store).rig
+    rng = np.random.default_rng(0)
+    perm = np.stack([rng.permutation(base.n_lights) for _ in range(base.n_views)])[..., None]
+    rig = Rig(K=base.K, R=base.R, t=base.t, size=base.size,
+              light_dir=np.take_along_axis(base.light_dir, perm, 1),
+              light_rgb=np.take_along_axis(base.light_rgb, perm, 1), name=base.name, meta=base.meta)
+    path = tmp_path_factory.mktemp("per_view") / "doll.srf"
+    acquire(path, scene="doll", preset="tiny", rig=rig)
+    build(str(path))
+    return SrfStore.open(path, require=("acquire", "codes", "impostor"))
+
+
+def test_per_view_light_sets_render_as_the_shared_set(tiny_store, per_view_store):
+    """The per-view light path (light weights per selected camera) renders what the shared
+    path renders when each view's set is the shared one reordered: undeformed and deformed,
+    point and directional lights, and an environment sampled into directional lights."""
+    from srf import warps
+    from srf.render.envmap import EnvironmentMap
+
+    shared = SrfStore.open(tiny_store, require=("acquire", "codes", "impostor"))
+    assert shared.rig.shared_lights and not per_view_store.rig.shared_lights
+    cam = Camera.orbit(40, 20, 3.6, 32, 64, 64)
+    lights = [PointLight((1.6, -1.2, 1.4), (9.0, 7.0, 5.0)), PointLight((-1.4, 1.6, 0.8), (2.0, 3.0, 7.0)),
+              DirectionalLight((0.3, -0.4, 0.8), (0.5, 0.4, 0.3))]
+    env = EnvironmentMap.builtin("studio")
+    warp = warps.parse_warp("sinusoid")
+    for opts, kw in ((RenderOptions(), {"lights": lights}),
+                     (RenderOptions(env_path="sample", env_samples=24), {"env": env})):
+        rs, rp = Renderer(shared, opts), Renderer(per_view_store, opts)
+        for deform in (False, True):
+            fs = rs.render(cam, deformed=rs.deform(warp, 0.2) if deform else None, **kw)
+            fp = rp.render(cam, deformed=rp.deform(warp, 0.2) if deform else None, **kw)
+            m = fs.alpha > 0.5
+            assert m.sum() > 200 and np.array_equal(fs.alpha > 0.5, fp.alpha > 0.5)
+            peak = fs.rgb[m].max()
+            assert peak > 0 and np.abs(fs.rgb - fp.rgb).max() < 1e-5 * peak
+    # projecting a map onto "the" acquisition lights needs one set: a clean error
+    with pytest.raises(InputError, match="one light set shared by all views"):
+        Renderer(per_view_store).render(cam, env=env)

@@ -1,4 +1,4 @@
-"""EWA surface splatting (srf.splat, DESIGN section 13): laws, and the Numba kernels against
+"""EWA surface splatting (srf.splat, design §13): laws, and the Numba kernels against
 their NumPy twins."""
 
 from __future__ import annotations

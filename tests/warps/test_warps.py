@@ -1,4 +1,4 @@
-"""Warps (srf.warps, DESIGN 8): Jacobians, composition, keyframes, parsing, degeneracy, and the
+"""Warps (srf.warps, design §8): Jacobians, composition, keyframes, parsing, degeneracy, and the
 doll's arm lift."""
 
 from __future__ import annotations

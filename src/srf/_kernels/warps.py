@@ -1,7 +1,7 @@
 """Numba kernel of deformation (``srf.warps``), with its reference twin ``*_ref``.
 
 A warp gives, per surfel n, the Jacobian J_n (3, 3) at its rest position; the surfel's tangent
-axes are carried by it (DESIGN 8) and det J_n flags degeneracy (``warps.check_degenerate``).
+axes are carried by it (design §8) and det J_n flags degeneracy (``warps.check_degenerate``).
 """
 
 from __future__ import annotations

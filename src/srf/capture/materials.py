@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from srf import validate
 from srf._kernels import materials as _k
 from srf.errors import InputError
 
@@ -171,20 +172,13 @@ def _check_ids(table: MaterialTable, mat_id) -> np.ndarray:
     return np.ascontiguousarray(mid, dtype=np.int32)
 
 
-def _check_vec(name: str, a, n: int) -> np.ndarray:
-    a = np.asarray(a)
-    if a.shape != (n, 3):
-        raise InputError(f"{name} must have shape ({n}, 3), got {a.shape}")
-    return np.ascontiguousarray(a, dtype=np.float32)
-
-
 def _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo):
     if not isinstance(table, MaterialTable):
         raise InputError(f"expected a MaterialTable, got {type(table).__name__}")
     mid = _check_ids(table, mat_id)
     N = mid.shape[0]
     return (mid,) + tuple(
-        _check_vec(nm, a, N)
+        validate.points(a, nm, N, dtype=np.float32, finite=False)
         for nm, a in (("albedo", albedo), ("n", n), ("tangent", tangent), ("wi", wi), ("wo", wo))
     )
 
@@ -200,7 +194,7 @@ def albedo_at(table: MaterialTable, mat_id, p_rest) -> np.ndarray:
     if not isinstance(table, MaterialTable):
         raise InputError(f"expected a MaterialTable, got {type(table).__name__}")
     mid = _check_ids(table, mat_id)
-    p = _check_vec("p_rest", p_rest, mid.shape[0])
+    p = validate.points(p_rest, "p_rest", mid.shape[0], dtype=np.float32, finite=False)
     out = np.empty((mid.shape[0], 3), dtype=np.float32)
     if mid.shape[0]:
         _k.albedo_kernel(table.params, mid, p, out)
@@ -210,7 +204,7 @@ def albedo_at(table: MaterialTable, mat_id, p_rest) -> np.ndarray:
 def albedo_at_ref(table: MaterialTable, mat_id, p_rest) -> np.ndarray:
     """Plain-NumPy twin of :func:`albedo_at`."""
     mid = _check_ids(table, mat_id)
-    p = _check_vec("p_rest", p_rest, mid.shape[0])
+    p = validate.points(p_rest, "p_rest", mid.shape[0], dtype=np.float32, finite=False)
     return _k.albedo_ref(table.params, mid, p).astype(np.float32)
 
 

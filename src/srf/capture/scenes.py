@@ -1,4 +1,4 @@
-"""Builtin scenes of the virtual light stage (DESIGN section 5).
+"""Builtin scenes of the virtual light stage (design §5).
 
 A :class:`Scene` is one triangle mesh made of closed parts, each face tagged with a material and a
 part, with smooth per-vertex shading normals and a per-vertex tangent field (the direction of

@@ -1,4 +1,4 @@
-"""The virtual light stage: renders reflectance images of a builtin scene (DESIGN section 5).
+"""The virtual light stage: renders reflectance images of a builtin scene (design §5).
 
 Direct lighting only, with shadow rays, ray cast by Embree. Per view: ``spp x spp`` stratified
 primary rays per pixel (shared by all lights), then per hit sample and light a shadow ray; all
@@ -9,7 +9,7 @@ the fraction of samples that hit.
 Radiance of a hit sample under one light: ``brdf_cos(wi, wo) * rgb * A * unoccluded`` with
 ``A = 1`` for directional lights and ``A(d) = 1 / (c + l d + q d^2)`` for point lights. Under
 unit-intensity directional lights (the rig's acquisition lights) the images are the reflectance
-images ``R[c, l]`` of DESIGN section 3.
+images ``R[c, l]`` of design §3.
 
 Shading details: the geometric normal decides the lit side (``ng . wi <= 0`` is unlit, so smooth
 normals do not light the far side of the terminator); shadow rays start ``1e-5 * diagonal``
@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from srf import validate
 from srf._kernels import stage as _k
 from srf.capture.materials import MaterialTable, albedo_at, brdf_cos
 from srf.capture.scenes import Scene, any_tangents
@@ -50,17 +51,6 @@ _MIN_COS_VIEW = 1e-3
 # --------------------------------------------------------------------------------------------
 
 
-def _rgb_array(rgb, L: int, what: str) -> np.ndarray:
-    a = np.asarray(rgb, np.float64)
-    if a.shape == (3,):
-        a = np.broadcast_to(a, (L, 3)).copy()
-    if a.shape != (L, 3):
-        raise InputError(f"{what} rgb must have shape ({L}, 3) or (3,), got {a.shape}")
-    if not np.all(np.isfinite(a)) or np.any(a < 0):
-        raise InputError(f"{what} rgb must be finite and non-negative")
-    return a
-
-
 @dataclass
 class DirectionalLights:
     """Directional lights: directions (L, 3) f8 unit vectors from the object toward the light
@@ -79,7 +69,7 @@ class DirectionalLights:
         if not np.all(np.isfinite(d)) or np.any(nrm < 1e-12):
             raise InputError("light directions must be finite nonzero vectors")
         self.directions = d / nrm[:, None]
-        self.rgb = _rgb_array(np.ones(3) if self.rgb is None else self.rgb, len(d), "directional light")
+        self.rgb = validate.rgb_rows(np.ones(3) if self.rgb is None else self.rgb, len(d), "directional light rgb")
 
     def __len__(self) -> int:
         return len(self.directions)
@@ -110,7 +100,7 @@ class PointLights:
         if not np.all(np.isfinite(p)):
             raise InputError("point light positions must be finite")
         self.positions = p
-        self.rgb = _rgb_array(np.ones(3) if self.rgb is None else self.rgb, len(p), "point light")
+        self.rgb = validate.rgb_rows(np.ones(3) if self.rgb is None else self.rgb, len(p), "point light rgb")
         a = np.asarray(self.attenuation, np.float64)
         if a.shape != (3,) or not np.all(np.isfinite(a)) or np.any(a < 0) or not np.any(a > 0):
             raise InputError(

@@ -1,13 +1,13 @@
 """The deformation suite: appearance preservation under warps, against the light stage's truth.
 
-``srf eval STORE [STORE ...] --suite deform`` (the deformation issue's protocol, DESIGN 14; the
+``srf eval STORE [STORE ...] --suite deform`` (design §14; the
 quantitative version of the paper's Fig. 13). For each store of a builtin scene and each warp of
 :data:`WARPS`, the virtual light stage renders the deformed mesh (:meth:`Scene.deformed`:
 normals from the warped mesh, tangents carried by the Jacobian, textures at rest positions) at a
 novel view (between acquisition cameras) under the static suite's three colored point lights;
 srf renders the deformed surfels with each look-up method of :data:`METHODS`:
 
-- ``rotation``: the paper's look-up function L (DESIGN 9), the default;
+- ``rotation``: the paper's look-up function L (design §9), the default;
 - ``none``: object-space directions used as if undeformed;
 - ``inverse-jacobian``: directions mapped by J^-1 and normalized;
 - ``fitted-brdf``: a per-surfel parametric BRDF fitted to the reflectance data, shaded with the
@@ -35,11 +35,11 @@ from pathlib import Path
 import numpy as np
 
 from srf.errors import InputError
-from srf.eval.protocol import (GroundTruth, ProgressFn, class_regions, error_map, jsonable, num,
-                               num_dict, scene_of)
+from srf.eval.protocol import GroundTruth, ProgressFn, class_regions, error_map, jsonable, num, num_dict, scene_of
 from srf.eval.static import static_cases
 from srf.render.lights import PointLight
 from srf.rig import Camera
+from srf.settings import AcquireSettings
 
 #: Look-up methods compared, then the undeformed reference.
 METHODS = ("rotation", "none", "inverse-jacobian", "fitted-brdf")
@@ -57,7 +57,7 @@ class WarpCase:
     scenes: tuple[str, ...] | None = None
 
 
-#: The suite's warps (the issue's list): a rigid motion, a 2:1 stretch, the paper's sinusoid, a
+#: The suite's warps: a rigid motion, a 2:1 stretch, the paper's sinusoid, a
 #: twist, a bend, and the doll's arm lift (linear-blend skinning). Strong enough that the look-up
 #: matters beyond the ~0.5 dB spread of novel-view interpolation: the sinusoid's slope
 #: 2 pi a / wavelength is 0.63 and the bend starts below the hem. The stretch is along z (a 2:1
@@ -71,7 +71,7 @@ WARPS = (
     WarpCase("arm_lift", "skin:rig=doll,arm=left,angle=80", scenes=("doll",)),
 )
 
-#: Material classes whose margins the issue's conditions check.
+#: Material classes whose margins the suite's conditions check.
 CHECKED_CLASSES = ("specular", "anisotropic")
 
 
@@ -154,7 +154,7 @@ def run_deform_suite(store_paths, size: tuple[int, int] | None = None, warps=Non
         path, store, scene_name, scene = stores[si]
         if progress:
             progress(f"{scene_name}/{wc.name}", i, len(jobs))
-        gt_spp = int(spp if spp is not None else store.settings.get("spp", 2))
+        gt_spp = int(spp if spp is not None else AcquireSettings.from_attrs(store.settings).spp)
         case = {c.name: c for c in static_cases(store.rig, size, seed)}["point_lights"]
         warp = W.parse_warp(wc.spec)
         dscene = scene.deformed(warp, 0.0)
@@ -243,7 +243,7 @@ def _lookup_table(records):
 
 
 def conditions(records: list[dict]) -> list[dict]:
-    """The issue's conditions, one row per check with its margin (dB) and whether it is met:
+    """The suite's conditions, one row per check with its margin (dB) and whether it is met:
 
     - rigid warp: ``rotation`` within 0.5 dB of the undeformed reference (same relative
       configuration) and ``none`` clearly worse (by more than 1 dB), over the whole object;

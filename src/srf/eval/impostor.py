@@ -1,4 +1,4 @@
-"""Evaluation of the impostor against a scene's true mesh (DESIGN section 14).
+"""Evaluation of the impostor against a scene's true mesh (design §14).
 
 - :func:`closest_points`: exact closest points on a triangle mesh (KD-tree over covering proxy
   points of the triangles, then an exact candidate search).

@@ -1,6 +1,6 @@
 """The static accuracy suite: srf renders of an undeformed store against the light stage's truth.
 
-``srf eval STORE --suite static`` (the relighting issue's protocol, DESIGN section 14). The store
+``srf eval STORE --suite static`` (design §14). The store
 must hold a builtin scene (``attrs["scene"]["name"]``), so the virtual light stage can render the
 ground truth of any camera and lights. Cases, on the store's rig:
 
@@ -28,7 +28,7 @@ Every case is scored by :func:`srf.metrics.compare`: both images tone-mapped wit
 truth's exposure k (99.5th percentile over object pixels -> 1), ``clip(srgb(k hdr), 0, 1)``,
 PSNR and FLIP over the ground truth's object mask, SSIM (Gaussian, sigma 1.5) over its bounding
 box. Records carry the camera, the lights, timings, the renderer's frame statistics and the
-issue's targets; :func:`write_report` writes them as JSON.
+targets; :func:`write_report` writes them as JSON.
 """
 
 from __future__ import annotations
@@ -41,11 +41,21 @@ from pathlib import Path
 import numpy as np
 
 from srf.errors import InputError
-from srf.eval.protocol import (GroundTruth, ProgressFn, error_map, jsonable, num, num_dict,
-                               per_class_psnr, scene_of, stage_lights)
+from srf.eval.protocol import (
+    GroundTruth,
+    ProgressFn,
+    error_map,
+    jsonable,
+    num,
+    num_dict,
+    per_class_psnr,
+    scene_of,
+    stage_lights,
+)
 from srf.render.envmap import EnvironmentMap
 from srf.render.lights import DirectionalLight, PointLight
 from srf.rig import Camera, Rig, direction_from_angles
+from srf.settings import AcquireSettings
 
 CASES = ("captured", "novel_view", "novel_light", "novel_both", "point_lights", "env", "env_paths")
 """The cases of the static suite, in the order they run."""
@@ -59,7 +69,7 @@ TARGETS: dict[str, dict[str, float]] = {
     "env": {"psnr_db": 30.0, "flip": 0.10},
     "env_paths": {"psnr_db": 30.0, "mean_radiance_rel_diff": 0.02},
 }
-"""The issue's targets per case: ``psnr_db`` and ``ssim`` are lower bounds, ``flip`` and
+"""The targets per case (design §14): ``psnr_db`` and ``ssim`` are lower bounds, ``flip`` and
 ``mean_radiance_rel_diff`` upper bounds."""
 
 _LOWER_IS_BETTER = ("flip", "mean_radiance_rel_diff")
@@ -313,7 +323,7 @@ def run_static_suite(store_path, size: tuple[int, int] | None = None, cases=None
     scene_name, scene = scene_of(store)
     all_cases = {c.name: c for c in static_cases(store.rig, size, seed, env_gt_lights)}
     todo = [all_cases[n] for n in names]
-    gt_spp = int(spp if spp is not None else store.settings.get("spp", 2))
+    gt_spp = int(spp if spp is not None else AcquireSettings.from_attrs(store.settings).spp)
     gt = GroundTruth(scene, gt_spp)
     if figure_dir is not None:
         figure_dir = Path(figure_dir)

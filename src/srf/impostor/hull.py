@@ -1,4 +1,4 @@
-"""Visual hull from anti-aliased silhouette masks (DESIGN section 6).
+"""Visual hull from anti-aliased silhouette masks (design §6).
 
 The hull is the iso-surface at 0.5 of a continuous field on a voxel grid: per voxel, the minimum
 over views of the bilinearly sampled mask at the voxel center's projection. Because the masks are

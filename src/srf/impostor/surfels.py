@@ -1,4 +1,4 @@
-"""Surfels on the impostor: sampling, local frames, Rodrigues vectors, visibility bits (DESIGN 6).
+"""Surfels on the impostor: sampling, local frames, Rodrigues vectors, visibility bits (design §6).
 
 Each surfel (paper Table I) has a rest position ``p0``, orthogonal tangent axes ``u0, v0`` of
 length equal to the splat radius, the outward normal ``n0 = u0 x v0 / |u0 x v0|``, the Rodrigues

@@ -12,7 +12,17 @@ function L), :mod:`~srf.render.ulr` (camera and light weights), :mod:`~srf.rende
 execution against the chunk cache), :mod:`~srf.render.splat` (EWA splatting).
 """
 
-from srf.render.options import RenderOptions
-from srf.render.renderer import Frame, Renderer
-
 __all__ = ["Renderer", "RenderOptions", "Frame"]
+
+
+def __getattr__(name: str):
+    # lazy: importing srf.render.options (the CLI's defaults) must not load the whole renderer
+    if name == "RenderOptions":
+        from srf.render.options import RenderOptions
+
+        return RenderOptions
+    if name in ("Renderer", "Frame"):
+        from srf.render import renderer
+
+        return getattr(renderer, name)
+    raise AttributeError(f"module 'srf.render' has no attribute {name!r}")

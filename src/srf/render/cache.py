@@ -13,13 +13,14 @@ from __future__ import annotations
 import numpy as np
 
 from srf.errors import InputError
+from srf.render.options import DEFAULTS
 from srf.render.source import ChunkGeometry
 
 __all__ = ["DEFAULT_CACHE_BYTES", "ChunkCache"]
 
-#: Default byte budget of a decoded-chunk cache made on its own (the renderer sizes its cache
-#: from ``RenderOptions.cache_mb``).
-DEFAULT_CACHE_BYTES = 64 << 20
+#: Default byte budget of a decoded-chunk cache: ``RenderOptions.cache_mb`` (the renderer passes
+#: its options' budget).
+DEFAULT_CACHE_BYTES = int(DEFAULTS.cache_mb * 2**20)
 
 
 class ChunkCache:

@@ -1,4 +1,4 @@
-"""The look-up function L (paper eqs. 7-10, DESIGN section 9).
+"""The look-up function L (paper eqs. 7-10, design §9).
 
 A deformed surfel with warped tangent axes u, v gets an orthonormal frame M built symmetrically
 from u and v; L maps object-space (deformed) directions to acquisition space:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from srf.errors import InputError
 
 __all__ = ["RenderOptions", "DEFAULTS", "LOOKUPS", "VIZ", "ENV_PATHS", "SAMPLINGS", "ORDERS",
-           "EXTRAPOLATION_DEG", "option_doc", "scene_fields"]
+           "EXTRAPOLATION_DEG", "SCENE_KEYS", "option_doc", "scene_fields"]
 
 #: Look-up methods (``--lookup``): the paper's rotation L (design §9), and the evaluation's
 #: baselines.
@@ -34,9 +34,14 @@ ORDERS = ("sorted", "naive")
 EXTRAPOLATION_DEG = 20.0
 
 
-def _opt(default, doc: str, *, scene: bool = False, **constraint):
-    """A field with its doc, its constraint (choices, ge, gt, le) and whether scene files set it."""
-    return field(default=default, metadata={"doc": doc, "scene": scene, **constraint})
+def _opt(default, doc: str, **constraint):
+    """A field with its doc and its constraint (choices, or ge / gt / le)."""
+    return field(default=default, metadata={"doc": doc, **constraint})
+
+
+#: The fields a scene file's ``[render]`` table may set, in the order scene files dump them
+#: (the order is part of an animation's digest, so frames rendered before stay valid).
+SCENE_KEYS = ("lookup", "lowpass_px", "k_cameras", "k_lights", "cache_mb", "env_samples", "sampling")
 
 
 @dataclass(frozen=True)
@@ -47,20 +52,19 @@ class RenderOptions:
 
     # 4, not 3: on a regular light grid a query at a cell center ties its 3rd and 4th lights,
     # which zeroes the 3rd weight (+2.3 dB on novel_light, demo doll)
-    k_cameras: int = _opt(4, "acquisition cameras blended per surfel (ULR neighbours)",
-                          scene=True, ge=1, le=16)
+    k_cameras: int = _opt(4, "acquisition cameras blended per surfel (ULR neighbours)", ge=1, le=16)
     k_lights: int = _opt(4, "acquisition lights blended per new light direction (ULR neighbours)",
-                         scene=True, ge=1, le=16)
+                         ge=1, le=16)
     cache_mb: float = _opt(256.0, "byte budget of the decoded-chunk cache (MB; inf: unbounded)",
-                           scene=True, gt=0)
+                           gt=0)
     # 0.3 px: +3.5 dB on the captured case and a tighter silhouette than 1 px
     lowpass_px: float = _opt(0.3, "screen-space low-pass radius of the splats (pixels)",
-                             scene=True, ge=0, le=4)
+                             ge=0, le=4)
     env_samples: int = _opt(512, "directional lights an environment map is sampled into "
-                                 "(the deformed object's path)", scene=True, ge=1, le=4096)
+                                 "(the deformed object's path)", ge=1, le=4096)
     env_path: str = _opt("auto", "environment lighting: project onto the acquisition lights "
                                  "(undeformed), sample into directional lights, or auto",
-                         scene=True, choices=ENV_PATHS)
+                         choices=ENV_PATHS)
     order: str = _opt("sorted", "shading-operation order: sorted (deferred, cache-ordered) or "
                                 "naive (the baseline)", choices=ORDERS)
     # nearest snaps each look-up to its pixel's center (one tap, no bilinear blur: better where
@@ -69,10 +73,10 @@ class RenderOptions:
     # frame magnifies the captures: at 5x nearest still scores +0.55 dB over bilinear)
     sampling: str = _opt("auto", "look-ups at the nearest pixel, bilinear, or auto (nearest "
                                  "when surfels are at most half an acquisition pixel apart)",
-                         scene=True, choices=SAMPLINGS)
+                         choices=SAMPLINGS)
     lookup: str = _opt("rotation", "how deformed directions map to acquisition space: the "
                                    "paper's rotation L, none, inverse-jacobian, or fitted-brdf",
-                       scene=True, choices=LOOKUPS)
+                       choices=LOOKUPS)
     viz: str | None = _opt(None, "a visualization instead of shading: blend-cameras, "
                                  "blend-lights or anisotropy", choices=VIZ + (None,))
     seed: int = _opt(0, "seed of the visualizations' random colours", ge=0)
@@ -125,5 +129,6 @@ def option_doc(name: str) -> str:
 
 
 def scene_fields() -> dict[str, dataclasses.Field]:
-    """The fields a scene file's ``[render]`` table sets, by name."""
-    return {f.name: f for f in dataclasses.fields(RenderOptions) if f.metadata.get("scene")}
+    """The fields a scene file's ``[render]`` table sets (:data:`SCENE_KEYS`), by name, in order."""
+    by_name = {f.name: f for f in dataclasses.fields(RenderOptions)}
+    return {k: by_name[k] for k in SCENE_KEYS}

@@ -31,6 +31,7 @@ from srf.render.lights import Light, pack_lights
 from srf.render.options import EXTRAPOLATION_DEG, RenderOptions
 from srf.render.source import CodeChunkSource
 from srf.rig import Camera
+from srf.settings import AcquireSettings
 from srf.store import SrfStore
 
 __all__ = ["Renderer", "Frame"]
@@ -68,7 +69,7 @@ class Renderer:
                                         int(budget * 2**20) if np.isfinite(budget) else None)
         sampling = self.options.sampling
         if sampling == "auto":
-            px = float(store.settings.get("surfel_spacing_px", 1.0))
+            px = float(AcquireSettings.from_attrs(store.settings).surfel_spacing_px)
             sampling = "nearest" if px <= 0.5 else "bilinear"
         self.sampling = sampling
         self._fit = None  # the fitted-brdf baseline's parameters, loaded on first use
@@ -137,7 +138,7 @@ class Renderer:
     # ------------------------------------------------------------------ deformation
     def deform(self, warp, t: float = 0.0, allow_degenerate: bool = False, warn=None):
         """The store's surfels deformed by ``warp`` at time ``t`` (srf.warps): positions and
-        tangent axes by the warp and its Jacobian (DESIGN 8). A Jacobian singular or flipping
+        tangent axes by the warp and its Jacobian (design §8). A Jacobian singular or flipping
         orientation at some surfels is an InputError naming the warp and the fraction affected;
         with ``allow_degenerate`` a warning, and those surfels are not rendered.
         Returns a :class:`srf.warps.Deformed` to pass as ``render(..., deformed=)``."""

@@ -1,4 +1,4 @@
-"""EWA surface splatting: deformed surfels -> HDR image, coverage and depth (DESIGN section 13).
+"""EWA surface splatting: deformed surfels -> HDR image, coverage and depth (design §13).
 
 A surfel is the ellipse ``x(s, t) = p + s u + t v``, ``s^2 + t^2 <= 1``, world frame; u, v are
 its (possibly skewed, stretched) tangent axes after deformation, |u| and |v| its splat radii.
@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from srf import validate
 from srf._kernels import splat as _k
 from srf.errors import InputError
 from srf.rig import Camera
@@ -104,20 +105,6 @@ def _check_camera(camera) -> None:
             f"camera image size must be positive, got {camera.width} x {camera.height}")
 
 
-def _as_n3(name: str, a, N: int | None) -> np.ndarray:
-    try:
-        arr = np.asarray(a, dtype=np.float32)
-    except (TypeError, ValueError):
-        raise InputError(f"splat: {name} must be a numeric (N, 3) array") from None
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise InputError(f"splat: {name} must have shape (N, 3), got {arr.shape}")
-    if N is not None and arr.shape[0] != N:
-        raise InputError(f"splat: {name} has {arr.shape[0]} rows, p has {N}")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(f"splat: {name} contains non-finite values")
-    return np.ascontiguousarray(arr)
-
-
 def _check_params(lowpass_px, depth_eps, cutoff, full_weight):
     if not (np.isfinite(lowpass_px) and lowpass_px >= 0):
         raise InputError(f"splat: lowpass_px must be a finite number >= 0, got {lowpass_px}")
@@ -132,11 +119,11 @@ def _check_params(lowpass_px, depth_eps, cutoff, full_weight):
 def _prepare(camera, p, u, v, color, lowpass_px, depth_eps, cutoff, full_weight):
     _check_camera(camera)
     _check_params(lowpass_px, depth_eps, cutoff, full_weight)
-    p = _as_n3("p", p, None)
+    p = validate.points(p, "splat: p", dtype=np.float32)
     N = p.shape[0]
-    u = _as_n3("u", u, N)
-    v = _as_n3("v", v, N)
-    color = _as_n3("color", color, N)
+    u = validate.points(u, "splat: u", N, dtype=np.float32)
+    v = validate.points(v, "splat: v", N, dtype=np.float32)
+    color = validate.points(color, "splat: color", N, dtype=np.float32)
     K = np.ascontiguousarray(camera.K, np.float64)
     Kinv = np.linalg.inv(K)
     R = np.ascontiguousarray(camera.R, np.float64)
@@ -180,7 +167,8 @@ def splat(
     frame; color (N, 3) linear HDR. Splats whose normal ``u x v`` faces away from the camera are
     culled when ``cull_backfaces``; splats whose disk reaches the camera plane are dropped.
     lowpass_px: size of the screen-space low-pass filter: the screen analogue of the disk
-    radius, pixels (standard deviation SIGMA * lowpass_px; 0 turns it off).
+    radius, pixels (standard deviation SIGMA * lowpass_px; 0 turns it off). The default, one
+    pixel, is the classic EWA filter; the renderer passes ``RenderOptions.lowpass_px``.
     depth_eps: fuzzy-depth tolerance in scene units along the view ray; None: DEPTH_EPS_RADII
     times each splat's larger radius. cutoff: kernel support in disk radii. full_weight: the
     ``sum w`` at which alpha reaches 1.
@@ -238,10 +226,10 @@ def splat_coords(camera: Camera, p, u, v, x, y, *, cull_backfaces: bool = True):
     ray meets its plane behind the camera. Uses the renderer's own setup and evaluation.
     """
     _check_camera(camera)
-    p = _as_n3("p", p, None)
+    p = validate.points(p, "splat: p", dtype=np.float32)
     N = p.shape[0]
-    u = _as_n3("u", u, N)
-    v = _as_n3("v", v, N)
+    u = validate.points(u, "splat: u", N, dtype=np.float32)
+    v = validate.points(v, "splat: v", N, dtype=np.float32)
     x = np.asarray(x, np.float64).reshape(-1)
     y = np.asarray(y, np.float64).reshape(-1)
     if x.shape != (N,) or y.shape != (N,):

@@ -12,6 +12,7 @@ from typing import Callable
 
 import numpy as np
 
+from srf import validate
 from srf.errors import InputError
 from srf.warps.params import (
     Param,
@@ -35,10 +36,7 @@ _EPS = 1e-4
 
 
 def _points(x) -> np.ndarray:
-    x = np.asarray(x, np.float64)
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise InputError(f"warp points must have shape (N, 3), got {x.shape}")
-    return x
+    return validate.points(x, "warp points", finite=False)
 
 
 def central_jacobian(warp, x: np.ndarray, t: float = 0.0, eps: float = _EPS) -> np.ndarray:
