@@ -10,8 +10,9 @@ import OpenEXR
 import pytest
 from scipy.spatial import SphericalVoronoi, cKDTree
 
+from srf._kernels.ulr import blend_weights_ref
 from srf.errors import InputError
-from srf.render.envmap import EnvironmentMap, _ulr_weights, fibonacci_sphere
+from srf.render.envmap import EnvironmentMap, _band_solid_angles, _ulr_weights, fibonacci_sphere
 
 AXES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
 
@@ -246,11 +247,39 @@ def test_ulr_weights_are_a_partition_of_unity():
     np.testing.assert_allclose(w.sum(axis=1), 1.0)
     assert np.all(np.diff(w, axis=1) <= 1e-12)  # nearer lights weigh more
     np.testing.assert_allclose(_ulr_weights(np.ones((2, 4)), 3), 1.0 / 3)  # ties share
-    # the formula: penalties are angles, w = 1 - pen / pen_(k+1) over the k best
+    # the formula: penalties are angles, w = 1 - pen / pen_(k+1) over the k best (no 1 / pen)
     ang = np.radians([[10.0, 20.0, 30.0, 40.0]])
     w = _ulr_weights(2 * np.sin(ang / 2), 3)
     np.testing.assert_allclose(w, [[0.75, 0.5, 0.25]] / np.float64(1.5), rtol=1e-9)
-    assert _ulr_weights(d[:, :2], 3).shape == (100, 2)  # fewer lights than k + 1
+    w = _ulr_weights(d[:, :2], 3)  # fewer lights than k + 1
+    assert w.shape == (100, 2) and np.all(w >= 0)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
+
+
+def test_projection_weights_are_the_shared_ulr_weights():
+    """project_onto(soft="ulr") shares each sub-pixel's radiance among its nearest lights with
+    the weights of srf._kernels.ulr.blend_weights_ref (epipole=False), the renderer's ULR
+    weight function, and the penalties are the angles to the lights."""
+    env = EnvironmentMap.from_array(_rand_map(8, 5, hot=50.0), rotate_deg=20.0)
+    lights = fibonacci_sphere(12, 3)
+    H, W = env.shape
+    s = 2  # the supersampling of maps this small
+    rr, cc = (x.ravel() for x in np.meshgrid(np.arange(H * s), np.arange(W * s), indexing="ij"))
+    d = env.direction((rr + 0.5) / s, (cc + 0.5) / s)
+    Ld = env.data[rr // s, cc // s].astype(np.float64) * _band_solid_angles(H * s, W * s)[rr, None]
+    for k in (1, 3, 12):  # 12: no more lights than k (the THR_MARGIN threshold)
+        dist, idx = cKDTree(lights).query(d, k=min(k + 1, len(lights)))
+        pen = np.arccos(np.clip(np.einsum("nc,nqc->nq", d, lights[idx]), -1.0, 1.0))
+        Q = pen.shape[1]
+        w = blend_weights_ref(pen, np.full(len(pen), Q), k, epipole=False)[:, : min(k, Q)]
+        np.testing.assert_allclose(_ulr_weights(dist, k), w, atol=1e-6)
+        np.testing.assert_array_equal(
+            _ulr_weights(dist, k),
+            blend_weights_ref(2 * np.arcsin(dist / 2), np.full(len(pen), Q), k,
+                              epipole=False)[:, : min(k, Q)])
+        want = np.zeros((len(lights), 3))
+        np.add.at(want, idx[:, : w.shape[1]], w[..., None] * Ld[:, None, :])
+        np.testing.assert_allclose(env.project_onto(lights, soft="ulr", k=k), want, rtol=1e-5)
 
 
 def test_environment_paths_agree_on_the_light_stage():

@@ -1,4 +1,4 @@
-"""ULR blending weights (DESIGN 10): partition of unity, the k-best rule against an independent
+"""ULR blending weights (design §10): partition of unity, the k-best rule against an independent
 brute force, epipole consistency (a captured view or light gets weight 1), continuity as the
 selected set changes, visibility and fallback, per-view light sets, the Numba kernels against
 their NumPy twins, an end-to-end check on the tiny virtual light stage, and the fast search
@@ -97,7 +97,7 @@ def rotated_light_rig(rig: Rig, deg_per_view: float = 7.0) -> Rig:
 
 
 # --------------------------------------------------------------------------------------------
-# An independent brute force of DESIGN 10 (arccos penalties, Camera.project, per-query loops)
+# An independent brute force of design §10 (arccos penalties, Camera.project, per-query loops)
 # --------------------------------------------------------------------------------------------
 
 
@@ -449,6 +449,42 @@ def test_light_kernel_matches_numpy_twin(rig):
         np.testing.assert_allclose(got[1], ref[1], atol=1e-6)
 
 
+def test_one_light_ranking_for_every_order_of_candidates():
+    """kern._rank_lights, the selection of every light kernel: the k + 1 smallest (key, index)
+    of the candidates in any order, their directions gathered from D or passed as rows; ties
+    keep the lower index, nan and +inf keys never enter."""
+    rng = np.random.default_rng(12)
+    L = 40
+    D = unit(rng.normal(size=(L, 3)))
+    D[10:20] = D[3]  # tied keys
+    D[25] = [0.0, 1.0, 0.0]  # 0 x inf: a nan key for the infinite query
+    D = np.ascontiguousarray(D.T)
+    kb = np.empty(L)
+    for trial in range(300):
+        kk = int(rng.integers(1, 8))
+        l = rng.normal(size=3) * rng.uniform(0.1, 3.0)
+        if trial % 3 == 0:
+            l = D[:, 3] * 2.0  # many equal keys at the top
+        nc = int(rng.integers(1, L + 1))
+        ids = rng.permutation(L)[:nc].astype(np.int32)
+        if trial % 50 == 1:  # +-inf and nan keys, fewer of them below +inf than kk
+            l = np.array([np.inf, 0.0, 0.0])
+            kk, nc = 7, 8
+            ids = rng.permutation(np.r_[25, rng.permutation(np.r_[:25, 26:L])[:7]]).astype(np.int32)
+        with np.errstate(invalid="ignore"):
+            key = -(l[0] * D[0] + l[1] * D[1] + l[2] * D[2])
+        c = ids[key[ids] < np.inf]
+        want = c[np.lexsort((c, key[c]))][:kk]
+        for gather in (True, False):
+            Dc = D if gather else np.ascontiguousarray(D[:, ids])
+            sk = np.empty(kk)
+            sc = np.empty(kk, np.int64)
+            m = kern._rank_lights(l[0], l[1], l[2], Dc, ids, nc, gather, kk, kb, sk, sc)
+            assert m == len(want)
+            np.testing.assert_array_equal(sc[:m], want)
+            np.testing.assert_array_equal(sk[:m], key[want])
+
+
 def test_blend_weights_matches_numpy_twin_and_edge_cases():
     rng = np.random.default_rng(9)
     k = 4
@@ -469,6 +505,15 @@ def test_blend_weights_matches_numpy_twin_and_edge_cases():
         assert (nsel == 0 and out.sum() == 0) or abs(out.sum() - 1) < 1e-12
     np.testing.assert_allclose(ref[:40, 0], 1.0, atol=1e-9)
     np.testing.assert_allclose(ref[40:100], 0.25)
+    # the twin takes fewer columns than k + 1 (ranks >= m are ignored)
+    mq = np.minimum(m, 3)
+    np.testing.assert_array_equal(blend_weights_ref(pen[:, :3], mq, k), blend_weights_ref(pen, mq, k))
+    # without the 1 / pen factor (the environment map's projection): w ~ 1 - pen / thr
+    full = np.nonzero(m > k)[0][-50:]
+    r = 1.0 - pen[full, :k] / pen[full, k:]
+    np.testing.assert_allclose(blend_weights_ref(pen[full], m[full], k, epipole=False),
+                               r / r.sum(axis=1, keepdims=True), rtol=1e-12)
+    np.testing.assert_allclose(blend_weights_ref(pen[40:100], m[40:100], k, epipole=False), 0.25)
     # one candidate (threshold 1.1 x its penalty, or 0): weight 1
     blend_weights(np.array([0.3, 9.0]), 1, 1, out[:1])
     assert out[0] == 1.0

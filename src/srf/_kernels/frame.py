@@ -9,7 +9,7 @@ One pass over the surfels per stage, instead of a chain of NumPy temporaries:
 - ``view_dirs``: the view directions alone, mapped through given maps (inverse Jacobians) or
   not at all.
 - ``light_dense``: the per-surfel weights over the shared acquisition lights of all new lights
-  (point and directional, DESIGN 11) through their ULR light weights (DESIGN 10): light
+  (point and directional, design §11) through their ULR light weights (design §10): light
   direction and intensity, map L, top-k selection, weights and the scatter, in one pass.
 - ``extrapolation``: the view-extrapolation statistics of the camera blend.
 
@@ -19,10 +19,11 @@ maps object-space directions to acquisition space.
 
 The kernels reproduce the NumPy formulations they replace operation for operation where that
 decides a discrete outcome (culling, light selection); elsewhere they agree to float rounding.
-The light selection is that of :func:`srf._kernels.ulr.light_select` (and, bit for bit, of
-``light_select_fast``): the k + 1 smallest float64 keys ``-l . d_j`` by (key, index) (ties keep
-the lower index) among the direction index's candidates, exact atan2 penalties and
-:func:`srf._kernels.ulr.blend_weights`; the weights are rounded to float32 before the scatter,
+The light selection is the one routine of :func:`srf._kernels.ulr.light_select` and
+``light_select_fast`` (``srf._kernels.ulr._rank_lights``: the k + 1 smallest float64 keys
+``-l . d_j`` by (key, index), ties keeping the lower index, here among the direction index's
+candidates of the cell), and so is the finish (``_weigh_lights``: exact atan2 penalties and
+:func:`srf._kernels.ulr.blend_weights`); the weights are rounded to float32 before the scatter,
 as the old path stored them, so the dense weights come out the same bits.
 """
 
@@ -37,11 +38,10 @@ from numba import prange
 from srf._kernels.ulr import (
     LL_MAX,
     LL_MIN,
-    _angle,
     _angle_ref,
-    _offer_by_id,
+    _rank_lights,
     _take_ranked,
-    blend_weights,
+    _weigh_lights,
     blend_weights_ref,
     cube_cell,
     cube_cells,
@@ -337,22 +337,6 @@ def light_candidates(D, n_face, k):
     return np.ascontiguousarray(cand, np.int32), np.ascontiguousarray(count, np.int32), cand_dir
 
 
-@numba.njit(cache=True, error_model="numpy")
-def _top_by_key(kb, ib, nc, kk, sk, sc):
-    """The min(nc, kk) entries of smallest (key, id) among keys kb[:nc] of ids ib[:nc]
-    (finite keys), in that order, into sk (keys) and sc (ids). Returns the count.
-
-    The ranking of :func:`srf._kernels.ulr.light_select` (all lights in index order, strict
-    test: ties keep the lower index), for candidates in any order: the insertion compares
-    (key, id) pairs."""
-    m = 0
-    worst = np.inf
-    wid = np.iinfo(np.int64).max
-    for r in range(nc):
-        m, worst, wid = _offer_by_id(sk, sc, m, kk, worst, wid, kb[r], np.int64(ib[r]))
-    return m
-
-
 @numba.njit(cache=True, parallel=True, error_model="numpy")
 def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count, cand_dir,
                 out):
@@ -430,9 +414,9 @@ def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, coun
                         continue
                     bad[s] = True
                     continue
-                # the k + 1 best lights by (key, index), keys -l.d_j as light_select's; the
-                # candidates: the index's list of the direction's cell, or all lights (an
-                # extreme |l|, as light_select_fast)
+                # the k + 1 best lights and their weights (the routines of light_select); the
+                # candidates: the index's list of the direction's cell, with their directions
+                # as contiguous rows, or all lights (an extreme |l|, as light_select_fast)
                 if ll > LL_MIN and ll < LL_MAX:
                     g = cube_cell(lx, ly, lz, n_face)
                     nc = count[g]
@@ -442,13 +426,8 @@ def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, coun
                     nc = Lr
                     Dg = D
                     ig = all_ids
-                for r in range(nc):  # contiguous rows: vectorizes
-                    kb[r] = -(lx * Dg[0, r] + ly * Dg[1, r] + lz * Dg[2, r])
-                m = _top_by_key(kb, ig, nc, kk, sk, sc)
-                for r in range(m):
-                    j = sc[r]
-                    pen[r] = _angle(lx, ly, lz, D[0, j], D[1, j], D[2, j])
-                blend_weights(pen, m, k, wb)
+                m = _rank_lights(lx, ly, lz, Dg, ig, nc, False, kk, kb, sk, sc)
+                _weigh_lights(lx, ly, lz, D, sc, m, k, pen, wb)
                 for r in range(min(m, k)):
                     j = sc[r]
                     w = np.float64(np.float32(wb[r]))  # the light weights are float32

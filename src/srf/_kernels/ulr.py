@@ -1,4 +1,4 @@
-"""Numba kernels of the unstructured-lumigraph stage (DESIGN 10), each with a NumPy twin (``_ref``).
+"""Numba kernels of the unstructured-lumigraph stage (design §10), each with a NumPy twin (``_ref``).
 
 - ``camera_select``: per query, the k best acquisition cameras by angular penalty among those
   that see the point and in whose image it projects (fallback: in-image only), their blending
@@ -8,6 +8,12 @@
 - ``camera_select_fast``, ``light_select_fast``: the same results bit for bit, with candidates
   from a direction index (a cube map of directions; see "Direction index" below) instead of all
   cameras and lights; queries the index cannot decide go to the brute force.
+
+All light kernels (these two and ``srf._kernels.frame.light_dense``) select with one routine,
+:func:`_rank_lights` (the k + 1 smallest (key, index) among a list of candidates, in any order),
+and finish with one, :func:`_weigh_lights` (exact penalties and :func:`blend_weights`); in
+the selection they differ only in the candidates they pass (all lights, or a direction-index
+cell's list).
 
 Both share the ULR weighting of :func:`blend_weights`: with the k + 1 smallest penalties sorted,
 the threshold ``thr`` is the (k+1)-th (fewer candidates: ``THR_MARGIN`` times the largest), and
@@ -26,7 +32,8 @@ pairs by insertion; only those are projected (a camera outside its image or insi
 is dropped and the search redone). The k + 1
 are then re-sorted by their exact float64 penalties (atan2, accurate near 0), which give the
 weights; float32 ranking can only swap cameras whose angles differ by less than its rounding.
-Lights: the same over each light set (L is small: one key loop and a scan, float64).
+Lights (L is small): per light set, float64 keys ``-l . d_j`` of the candidates in one loop and
+the k + 1 smallest (key, index) by insertion, then exact atan2 penalties in rank order.
 
 The twins compute the same keys densely over (N, V) (the same float32 operations, so the same
 bits) and select with stable argsorts: ties keep the lower index, as the kernels' (key, index)
@@ -95,25 +102,30 @@ def blend_weights(pen, m, k, out):
             out[i] = 1.0 / nsel
 
 
-def blend_weights_ref(pen, m, k):
-    """NumPy twin of :func:`blend_weights` over a batch.
+def blend_weights_ref(pen, m, k, epipole=True):
+    """NumPy twin of :func:`blend_weights` over a batch, and the ULR weights of NumPy callers.
 
-    pen (N, >= k+1) f8 penalties in rank order (entries at rank >= m[n] are ignored), m (N,)
-    number of candidates. Returns (N, k) f8 weights.
+    pen (N, Q) f8 penalties in rank order (entries at rank >= m[n] are ignored), m (N,) <= Q
+    number of candidates. epipole: the ``1 / pen`` factor (the kernels' formula); False drops
+    it, ``w_i ~ 1 - pen_i / thr`` (the projection of srf.render.envmap). Returns (N, k) f8
+    weights.
     """
     pen = np.asarray(pen, np.float64)
     N = pen.shape[0]
     m = np.asarray(m, np.int64)
+    if pen.shape[1] < k + 1:  # pad: ranks >= m are ignored
+        pen = np.concatenate([pen, np.zeros((N, k + 1 - pen.shape[1]))], axis=1)
     rank = np.arange(pen.shape[1])[None, :]
     live = rank < m[:, None]
     pmax = np.where(live, pen, -np.inf).max(axis=1, initial=-np.inf)
     full = m > k
-    thr = np.where(full, pen[:, k] if pen.shape[1] > k else 0.0, THR_MARGIN * pmax)
+    thr = np.where(full, pen[:, k], THR_MARGIN * pmax)
     p = pen[:, :k]
     sel = rank[:, :k] < np.minimum(m, k)[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.clip(1.0 - p / thr[:, None], 0.0, None)
-        wt = np.where(sel & (thr[:, None] > PEN_EPS), r / np.maximum(p, PEN_EPS), 0.0)
+        wt = np.where(sel & (thr[:, None] > PEN_EPS), r / np.maximum(p, PEN_EPS) if epipole else r,
+                      0.0)
     s = wt.sum(axis=1)
     nsel = np.maximum(np.minimum(m, k), 1)
     uniform = np.where(sel, 1.0 / nsel[:, None], 0.0)
@@ -526,6 +538,53 @@ def camera_select_ref(p, v, C, P, width, height, margin, vis, k, eye, res_w):
 # --------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _rank_lights(lx, ly, lz, D, ids, nc, gather, kk, kb, sk, sc):
+    """The light selection of every light kernel: among candidates ids[:nc] of one light set,
+    the min(nc, kk) of smallest (key, id), key ``-l . d`` (float64; unit d: ranks by angle),
+    in that order, into sk (kk,) f8 (keys) and sc (kk,) i8 (ids). Returns the count.
+
+    l = (lx, ly, lz); candidate r's direction is column ids[r] of D (3, L) f8 (gather) or
+    column r (not gather: D holds the candidates' directions as contiguous rows, as
+    light_dense's per-cell tables, and the key loop vectorizes). ids (>= nc,) int in any
+    order (the result does not depend on it); kb (>= nc,) f8 scratch. A key that is nan or
+    +inf never enters.
+    """
+    if gather:
+        for r in range(nc):
+            j = ids[r]
+            kb[r] = -(lx * D[0, j] + ly * D[1, j] + lz * D[2, j])
+    else:
+        for r in range(nc):  # contiguous rows: vectorizes
+            kb[r] = -(lx * D[0, r] + ly * D[1, r] + lz * D[2, r])
+    m = 0
+    worst = np.inf
+    wid = np.int64(-1)  # no id ranks before it: while not full, exactly the keys < +inf enter
+    for r in range(nc):
+        m, worst, wid = _offer_by_id(sk, sc, m, kk, worst, wid, kb[r], np.int64(ids[r]))
+    return m
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _weigh_lights(lx, ly, lz, D, sc, m, k, pen, wb):
+    """The finish of every light kernel: exact penalties (atan2, accurate near 0) of the m
+    ranked lights sc (ids of columns of D (3, L) f8) for direction l = (lx, ly, lz) into pen
+    (>= m,) f8, and their ULR weights (:func:`blend_weights`) into wb (k,) f8."""
+    for q in range(m):
+        j = sc[q]
+        pen[q] = _angle(lx, ly, lz, D[0, j], D[1, j], D[2, j])
+    blend_weights(pen, m, k, wb)
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _store_lights(m, k, sc, wb, light, w, n, i):
+    """Row (n, i) of the outputs of light_select and light_select_fast: the min(m, k) best
+    lights sc and their weights wb."""
+    for q in range(min(m, k)):
+        light[n, i, q] = sc[q]
+        w[n, i, q] = wb[q]
+
+
 @numba.njit(cache=True, parallel=True, error_model="numpy")
 def light_select(l, D, sets, k):
     """The k best lights per (query, light set) and their ULR weights.
@@ -541,9 +600,10 @@ def light_select(l, D, sets, k):
     kk = k + 1
     light = np.full((N, kc, k), -1, np.int32)
     w = np.zeros((N, kc, k), np.float32)
+    all_ids = np.arange(L).astype(np.int32)
     nblk = (N + _BLOCK - 1) // _BLOCK
     for b in prange(nblk):
-        key = np.empty(L)
+        kb = np.empty(L)
         sk = np.empty(kk)
         sc = np.empty(kk, np.int64)
         pen = np.empty(kk)
@@ -554,47 +614,11 @@ def light_select(l, D, sets, k):
                 s = sets[n, i]
                 if s < 0:
                     continue
-                # unit d: -l.d ranks by angle (smaller is better)
-                for j in range(L):
-                    key[j] = -(lx * D[s, 0, j] + ly * D[s, 1, j] + lz * D[s, 2, j])
-                m = 0
-                worst = np.inf
-                for j in range(L):
-                    kj = key[j]
-                    if not kj < worst:  # index order + strict test: ties keep the lower index
-                        continue
-                    m = _rank_insert(sk, sc, m, kk, kj, j)
-                    if m == kk:
-                        worst = sk[kk - 1]
-                _finish_lights(lx, ly, lz, D, s, m, k, sc, pen, wb, light, w, n, i)
+                Ds = D[s]
+                m = _rank_lights(lx, ly, lz, Ds, all_ids, L, False, kk, kb, sk, sc)
+                _weigh_lights(lx, ly, lz, Ds, sc, m, k, pen, wb)
+                _store_lights(m, k, sc, wb, light, w, n, i)
     return light, w
-
-
-@numba.njit(cache=True, error_model="numpy")
-def _rank_insert(sk, sc, m, kk, kj, j):
-    """Insert key kj of id j into the ascending top-kk lists (sk, sc) that hold m entries (an
-    equal key goes after the ones already there); returns the new count."""
-    q = m if m < kk else kk - 1
-    while q > 0 and sk[q - 1] > kj:
-        sk[q] = sk[q - 1]
-        sc[q] = sc[q - 1]
-        q -= 1
-    sk[q] = kj
-    sc[q] = j
-    return m + 1 if m < kk else m
-
-
-@numba.njit(cache=True, error_model="numpy")
-def _finish_lights(lx, ly, lz, D, s, m, k, sc, pen, wb, light, w, n, i):
-    """Exact penalties and ULR weights of the m ranked lights sc of set s, written to
-    light[n, i], w[n, i] (shared by the brute-force and the fast search)."""
-    for q in range(m):
-        j = sc[q]
-        pen[q] = _angle(lx, ly, lz, D[s, 0, j], D[s, 1, j], D[s, 2, j])
-    blend_weights(pen, m, k, wb)
-    for q in range(min(m, k)):
-        light[n, i, q] = sc[q]
-        w[n, i, q] = wb[q]
 
 
 def _take_ranked(key, kk):
@@ -644,9 +668,9 @@ def light_select_ref(l, D, sets, k):
 # radius plus LIGHT_MARGIN for the rounding of a_gj), so key / |l| lies in [lo_gj, hi_gj] =
 # [-|d_j| cos(max(0, a_gj - rho)), -|d_j| cos(min(pi, a_gj + rho))]; the (k+1)-th smallest key
 # is at most H_g |l|, H_g the (k+1)-th smallest hi_gj, and a light with lo_gj > H_g can never be
-# among the k + 1 best. Each cell lists the others in index order, so ranking them with the
-# brute force's keys and tie rule gives its result (LIGHT_KEY_MARGIN covers the float64
-# rounding of the keys).
+# among the k + 1 best. Each cell lists the others (in index order), so ranking them with the
+# brute force's keys and (key, index) order gives its result (LIGHT_KEY_MARGIN covers the
+# float64 rounding of the keys).
 #
 # Cameras: directions d_c = (C_c - o) / |C_c - o| from the object's center o. For a point p at
 # r = |p - o| < |C_c - o| = R_c, the direction from p to C_c is within asin(r / R_c) <= delta =
@@ -1058,8 +1082,10 @@ def light_select_fast(l, D, sets, k, n_face, set_of, cand, count):
     kk = k + 1
     light = np.full((N, kc, k), -1, np.int32)
     w = np.zeros((N, kc, k), np.float32)
+    all_ids = np.arange(L).astype(cand.dtype)
     nblk = (N + _BLOCK - 1) // _BLOCK
     for b in prange(nblk):
+        kb = np.empty(L)
         sk = np.empty(kk)
         sc = np.empty(kk, np.int64)
         pen = np.empty(kk)
@@ -1073,19 +1099,16 @@ def light_select_fast(l, D, sets, k, n_face, set_of, cand, count):
                 s = sets[n, i]
                 if s < 0:
                     continue
-                t = set_of[s]
-                nc = count[t, g] if inside else L
-                m = 0
-                worst = np.inf
-                for q in range(nc):  # index order + strict test, as light_select
-                    j = cand[t, g, q] if inside else q
-                    kj = -(lx * D[s, 0, j] + ly * D[s, 1, j] + lz * D[s, 2, j])
-                    if not kj < worst:
-                        continue
-                    m = _rank_insert(sk, sc, m, kk, kj, j)
-                    if m == kk:
-                        worst = sk[kk - 1]
-                _finish_lights(lx, ly, lz, D, s, m, k, sc, pen, wb, light, w, n, i)
+                if inside:  # the cell's candidates, their directions gathered from D[s]
+                    ids = cand[set_of[s], g]
+                    nc = count[set_of[s], g]
+                else:
+                    ids = all_ids
+                    nc = L
+                Ds = D[s]
+                m = _rank_lights(lx, ly, lz, Ds, ids, nc, inside, kk, kb, sk, sc)
+                _weigh_lights(lx, ly, lz, Ds, sc, m, k, pen, wb)
+                _store_lights(m, k, sc, wb, light, w, n, i)
     return light, w
 
 

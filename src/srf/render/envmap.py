@@ -51,6 +51,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from srf import validate
+from srf._kernels.ulr import blend_weights_ref
 from srf.errors import InputError
 
 __all__ = ["EnvironmentMap", "fibonacci_sphere", "ENV_MAPS", "PROJECTIONS"]
@@ -65,8 +66,6 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722])
 # Sub-pixels are generated and assigned this many at a time (bounds temporary memory).
 _CHUNK = 1 << 18
 _EXR_MAGIC = b"\x76\x2f\x31\x01"
-# ULR threshold margin when there are no more than k lights (design §10; srf.render.ulr's too).
-_ULR_MARGIN = 1.1
 
 # --------------------------------------------------------------------------------------------
 # Sphere helpers
@@ -97,20 +96,17 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 def _ulr_weights(dist: np.ndarray, k: int) -> np.ndarray:
     """ULR light weights (design §10) from sorted chord distances (N, Q) to the Q nearest
-    lights: angle penalties; with Q = k + 1 the threshold is the (k+1)-th penalty and the k best
-    get ``w = 1 - pen / thr``; with fewer lights (Q <= k) all Q share, with the largest penalty
-    times a small margin as threshold. Normalized; returns (N, min(k, Q)) f8."""
+    lights: their angle penalties weighted by :func:`srf._kernels.ulr.blend_weights_ref`
+    (threshold the (k+1)-th penalty, or with Q <= k the largest times its ``THR_MARGIN``),
+    without the ``1 / pen`` factor: ``w ~ 1 - pen / thr``. Returns (N, min(k, Q)) f8, rows
+    summing to 1."""
     pen = 2.0 * np.arcsin(np.clip(dist * 0.5, 0.0, 1.0))
-    if pen.shape[1] > k:
-        thr, pen = pen[:, k:k + 1], pen[:, :k]
-    else:
-        thr = pen[:, -1:] * _ULR_MARGIN
-    w = np.clip(1.0 - pen / np.maximum(thr, 1e-300), 0.0, None)
-    s = w.sum(axis=1, keepdims=True)
-    # all k best tie with the threshold (equidistant lights): share equally
-    tie = s[:, 0] <= 0
-    w[tie] = 1.0
-    return w / np.where(tie[:, None], float(w.shape[1]), s)
+    Q = pen.shape[1]
+    # without the renderer's 1 / pen factor (epipole=False): the static suite's recorded env
+    # figures use this form; with the factor the two environment paths agree far better
+    # (docs/measurements.md, "Environment projection"), a change of the figures on its own
+    w = blend_weights_ref(pen, np.full(len(pen), Q), k, epipole=False)
+    return w[:, :min(k, Q)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -414,14 +410,15 @@ class EnvironmentMap:
 
         ``soft="voronoi"`` (or False): each direction's radiance goes to its nearest light
         (the light's spherical Voronoi cell, solid-angle weighted). ``soft="ulr"`` (or True):
-        it is shared among its ``k`` nearest lights with the ULR light weights of DESIGN
-        section 10 (``1 - angle / angle_(k+1)``, normalized), the interpolation a renderer
-        applies to each of the M lights of :meth:`to_directional`, so both environment paths
-        then agree inside the renderer too (``srf.render.ulr`` also multiplies by Buehler's
-        ``1 / angle``; measured within 0.15 dB of this). Measured on the doll under the
-        vendored maps: with the demo rig's 30 lights "ulr" is 1 to 2 dB closer to the M-light
-        image and halves the mean bias; with hundreds of lights "voronoi" is closer (ULR's
-        sharing then only blurs the map).
+        it is shared among its ``k`` nearest lights with the ULR light weights of design
+        §10, ``1 - angle / angle_(k+1)`` normalized (the renderer's weight function,
+        :func:`srf._kernels.ulr.blend_weights_ref`, without its ``1 / angle`` factor: see
+        ``_ulr_weights``), the interpolation a renderer applies to each of the M lights of
+        :meth:`to_directional` but for that factor, so both environment paths then nearly
+        agree inside the renderer too. Measured on the doll under the vendored maps: with the
+        demo rig's 30 lights "ulr" is 1 to 2 dB closer to the M-light image and halves the
+        mean bias; with hundreds of lights "voronoi" is closer (ULR's sharing then only blurs
+        the map).
         """
         d = validate.unit_rows(light_dirs, "light directions")
         mode = ("ulr" if soft else "voronoi") if isinstance(soft, bool) else soft

@@ -1,7 +1,7 @@
-"""Unstructured-lumigraph blending weights over acquisition cameras and lights (DESIGN 10).
+"""Unstructured-lumigraph blending weights over acquisition cameras and lights (design §10).
 
 Queries live in the acquisition frame: the renderer maps object-space directions through the
-look-up function L first (DESIGN 9). Per query n: a point p (the surfel's rest position p0), a
+look-up function L first (design §9). Per query n: a point p (the surfel's rest position p0), a
 desired view direction v from p toward the (virtual) viewer and a light direction l from p toward
 the light.
 
