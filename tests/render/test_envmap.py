@@ -11,8 +11,8 @@ import pytest
 from scipy.spatial import SphericalVoronoi, cKDTree
 
 from srf._kernels.ulr import blend_weights_ref
-from srf.errors import InputError
 from srf.render.envmap import EnvironmentMap, _band_solid_angles, _ulr_weights, fibonacci_sphere
+from tests.helpers import one_line_error
 
 AXES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
 
@@ -36,12 +36,6 @@ def _write_exr(path, channels):
     OpenEXR.File(hdr, channels).write(str(path))
 
 
-def _one_line_error(fn, *args, match=None, **kw):
-    with pytest.raises(InputError, match=match) as ei:
-        fn(*args, **kw)
-    msg = str(ei.value)
-    assert msg and "\n" not in msg
-    return msg
 
 
 # --------------------------------------------------------------------------------------------
@@ -350,29 +344,29 @@ def test_from_exr_reads_float_rgb_and_grey(tmp_path):
 def test_from_exr_rejects_bad_files(tmp_path):
     from PIL import Image
 
-    _one_line_error(EnvironmentMap.from_exr, tmp_path / "missing.exr", match="no such file")
-    _one_line_error(EnvironmentMap.from_exr, tmp_path, match="not a file")
+    one_line_error(EnvironmentMap.from_exr, tmp_path / "missing.exr", match="no such file")
+    one_line_error(EnvironmentMap.from_exr, tmp_path, match="not a file")
     png = tmp_path / "fake.exr"
     Image.fromarray(np.zeros((8, 16, 3), np.uint8)).save(png, format="PNG")
-    _one_line_error(EnvironmentMap.from_exr, png, match="PNG")
+    one_line_error(EnvironmentMap.from_exr, png, match="PNG")
     (tmp_path / "junk.exr").write_bytes(b"hello world, not an image")
-    _one_line_error(EnvironmentMap.from_exr, tmp_path / "junk.exr", match="not an OpenEXR")
+    one_line_error(EnvironmentMap.from_exr, tmp_path / "junk.exr", match="not an OpenEXR")
     good = tmp_path / "good.exr"
     _write_exr(good, {"RGB": _rand_map(8, 0)})
     (tmp_path / "trunc.exr").write_bytes(good.read_bytes()[:60])
-    _one_line_error(EnvironmentMap.from_exr, tmp_path / "trunc.exr", match="cannot read")
+    one_line_error(EnvironmentMap.from_exr, tmp_path / "trunc.exr", match="cannot read")
     u = np.ones((8, 16), np.uint32)
     _write_exr(tmp_path / "int.exr", {"R": u, "G": u, "B": u})
-    _one_line_error(EnvironmentMap.from_exr, tmp_path / "int.exr", match="not HDR")
+    one_line_error(EnvironmentMap.from_exr, tmp_path / "int.exr", match="not HDR")
     _write_exr(tmp_path / "wide.exr", {"RGB": np.ones((8, 24, 3), np.float32)})
-    _one_line_error(EnvironmentMap.from_exr, tmp_path / "wide.exr", match="2:1")
+    one_line_error(EnvironmentMap.from_exr, tmp_path / "wide.exr", match="2:1")
     nan = _rand_map(8, 0)
     nan[3, 4, 1] = np.nan
     _write_exr(tmp_path / "nan.exr", {"RGB": nan})
-    _one_line_error(EnvironmentMap.from_exr, tmp_path / "nan.exr", match="non-finite")
+    one_line_error(EnvironmentMap.from_exr, tmp_path / "nan.exr", match="non-finite")
     _write_exr(tmp_path / "alpha.exr", {"A": np.ones((8, 16), np.float32)})
-    _one_line_error(EnvironmentMap.from_exr, tmp_path / "alpha.exr", match="no R, G, B")
-    _one_line_error(EnvironmentMap.from_exr, good, rotate_deg=np.inf, match="rotate_deg")
+    one_line_error(EnvironmentMap.from_exr, tmp_path / "alpha.exr", match="no R, G, B")
+    one_line_error(EnvironmentMap.from_exr, good, rotate_deg=np.inf, match="rotate_deg")
 
 
 @pytest.mark.parametrize(
@@ -389,17 +383,17 @@ def test_from_exr_rejects_bad_files(tmp_path):
     ],
 )
 def test_from_array_rejects_bad_maps(arr, kw, match):
-    _one_line_error(EnvironmentMap.from_array, arr, match=match, **kw)
+    one_line_error(EnvironmentMap.from_array, arr, match=match, **kw)
 
 
 def test_bad_arguments_of_the_environment_paths():
     env = EnvironmentMap.from_array(np.ones((8, 16, 3)))
-    _one_line_error(env.to_directional, 0, match="m must be")
-    _one_line_error(env.to_directional, 2.5, match="m must be")
-    _one_line_error(env.to_directional, 8, seed="x", match="seed")
-    _one_line_error(env.project_onto, np.zeros((3, 3)), match="nonzero")
-    _one_line_error(env.project_onto, np.ones((3, 2)), match="shape")
-    _one_line_error(env.project_onto, AXES, soft="gauss", match="soft")
-    _one_line_error(env.lookup, np.ones((2, 4)), match="shape")
-    _one_line_error(EnvironmentMap.builtin, "forest", match="unknown environment map")
+    one_line_error(env.to_directional, 0, match="m must be")
+    one_line_error(env.to_directional, 2.5, match="m must be")
+    one_line_error(env.to_directional, 8, seed="x", match="seed")
+    one_line_error(env.project_onto, np.zeros((3, 3)), match="nonzero")
+    one_line_error(env.project_onto, np.ones((3, 2)), match="shape")
+    one_line_error(env.project_onto, AXES, soft="gauss", match="soft")
+    one_line_error(env.lookup, np.ones((2, 4)), match="shape")
+    one_line_error(EnvironmentMap.builtin, "forest", match="unknown environment map")
 

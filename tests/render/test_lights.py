@@ -6,16 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from srf.errors import InputError
 from srf.render.lights import DirectionalLight, PointLight, parse_light
-
-
-def _one_line_error(fn, *args, match=None, **kw):
-    with pytest.raises(InputError, match=match) as ei:
-        fn(*args, **kw)
-    msg = str(ei.value)
-    assert msg and "\n" not in msg
-    return msg
+from tests.helpers import one_line_error
 
 # --------------------------------------------------------------------------------------------
 # point and directional lights
@@ -72,7 +64,7 @@ def test_directional_light_is_constant_and_normalized():
     ],
 )
 def test_bad_lights_raise(ctor):
-    _one_line_error(ctor)
+    one_line_error(ctor)
 
 
 # --------------------------------------------------------------------------------------------
@@ -119,7 +111,7 @@ def test_parse_light_specs():
     ],
 )
 def test_parse_light_rejects_malformed(spec, match):
-    msg = _one_line_error(parse_light, spec, match=match)
+    msg = one_line_error(parse_light, spec, match=match)
     assert "light spec" in msg
 
 

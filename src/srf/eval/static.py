@@ -19,7 +19,7 @@ ground truth of any camera and lights. Cases, on the store's rig:
   from the object, at the novel view; ground truth with the stage's point lights;
 - ``env``: the builtin ``studio`` map at the novel view (the renderer's default path, which for
   the undeformed object projects the map onto the acquisition lights), against the stage lit by
-  ``env_gt_lights`` (>= 512) directional lights sampled from the map;
+  ``env_gt_lights`` (1024 by default) directional lights sampled from the map;
 - ``env_paths``: the renderer's two environment paths (``env_path="project"`` as reference,
   ``"sample"`` under test) against each other at the novel view, with the relative difference of
   their mean radiance over the object.
@@ -292,7 +292,8 @@ def run_static_suite(store_path, size: tuple[int, int] | None = None, cases=None
     is called before each case and once at the end. figure_dir: write ``<case>.png`` there
     (ground truth | render | error map, tone-mapped with the case's k). options: a
     :class:`srf.render.RenderOptions` for the renderer (the cases' own settings override its
-    ``env_path``). env_gt_lights: directional lights of the environment's ground truth (>= 512).
+    ``env_path``). env_gt_lights: directional lights of the environment's ground truth (fewer
+    than 512 leave the truth's own sampling error visible).
     spp: samples per pixel side of the stage (default: the store's acquisition setting).
 
     Each record: ``case``, ``psnr_db``, ``ssim``, ``flip``, ``exposure_k``, ``mask_pixels``,

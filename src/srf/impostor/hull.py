@@ -1,7 +1,9 @@
 """Visual hull from anti-aliased silhouette masks (design §6).
 
 The hull is the iso-surface at 0.5 of a continuous field on a voxel grid: per voxel, the minimum
-over views of the bilinearly sampled mask at the voxel center's projection. Because the masks are
+over the views that see its center (in front of the camera and inside its image; the others do
+not constrain it, and a voxel no view sees gets 1) of the bilinearly sampled mask at the voxel
+center's projection. Because the masks are
 anti-aliased coverage, the field crosses 0.5 at the silhouette with sub-pixel accuracy, and
 marching cubes places the surface with sub-voxel accuracy.
 

@@ -63,7 +63,7 @@ class ExecStats:
     resident chunk (fragments - chunk_reads); naive_*: the same for the unsorted, unmerged
     operation order with the same budget and starting cache (an LRU simulation for
     order="sorted", the executed figures for order="naive"; -1 when not simulated); cache_slots,
-    slot_bytes: the cache's size; batches: load-then-execute rounds; source_calls: zarr calls;
+    slot_bytes: the cache's size; batches: load-then-execute rounds; source_calls: the source's calls (zarr calls, or batches of direct reads);
     seconds: wall time, split into plan (merge, fragments, sort, LRU), read (source), decode,
     exec (fragments) and reduce.
     """

@@ -101,7 +101,7 @@ class CodeChunks:
 
 
 class ChunkSource(Protocol):
-    """Where chunks come from: a store through zarr today, raw shard reads later."""
+    """Where chunks come from (:class:`CodeChunkSource`: direct shard reads, or zarr)."""
 
     geometry: ChunkGeometry
 

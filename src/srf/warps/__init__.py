@@ -20,49 +20,15 @@ composition), :mod:`~srf.warps.library` (the closed-form warps), :mod:`~srf.warp
 (linear-blend skinning), :mod:`~srf.warps.spec` (names, syntax, files),
 :mod:`~srf.warps.deform` (surfels, degeneracy).
 
-Command line syntax (shell-safe, nothing to quote)::
-
-    rigid:axis=0/0/1,angle=30,center=0/0/0.1       vectors: components joined by '/'
-    twist:rate=0@0,90@1                            keyframes: value@time, joined by ','
-    rigid:translate=0/0/0@0,0.2/0/0@1              keyframed vector
-    stretch:axis=y,factor=2                        axes also as x, y, z, -x, -y, -z
-
-Angles are in degrees throughout.
+The command-line syntax is in :mod:`~srf.warps.spec`. Angles are in degrees throughout.
 """
 
-from srf.warps.base import (
-    Compose,
-    FunctionWarp,
-    Identity,
-    Warp,
-    central_jacobian,
-    rotation_matrix,
-)
+from srf.warps.base import Compose, FunctionWarp, Identity, Warp, central_jacobian, rotation_matrix
 from srf.warps.deform import DET_SINGULAR, Deformed, check_degenerate, deform_surfels
-from srf.warps.library import (
-    FFD,
-    RBF,
-    Bend,
-    Rigid,
-    Scale,
-    Shear,
-    Sinusoid,
-    Stretch,
-    Taper,
-    Twist,
-)
+from srf.warps.library import FFD, RBF, Bend, Rigid, Scale, Shear, Sinusoid, Stretch, Taper, Twist
 from srf.warps.params import Keyframes, Param
 from srf.warps.skinning import Skin
-from srf.warps.spec import (
-    WARPS,
-    build_warp,
-    describe,
-    load_warps,
-    parse_warp,
-    parse_warps,
-    warp_help,
-    warps_from_dict,
-)
+from srf.warps.spec import WARPS, build_warp, describe, load_warps, parse_warp, parse_warps, warp_help, warps_from_dict
 
 __all__ = [
     "Warp", "Identity", "Compose", "FunctionWarp", "Keyframes", "Param", "WARPS",

@@ -14,15 +14,7 @@ import numpy as np
 
 from srf import validate
 from srf.errors import InputError
-from srf.warps.params import (
-    Param,
-    coerce,
-    jsonable,
-    keyframes_in,
-    same_params,
-    value_at,
-    where_of,
-)
+from srf.warps.params import Param, coerce, jsonable, keyframes_in, same_params, value_at, where_of
 
 #: det(J) at or below this counts as singular (srf.warps.deform.check_degenerate).
 DET_SINGULAR = 1e-6

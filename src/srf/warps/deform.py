@@ -43,7 +43,7 @@ def deform_surfels(warp, p0, u0, v0, t: float = 0.0) -> Deformed:
 
     Tangent axes are carried by the Jacobian, u = J u0 and v = J v0 (design §8). J is the warp's
     own (closed form for every builtin warp); for a warp without one it comes from
-    :func:`central_jacobian` with eps = 1e-4 object units (about 1/20 of a demo surfel's radius),
+    :func:`central_jacobian` with eps = 1e-4 object units (about 1/70 of a demo surfel's radius, 1/200 at the doll preset),
     i.e. paper eq. 6 applied along the coordinate axes instead of along u0 and v0 (the same to
     O(eps^2), and J is needed anyway for the degeneracy check).
     """

@@ -20,18 +20,7 @@ import numpy as np
 
 from srf.errors import InputError
 from srf.warps.base import Compose, Identity, Warp
-from srf.warps.library import (
-    FFD,
-    RBF,
-    Bend,
-    Rigid,
-    Scale,
-    Shear,
-    Sinusoid,
-    Stretch,
-    Taper,
-    Twist,
-)
+from srf.warps.library import FFD, RBF, Bend, Rigid, Scale, Shear, Sinusoid, Stretch, Taper, Twist
 from srf.warps.params import Keyframes, fmt, where_of
 from srf.warps.skinning import Skin
 
