@@ -57,9 +57,11 @@ def test_bench_on_a_fresh_machine_acquires_its_store(monkeypatch, tmp_path):
                                    "--no-cold", "--json", str(out)])
     assert res.exit_code == 0, res.output
     assert "Traceback" not in res.output and "warm frame" in res.output
+    assert "also acquired and built the store" in res.output
     d = json.loads(out.read_text())
     assert d["preset"] == "tiny" and d["store"] == str(tmp_path / "cache" / store_name("doll", "tiny"))
     # the second run finds the cached store
     res = CliRunner().invoke(app, ["bench", "--preset", "tiny", "--frames", "1", "--size", "32x32",
                                    "--no-cold"])
     assert res.exit_code == 0, res.output
+    assert "also acquired" not in res.output

@@ -251,4 +251,7 @@ def format_report(r: dict) -> str:
         lines.append(f"peak resident memory after the cold orbit {r['peak_rss_cold_mb']:.0f} MB "
                      f"({ok} the {r['cache_budget_mb']:.0f} MB budget + 1 GB)")
     lines.append(f"peak resident memory {r['peak_rss_mb']:.0f} MB (warm cache {r['warm_cache_mb']:.0f} MB)")
+    if r.get("store_made_in_this_run"):
+        lines.append("  (this run also acquired and built the store, which the peak memory figures include: "
+                     "rerun srf bench for the benchmark's own)")
     return "\n".join(lines)

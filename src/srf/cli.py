@@ -386,13 +386,14 @@ def bench(
 
     import numpy as np
 
-    from srf.bench import ensure_store, format_report, run_bench
+    from srf.bench import cache_dir, ensure_store, format_report, run_bench, store_name
     from srf.errors import InputError
     from srf.store import SrfStore
 
     if not cache_mb > 0:
         raise InputError("--cache-mb must be positive")
     with _LazyProgress() as prog:
+        made = store is None and not (cache_dir() / store_name("doll", preset)).exists()
         path = store if store is not None else str(ensure_store("doll", preset, progress=prog.update))
         sub = None
         if views is not None:
@@ -402,6 +403,8 @@ def bench(
             sub = tuple(int(v) for v in np.unique(np.linspace(0, V - 1, views).round().astype(int)))
         res = run_bench(path, frames=frames, size=_parse_size(size), cache_mb=cache_mb, views=sub,
                         cold=cold, progress=prog.update)
+        # the process's peak memory then includes the acquisition: say so, not a figure
+        res["store_made_in_this_run"] = made
     if json_out is not None:
         from srf.files import write_text
 
