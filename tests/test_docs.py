@@ -74,9 +74,8 @@ def _readme_commands() -> list[list[str]]:
     for block in re.findall(r"```(?:sh)?\n(.*?)```", text, re.S):
         for line in block.replace("\\\n", " ").splitlines():
             for part in line.split("&&"):
-                words = shlex.split(part, comments=True)
-                if words[:1] == ["srf"]:
-                    cmds.append(words[1:])
+                if part.strip().startswith("srf "):
+                    cmds.append(shlex.split(part, comments=True)[1:])
     return cmds
 
 
