@@ -65,6 +65,9 @@ def write(tmp_path, text, name="scene.toml") -> Path:
     (("elevation = 15", "elevation = [[1.0, 10.0], [0.5, 20.0]]"), "camera.elevation", "elevation ="),
     (('rgb = [0.4, 0.5, 0.9]', 'rgb = [0.4, 0.5]'), "light[1].rgb", "rgb = [0.4, 0.5]"),
     (('type = "directional"', 'type = "spot"'), "light[1].type", 'type = "spot"'),
+    (("exposure = 1.0", "exposure = nan"), "output.exposure", "exposure ="),
+    (("exposure = 1.0", "exposure = 1e6"), "output.exposure", "exposure ="),
+    (('tone = "filmic"\n', 'tone = "filmic"\n\n[render]\nk_cameras = 0\n'), "render.k_cameras", "k_cameras ="),
 ])
 def test_scene_errors_name_the_key_and_the_line(tmp_path, patch, key, marker):
     text = scene_text("/nowhere.srf").replace(*patch, 1)

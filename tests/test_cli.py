@@ -268,3 +268,74 @@ def test_render_folding_warp_is_refused_or_warned(tiny_store, tmp_path):
     res = run(*args, "--allow-degenerate")
     assert res.exit_code == 0, res.output
     assert "warning" in res.output and out.exists()
+
+
+@pytest.mark.parametrize("what", ["dir", "file", "partial"])
+def test_overwrite_never_deletes_what_srf_did_not_write(tmp_path, what):
+    target = tmp_path / "precious"
+    if what == "file":
+        target.write_text("keep me")
+    else:
+        (tmp_path / ("precious.partial" if what == "partial" else "precious")).mkdir()
+        (tmp_path / ("precious.partial" if what == "partial" else "precious") / "notes.txt").write_text("keep me")
+    before = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+    args = ("acquire", "--scene", "doll", "--preset", "tiny", "-o", target)
+    if what == "partial":  # without --overwrite a foreign partial folder was already refused
+        assert_user_error(run(*args), "unfinished acquisition")
+    assert_user_error(run(*args, "--overwrite"), "not an SRF store")
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == before
+    assert "keep me" in next(p for p in tmp_path.rglob("*") if p.is_file()).read_text()
+
+
+def test_overwrite_replaces_an_srf_store(tiny_store, tmp_path):
+    dst = tmp_path / "old.srf"
+    shutil.copytree(tiny_store, dst)
+    res = run("acquire", "--scene", "doll", "--preset", "tiny", "-o", dst, "--overwrite")
+    assert res.exit_code == 0, res.output
+    assert json.loads(run("info", dst, "--json", "--no-verify").stdout)["views"] == 24
+
+
+def test_info_json_is_strict_json(store_copy):
+    # a store whose impostor was never measured against a mesh: figures absent or null, no NaN
+    import zarr
+
+    g = zarr.open_group(store_copy, mode="r+")
+    stages = dict(g.attrs["stages"])
+    stages["impostor"] = {**stages["impostor"], "hull_error_mean": float("nan")}
+    g.attrs["stages"] = stages
+    res = run("info", store_copy, "--json", "--no-verify")
+    assert res.exit_code == 0, res.output
+    assert "NaN" not in res.stdout
+    d = json.loads(res.stdout, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert d["hull_error_mean"] is None
+
+
+@pytest.mark.parametrize("ev", ["nan", "inf", "-inf", "1e300", "65"])
+def test_render_refuses_an_exposure_that_is_not_a_finite_range(tiny_store, tmp_path, ev):
+    out = tmp_path / "x.png"
+    assert_user_error(run("render", tiny_store, "-o", out, f"--exposure={ev}"), "--exposure")
+    assert not out.exists()
+
+
+def test_sheet_with_more_views_than_turntable_steps(tiny_store, tmp_path):
+    # the tiny rig has 8 turntable steps: asking for more gives one row per step
+    out = tmp_path / "sheet.png"
+    res = run("sheet", tiny_store, "-o", out, "--views", "60")
+    assert res.exit_code == 0, res.output
+    from PIL import Image
+
+    h = Image.open(out).size[1]
+    assert h == 8 * (64 + 2) - 2
+
+
+@pytest.mark.parametrize("args", [("--spacing-px", "0.8"), ("--hull-resolution", "48"),
+                                  ("--codec-psnr", "45")])
+def test_a_refused_build_leaves_the_store_as_it_was(store_copy, args):
+    # one bad chunk: build refuses before it clears a complete stage for the new settings
+    files = sorted(p for p in (store_copy / "masks").rglob("*") if p.is_file() and p.name != "zarr.json")
+    b = bytearray(files[0].read_bytes())
+    b[12] ^= 0x55
+    files[0].write_bytes(bytes(b))
+    before = (store_copy / "zarr.json").read_text()
+    assert_user_error(run("build", store_copy, *args), "corrupted chunk")
+    assert (store_copy / "zarr.json").read_text() == before

@@ -31,6 +31,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator, model_validator
 
 from srf.errors import InputError, SrfError
+from srf.viz import MAX_EXPOSURE_EV
 from srf.warps import Keyframes
 
 FRAME_DIGITS = 5
@@ -76,7 +77,8 @@ class OutputSpec(_Model):
     frames: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=1)]] | None = None
     duration: Annotated[float, Field(gt=0)] | None = None
     formats: list[Literal["png", "exr", "mp4"]] = ["png", "mp4"]
-    exposure: Union[float, Literal["auto"]] = "auto"
+    exposure: Union[Annotated[float, Field(ge=-MAX_EXPOSURE_EV, le=MAX_EXPOSURE_EV, allow_inf_nan=False)],
+                    Literal["auto"]] = "auto"
     tone: Literal["clip", "filmic"] = "filmic"
     background: Vec3 = (0.0, 0.0, 0.0)
     contact_sheet: bool = True

@@ -46,20 +46,26 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
     this codec target (the store must keep its raw images).
     """
     store = SrfStore.open(path, mode="r+", require=("acquire",))
+    # every check before anything changes: a refused build leaves the store as it was
+    target = None
     if codec_psnr_db is not None:
         target = check_codec_psnr(codec_psnr_db)
         if not store.has("images"):
             raise StoreError(f"{path}: no raw images to re-encode from (acquire with --keep-raw)")
+    if spacing_px is not None and not (0.05 <= spacing_px <= 20):
+        raise StoreError(f"surfel spacing must be in [0.05, 20] pixels, got {spacing_px}")
+    if hull_resolution is not None and not (16 <= hull_resolution <= 1024):
+        raise StoreError(f"hull resolution must be in [16, 1024], got {hull_resolution}")
+    # a cheap full read: checksums catch corrupted chunks before we build on them (and before a
+    # complete stage is cleared for new settings)
+    store.verify()
+    if target is not None:
         s = store.settings
         s["target_psnr_db"] = target
         store.group.attrs["settings"] = s
         store.clear_stage("codes")
         store.group.attrs["codes_done"] = []
     if spacing_px is not None or hull_resolution is not None:
-        if spacing_px is not None and not (0.05 <= spacing_px <= 20):
-            raise StoreError(f"surfel spacing must be in [0.05, 20] pixels, got {spacing_px}")
-        if hull_resolution is not None and not (16 <= hull_resolution <= 1024):
-            raise StoreError(f"hull resolution must be in [16, 1024], got {hull_resolution}")
         s = store.settings
         if spacing_px is not None:
             s["surfel_spacing_px"] = float(spacing_px)
@@ -67,8 +73,6 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
             s["hull_resolution"] = int(hull_resolution)
         store.group.attrs["settings"] = s
         store.clear_stage("impostor")
-    # a cheap full read: checksums catch corrupted chunks before we build on them
-    store.verify()
     run: list[str] = []
     secs: dict[str, float] = {}
     st = store.settings

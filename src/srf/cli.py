@@ -24,6 +24,7 @@ from srf.errors import SrfError
 from srf.render.options import DEFAULTS as RENDER
 from srf.render.options import option_doc
 from srf.settings import TARGET_PSNR_DB
+from srf.viz import MAX_EXPOSURE_EV
 
 app = typer.Typer(
     add_completion=False,
@@ -158,7 +159,10 @@ def info(
         s.verify()
     d = store_info(s)
     if as_json:
-        print(json.dumps(d, indent=1))
+        from srf.eval.protocol import jsonable
+
+        # strict JSON: a figure that is not finite (no hull evaluation, say) is null, not NaN
+        print(json.dumps(jsonable(d), indent=1, allow_nan=False))
         return
     t = Table(show_header=False, box=None)
     for k, v in d.items():
@@ -241,6 +245,8 @@ def render(
     from srf.store import SrfStore
     from srf.viz import auto_exposure, tonemap
 
+    if exposure is not None and not (abs(exposure) <= MAX_EXPOSURE_EV):
+        raise InputError(f"bad --exposure {exposure!r}: stops must be a number in [-{MAX_EXPOSURE_EV:g}, {MAX_EXPOSURE_EV:g}]")
     suffix = output.suffix.lower()
     if suffix not in (".exr", ".png"):
         raise InputError(f"output must end in .exr or .png, got {output.name!r}")

@@ -27,6 +27,7 @@ naming the first problem.
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import os
 import shutil
 from pathlib import Path
@@ -487,6 +488,24 @@ def commit(partial: Path, final: Path) -> None:
     os.replace(partial, final)
 
 
+def is_srf_store(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a directory holding an SRF store (complete or partial): a zarr
+    group whose attributes carry ``srf_format``."""
+    meta = Path(path) / "zarr.json"
+    try:
+        doc = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and "srf_format" in (doc.get("attributes") or {})
+
+
 def remove(path: str | os.PathLike) -> None:
-    if Path(path).exists():
-        shutil.rmtree(path)
+    """Delete the SRF store at ``path`` (nothing if there is none). Anything else there (a file,
+    a directory srf did not write) is a StoreError and is left as it is: srf never deletes what
+    it did not create."""
+    p = Path(path)
+    if not p.exists() and not p.is_symlink():
+        return
+    if p.is_symlink() or not p.is_dir() or not is_srf_store(p):
+        raise StoreError(f"refusing to delete {p}: it is not an SRF store")
+    shutil.rmtree(p)

@@ -10,6 +10,10 @@ import numpy as np
 from srf.errors import InputError
 
 
+#: Exposures (stops) a user may ask for: 2^64 spans every float32 radiance a frame can hold.
+MAX_EXPOSURE_EV = 64.0
+
+
 def srgb_encode(x: np.ndarray) -> np.ndarray:
     """Linear [0, 1] -> sRGB-encoded [0, 1] (IEC 61966-2-1 piecewise curve)."""
     x = np.clip(x, 0.0, 1.0)
@@ -52,9 +56,11 @@ def contact_sheet(store, views: int = 4, lights: int = 6, gap: int = 2) -> np.nd
         n_el = len(tt["camera_elevations_deg"])
         mid = n_el // 2
         steps = V // n_el
-        vs = [mid + n_el * int(round(s)) for s in np.linspace(0, steps, views, endpoint=False)]
+        # one view per turntable step at most (rounding up to `steps` wraps to step 0)
+        vs = [mid + n_el * (int(round(s)) % steps)
+              for s in np.linspace(0, steps, min(views, steps), endpoint=False)]
     else:
-        vs = [int(round(x)) for x in np.linspace(0, V - 1, views)]
+        vs = [int(round(x)) for x in np.linspace(0, V - 1, min(views, V))]
     ls = [int(round(x)) for x in np.linspace(0, L - 1, lights)]
     cells: list[list[np.ndarray]] = []
     masks = []
