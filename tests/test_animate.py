@@ -199,7 +199,8 @@ def test_cli_bad_inputs_exit_2(serial, tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     cases = [
-        (["animate", str(scene), "-o", str(blocker / "sub")], "not writable"),
+        (["animate", str(scene), "-o", str(blocker / "sub")], "is not a folder"),
+        (["animate", str(scene), "-o", str(blocker)], "it is a file, not a folder"),
         (["animate", str(write(tmp_path, scene_text(tmp_path / "none.srf"), "s2.toml")), "-o",
           str(tmp_path / "o2")], "no such store"),
         (["animate", str(write(tmp_path, scene_text("http://127.0.0.1:9/x.srf"), "s3.toml")), "-o",
@@ -228,3 +229,17 @@ def test_examples_load_and_never_fold_the_doll(name, demo_store):
     for i in list(anim.frames)[::4]:
         d = warps.deform_surfels(anim.warp, sf.p0, sf.u0, sf.v0, anim.time_of(i))
         assert warps.check_degenerate(d, name).all()
+
+
+@pytest.mark.parametrize("sheet", [True, False])
+def test_exr_frames_alone(demo_store, tmp_path, sheet):
+    # formats = ["exr"]: EXR frames, and PNG frames only where the contact sheet needs them
+    text = scene_text(demo_store, frames=(0, 2), formats='["exr"]').replace(
+        'tone = "filmic"', f'tone = "filmic"\ncontact_sheet = {str(sheet).lower()}')
+    res = animate(write(tmp_path, text), tmp_path / "out")
+    names = sorted(p.name for p in (tmp_path / "out" / "frames").iterdir())
+    want = ["frame_00000.exr", "frame_00001.exr"]
+    if sheet:
+        want += ["frame_00000.png", "frame_00001.png"]
+    assert names == sorted(want)
+    assert res.video is None and (res.contact_sheet is not None) == sheet

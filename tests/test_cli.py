@@ -282,7 +282,7 @@ def test_overwrite_never_deletes_what_srf_did_not_write(tmp_path, what):
     args = ("acquire", "--scene", "doll", "--preset", "tiny", "-o", target)
     if what == "partial":  # without --overwrite a foreign partial folder was already refused
         assert_user_error(run(*args), "unfinished acquisition")
-    assert_user_error(run(*args, "--overwrite"), "not an SRF store")
+    assert_user_error(run(*args, "--overwrite"), "not a folder" if what == "file" else "not an SRF store")
     assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == before
     assert "keep me" in next(p for p in tmp_path.rglob("*") if p.is_file()).read_text()
 
@@ -339,3 +339,36 @@ def test_a_refused_build_leaves_the_store_as_it_was(store_copy, args):
     before = (store_copy / "zarr.json").read_text()
     assert_user_error(run("build", store_copy, *args), "corrupted chunk")
     assert (store_copy / "zarr.json").read_text() == before
+
+
+def test_output_paths_are_checked_before_any_work(tiny_store, tmp_path):
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    for args in (("render", tiny_store, "-o", afile / "x.png"), ("sheet", tiny_store, "-o", afile / "x.png"),
+                 ("eval", tiny_store, "--case", "captured", "--json", afile / "x.json"),
+                 ("eval", tiny_store, "--case", "captured", "--figures", afile),
+                 ("rig", "-o", afile / "r.json"), ("bench", "--store", tiny_store, "--json", afile / "b.json"),
+                 ("acquire", "--preset", "tiny", "-o", afile / "s.srf")):
+        assert_user_error(run(*args), "cannot write", str(afile))
+    assert_user_error(run("render", tiny_store, "-o", tmp_path), "must end in .exr or .png")
+    (tmp_path / "dir.png").mkdir()
+    assert_user_error(run("render", tiny_store, "-o", tmp_path / "dir.png"), "it is a folder")
+    assert afile.read_text() == "" and sorted(p.name for p in tmp_path.iterdir()) == ["afile", "dir.png"]
+
+
+def test_file_system_errors_are_one_line_exit_2(capsys):
+    import errno
+
+    import typer
+
+    from srf.cli import user_errors
+
+    @user_errors
+    def write_somewhere():
+        raise OSError(errno.ENOSPC, "No space left on device", "/data/out.srf")
+
+    with pytest.raises(typer.Exit) as e:
+        write_somewhere()
+    assert e.value.exit_code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == ["error: No space left on device: /data/out.srf"]

@@ -419,20 +419,19 @@ def write_frame(anim: Animation, out_dir: Path, frame: int, exposure_ev: float) 
     from srf.files import write_exr, write_png
 
     f, _ = render_frame(anim, frame)
-    paths = frame_paths(out_dir, frame, anim.scene.output.formats)
+    # the frame files a scene needs (_needed: PNG too where a video or contact sheet is made)
+    paths = frame_paths(out_dir, frame, _needed(anim))
     if "exr" in paths:
         write_exr(paths["exr"], f.rgb, f.alpha, f.depth)
-    if "png" in paths or "mp4" in anim.scene.output.formats:
-        # mp4 is encoded from the PNG frames, so they are written whenever a video is asked for
-        p = paths.get("png") or Path(out_dir) / "frames" / f"frame_{frame:0{FRAME_DIGITS}d}.png"
-        write_png(p, _ldr(anim, f.rgb, f.alpha, exposure_ev))
+    if "png" in paths:
+        write_png(paths["png"], _ldr(anim, f.rgb, f.alpha, exposure_ev))
     return float(f.stats.get("ms_total", 0.0))
 
 
 def _needed(anim: Animation) -> list[str]:
     fm = set(anim.scene.output.formats)
-    if "mp4" in fm:
-        fm.add("png")
+    if "mp4" in fm or anim.scene.output.contact_sheet:
+        fm.add("png")  # the video and the contact sheet are made from the PNG frames
     return sorted(fm - {"mp4"})
 
 

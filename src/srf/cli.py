@@ -46,11 +46,44 @@ def user_errors(fn):
         except SrfError as e:
             err.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
+        except OSError as e:
+            # the file system refused (permissions, a full disk, a path that is not a folder):
+            # the user's environment, not a bug
+            where = f": {e.filename}" if getattr(e, "filename", None) else ""
+            err.print(f"[bold red]error:[/] {e.strerror or e}{where}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
         except KeyboardInterrupt:
             err.print("interrupted", highlight=False)
             raise typer.Exit(130) from None
 
     return wrapper
+
+
+def _output(path: Optional[Path], folder: bool = False) -> Optional[Path]:
+    """Check an output path before any work (None passes): a file output must not be a folder,
+    a folder output not a file, and the folder it goes in must be creatable and writable
+    (created here). InputError with one line otherwise."""
+    from srf.errors import InputError
+
+    if path is None:
+        return None
+    if folder and path.exists() and not path.is_dir():
+        raise InputError(f"cannot write into {path}: it is a file, not a folder")
+    if not folder and path.is_dir():
+        raise InputError(f"cannot write {path}: it is a folder")
+    parent = path.parent
+    for p in (parent, *parent.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise InputError(f"cannot write {path}: {p} is not a folder")
+            break
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot write {path}: {e.strerror or e}") from None
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"cannot write {path}: {parent} is not writable")
+    return path
 
 
 class _LazyProgress:
@@ -96,6 +129,7 @@ def acquire(
     from srf.rig import Rig, get_preset
 
     get_preset(preset)
+    _output(output, folder=True)
     the_rig = Rig.from_json(rig) if rig is not None else None
     with _LazyProgress() as prog:
 
@@ -185,9 +219,9 @@ def sheet(
     from srf.store import SrfStore
     from srf.viz import contact_sheet
 
+    _output(output)
     s = SrfStore.open(store, require=("acquire", "codes"))
     img = contact_sheet(s, views=views, lights=min(lights, s.n_lights))
-    output.parent.mkdir(parents=True, exist_ok=True)
     write_png(output, img)
     out.print(f"wrote {output}", highlight=False)
 
@@ -250,6 +284,7 @@ def render(
     suffix = output.suffix.lower()
     if suffix not in (".exr", ".png"):
         raise InputError(f"output must end in .exr or .png, got {output.name!r}")
+    _output(output)
     lights = [parse_light(s) for s in light]
     envmap = None
     if env is not None:
@@ -271,7 +306,6 @@ def render(
                             warn=lambda m: err.print(f"[yellow]warning:[/] {m}", highlight=False))
     r.check_camera(cam, deformed)
     frame = r.render(cam, lights, env=envmap, deformed=deformed)
-    output.parent.mkdir(parents=True, exist_ok=True)
     if viz is not None:
         # visualizations are colors in [0, 1]: no exposure, no tone curve
         exposure, filmic = 0.0, False
@@ -321,6 +355,10 @@ def eval_cmd(
     """Measure renders against the virtual light stage's ground truth (PSNR, SSIM, FLIP)."""
     from srf.errors import InputError
 
+    _output(json_out)
+    _output(figures, folder=True)
+    _output(markdown)
+
     if suite == "static":
         from srf.eval.static import format_table, run_static_suite, write_report
 
@@ -362,6 +400,7 @@ def animate(
 
     if scheduler is not None and workers is not None:
         raise InputError("give --scheduler or --workers, not both")
+    _output(output, folder=True)
     with _LazyProgress() as prog:
         res = run(scene, output, scheduler=scheduler, workers=workers, overwrite=overwrite,
                   progress=lambda d, t: prog.update("frames", d, t))
@@ -398,6 +437,7 @@ def bench(
 
     if not cache_mb > 0:
         raise InputError("--cache-mb must be positive")
+    _output(json_out)
     with _LazyProgress() as prog:
         made = store is None and not (cache_dir() / store_name("doll", preset)).exists()
         path = store if store is not None else str(ensure_store("doll", preset, progress=prog.update))
@@ -427,6 +467,7 @@ def rig_cmd(
     """Export a preset's rig as JSON (edit it to describe your own scanner)."""
     from srf.rig import get_preset
 
+    _output(output)
     get_preset(preset).rig().to_json(output)
     out.print(f"wrote {output}", highlight=False)
 
