@@ -87,8 +87,7 @@ class RenderOptions:
                                    "statistics (naive_chunk_reads, naive_bytes_read)")
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            _check(f, getattr(self, f.name))
+        self.check()
         if self.views is not None:
             object.__setattr__(self, "views", tuple(int(v) for v in self.views))
 
