@@ -108,7 +108,7 @@ def test_malformed_json_is_one_line_error(tmp_path):
     with pytest.raises(RigError) as ei:
         Rig.from_json(f)
     assert "\n" not in str(ei.value)
-    with pytest.raises(RigError, match="missing key"):
+    with pytest.raises(RigError, match="cameras"):
         Rig.from_dict({"srf_rig": 1, "cameras": []})
     with pytest.raises(RigError, match="format"):
         Rig.from_dict({"cameras": []})

@@ -109,19 +109,21 @@ def test_corrupted_shard_index_is_a_store_error(store_copy):
     b = bytearray(f.read_bytes())
     b[-10] ^= 0x01
     f.write_bytes(bytes(b))
-    with pytest.raises(StoreError, match="corrupted chunk in 'codes/basis'.*index checksum"):
+    # found when the store opens (every shard's index is checked), else when read
+    with pytest.raises(StoreError, match="codes/basis.*index checksum"):
         _read_all(store_copy)
 
 
 def test_truncated_shard_is_a_store_error(store_copy):
     f, _, _ = _shard_of_first_written_inner_chunk(store_copy, "codes/scale")
     f.write_bytes(f.read_bytes()[:10])
-    with pytest.raises(StoreError, match="corrupted chunk in 'codes/scale'"):
+    with pytest.raises(StoreError, match="codes/scale.*(damaged|corrupted)"):
         _read_all(store_copy)
 
 
 def test_other_layouts_fall_back_to_zarr(store_copy):
-    # an array written with another codec (gzip) is not read directly; the source uses zarr
+    # an array written with another codec (gzip, still checksummed) is not read directly; the
+    # source uses zarr
     st = SrfStore.open(store_copy, require=("codes",))
     before = rsource.CodeChunkSource(st, direct=False).read_many(np.arange(5))
     z = zarr.open_array(str(store_copy / "codes" / "wide"), mode="r")
@@ -132,7 +134,7 @@ def test_other_layouts_fall_back_to_zarr(store_copy):
     shutil.rmtree(store_copy / "codes" / "wide")
     g = zarr.open_group(str(store_copy / "codes"), mode="a")
     a = g.create_array("wide", shape=data.shape, dtype=data.dtype, chunks=meta["chunk_grid"]["configuration"]["chunk_shape"],
-                       compressors=zarr.codecs.GzipCodec())
+                       compressors=(zarr.codecs.GzipCodec(), zarr.codecs.Crc32cCodec()))
     a[...] = data
     assert shardio.ChunkReader.open(store_copy / "codes" / "wide") is None
     src = rsource.CodeChunkSource(SrfStore.open(store_copy, require=("codes",)))

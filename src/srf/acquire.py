@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from srf import codec
+from srf import budget, codec
 from srf.capture.scenes import builtin_scene
 from srf.capture.stage import DirectionalLights, LightStage
 from srf.errors import StoreError
@@ -53,12 +53,16 @@ def acquire(
     max_views: int | None = None,
     encode: bool = True,
     codec_psnr_db: float | None = None,
+    force: bool = False,
 ) -> AcquireResult:
     """Acquire ``scene`` with ``rig`` (or the preset's rig) into the store ``out``.
 
     ``encode=False`` (needs ``keep_raw``) leaves compression to ``srf build``.
     ``codec_psnr_db``: the codec's PSNR target (default :data:`srf.codec.TARGET_PSNR_DB`; higher keeps more detail and
     costs more bytes, see docs/store.md).
+
+    ``force``: run even when the acquisition is estimated to take longer than
+    :data:`srf.budget.MAX_WORK_HOURS`.
 
     ``max_views`` stops after rendering that many views (leaving a resumable partial store);
     tests use it to simulate an interruption.
@@ -76,6 +80,12 @@ def acquire(
     if rig.height % settings.tile or rig.width % settings.tile:
         raise StoreError(f"image size {rig.width}x{rig.height} must be a multiple of {settings.tile}")
     the_scene = builtin_scene(scene)  # SceneError for unknown names, before touching the disk
+    # a camera that cannot see the object would carve nothing and image nothing
+    rig.check_sees(np.zeros(3), float(np.linalg.norm(the_scene.vertices, axis=1).max()))
+    budget.check_memory(f"acquiring {rig.n_lights} lights of {rig.width}x{rig.height} pixels a view",
+                        budget.acquire_bytes(rig.n_lights, rig.width, rig.height, settings.spp))
+    budget.check_work(f"acquiring {rig.n_views} views of {rig.width}x{rig.height} pixels",
+                      budget.acquire_seconds(rig.n_views, rig.width, rig.height, settings.spp), force)
     if out.exists():
         if not overwrite:
             raise StoreError(f"{out} already exists (use --overwrite to replace it)")

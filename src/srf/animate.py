@@ -28,11 +28,24 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    ValidationError,
+    create_model,
+    field_validator,
+    model_validator,
+)
 
 from srf.errors import InputError, SrfError
+from srf.files import read_text
 from srf.viz import MAX_EXPOSURE_EV
 from srf.warps import Keyframes
+
+#: Frames a scene file may have (a bound on the work one file can start).
+MAX_FRAMES = 100_000
 
 FRAME_DIGITS = 5
 MANIFEST = "animation.json"
@@ -42,10 +55,34 @@ FORMATS = ("png", "exr", "mp4")
 # Keyframed values
 # --------------------------------------------------------------------------------------------
 
-Number = float
-Vec3 = tuple[float, float, float]
-KeyNumber = Union[float, list[tuple[float, float]]]
-KeyVec3 = Union[Vec3, list[tuple[float, Vec3]]]
+# numbers are finite and really numbers (no true for 1, no "3" for 3, no nan)
+Number = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+Vec3 = tuple[Number, Number, Number]
+KeyNumber = Union[Number, list[tuple[Number, Number]]]
+KeyVec3 = Union[Vec3, list[tuple[Number, Vec3]]]
+
+
+def _values(v) -> list:
+    """Every value a constant or keyframed field takes at its keys."""
+    return [x for _, x in v] if isinstance(v, list) else [v]
+
+
+def _check_range(name: str, v, lo: float | None = None, hi: float | None = None, open_lo: bool = False,
+                 open_hi: bool = False) -> None:
+    """ValueError unless every value (every component of a vector) of field ``name`` lies in range."""
+    for x in _values(v):
+        for c in (x if isinstance(x, tuple) else (x,)):
+            if ((lo is not None and (c < lo or (open_lo and c == lo)))
+                    or (hi is not None and (c > hi or (open_hi and c == hi)))):
+                rng = f"{'(' if open_lo else '['}{'-inf' if lo is None else f'{lo:g}'}, " \
+                      f"{'inf' if hi is None else f'{hi:g}'}{')' if open_hi or hi is None else ']'}"
+                raise ValueError(f"{name} must lie in {rng}, got {c:g}")
+
+
+def _check_nonzero(name: str, v) -> None:
+    for x in _values(v):
+        if all(c == 0 for c in x):
+            raise ValueError(f"{name} must not be the zero vector")
 
 
 def _keys(v) -> Keyframes:
@@ -73,10 +110,10 @@ class OutputSpec(_Model):
     """[output]: image size, frames, rate, formats and tone mapping."""
 
     size: tuple[Annotated[int, Field(ge=16, le=8192)], Annotated[int, Field(ge=16, le=8192)]] = (512, 512)
-    fps: Annotated[float, Field(gt=0, le=240)] = 24.0
+    fps: Annotated[Number, Field(gt=0, le=240)] = 24.0
     frames: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=1)]] | None = None
-    duration: Annotated[float, Field(gt=0)] | None = None
-    formats: list[Literal["png", "exr", "mp4"]] = ["png", "mp4"]
+    duration: Annotated[Number, Field(gt=0)] | None = None
+    formats: Annotated[list[Literal["png", "exr", "mp4"]], Field(min_length=1)] = ["png", "mp4"]
     exposure: Union[Annotated[float, Field(ge=-MAX_EXPOSURE_EV, le=MAX_EXPOSURE_EV, allow_inf_nan=False)],
                     Literal["auto"]] = "auto"
     tone: Literal["clip", "filmic"] = "filmic"
@@ -90,8 +127,14 @@ class OutputSpec(_Model):
             raise ValueError("give frames or duration, not both")
         if self.frames is not None and self.frames[1] <= self.frames[0]:
             raise ValueError(f"frames [{self.frames[0]}, {self.frames[1]}) is empty")
+        n = (self.frames[1] - self.frames[0] if self.frames is not None
+             else (self.duration or 4.0) * self.fps)
+        if n > MAX_FRAMES:
+            raise ValueError(f"{n:.0f} frames, more than a scene may have ({MAX_FRAMES}: "
+                             f"{MAX_FRAMES / 24 / 60:.0f} minutes at 24 fps)")
         if "mp4" in self.formats and (self.size[0] % 2 or self.size[1] % 2):
             raise ValueError("mp4 needs an even width and height")
+        _check_range("background", self.background, 0.0, 1.0)  # an LDR colour
         return self
 
     def frame_range(self) -> range:
@@ -145,6 +188,13 @@ class CameraSpec(_Model):
             raise ValueError("a look_at camera needs 'eye'")
         if self.type == "orbit" and self.eye is not None:
             raise ValueError("'eye' is for type = \"look_at\" (an orbit has azimuth, elevation, distance)")
+        _check_range("distance", self.distance, 0.0, open_lo=True)
+        _check_range("elevation", self.elevation, -90.0, 90.0, open_lo=True, open_hi=True)
+        _check_range("fov", self.fov, 0.0, 180.0, open_lo=True, open_hi=True)
+        _check_nonzero("up", self.up)
+        if self.eye is not None and not isinstance(self.eye, list) and not isinstance(self.target, list) \
+                and self.eye == self.target:
+            raise ValueError("the camera's eye and target coincide")
         return self
 
 
@@ -167,6 +217,12 @@ class LightSpec(_Model):
             raise ValueError("a point light needs 'position' (and no 'direction')")
         if self.type == "directional" and (self.direction is None or self.position is not None):
             raise ValueError("a directional light needs 'direction' (and no 'position')")
+        _check_range("rgb", self.rgb, 0.0)
+        _check_range("intensity", self.intensity, 0.0)
+        _check_range("attenuation", self.attenuation, 0.0)
+        _check_nonzero("attenuation", self.attenuation)
+        if self.direction is not None:
+            _check_nonzero("direction", self.direction)
         return self
 
 
@@ -178,6 +234,11 @@ class EnvironmentSpec(_Model):
     scale: KeyNumber = 1.0
 
     _order = field_validator("rotate", "scale")(_check_order)
+
+    @model_validator(mode="after")
+    def _scale(self):
+        _check_range("scale", self.scale, 0.0)
+        return self
 
 
 class SceneFile(_Model):
@@ -244,23 +305,25 @@ def _fmt_loc(loc) -> str:
 def load_scene(path) -> "Animation":
     """Read and validate a scene file; InputError ``FILE:LINE: key: problem`` on any error."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"no such scene file: {path}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read scene file {path}: {e}") from None
+    text = read_text(path, "scene file")
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise InputError(f"{path}: not valid TOML: {e}") from None
+    except RecursionError:
+        raise InputError(f"{path}: not valid TOML: nests too deeply") from None
     try:
         scene = SceneFile.model_validate(doc)
+    except RecursionError:
+        raise InputError(f"{path}: nests too deeply") from None
     except ValidationError as e:
         err = e.errors()[0]
         loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and ("[" in p or p in (
             "float", "list[tuple[float,float]]", "tuple[float,float,float]", "function-after"))))
         loc = tuple(p for p in loc if not (isinstance(p, str) and p.startswith(("list[", "tuple["))))
+        m = re.match(r"(?:the camera's )?(\w+) must", err["msg"].removeprefix("Value error, "))
+        if m and err["type"] == "value_error":  # a model's range check names its field
+            loc = loc + (m.group(1),)
         line = line_of(text, loc)
         where = f"{path}:{line}" if line else str(path)
         msg = err["msg"].removeprefix("Value error, ")
@@ -311,6 +374,8 @@ class Animation:
                 line = line_of(text, ("warp", idx))
             raise InputError(f"{path}:{line}: {e}" if line else str(e)) from None
         self.frames = scene.output.frame_range()
+        if scene.environment is not None:
+            self._load_env_map()  # a missing or malformed map is an error before any frame
         self.digest = hashlib.sha256(scene.model_dump_json().encode()).hexdigest()[:16]
 
     @property
@@ -344,6 +409,17 @@ class Animation:
                 out.append(DirectionalLight(where(t), c))
         return out
 
+    def _load_env_map(self) -> None:
+        from srf.render.envmap import EnvironmentMap
+
+        if self._env_map is None:
+            m = self.scene.environment.map
+            if m in ("studio", "sunset"):
+                self._env_map = EnvironmentMap.builtin(m)
+            else:
+                p = Path(m) if os.path.isabs(m) else self.path.parent / m
+                self._env_map = EnvironmentMap.from_exr(p)
+
     def environment(self, t: float):
         from srf.render.envmap import EnvironmentMap
 
@@ -353,19 +429,12 @@ class Animation:
         s = float(scale(t))
         if s <= 0:
             return None
-        if self._env_map is None:
-            m = self.scene.environment.map
-            if m in ("studio", "sunset"):
-                self._env_map = EnvironmentMap.builtin(m)
-            else:
-                p = Path(m) if os.path.isabs(m) else self.path.parent / m
-                self._env_map = EnvironmentMap.from_exr(p)
+        self._load_env_map()
         return EnvironmentMap(self._env_map.data, rotate_deg=float(rot(t)), scale=s,
                               name=self.scene.environment.map)
 
     def render_options(self):
         from srf.render import RenderOptions
-
         from srf.render.options import SCENE_KEYS
 
         r = self.scene.render
@@ -532,9 +601,15 @@ def animate(scene_path, out_dir, scheduler: str | None = None, workers: int | No
     t0 = time.perf_counter()
     anim = load_scene(scene_path)
     out_dir = Path(out_dir)
+    from srf import budget
+
+    opts = anim.render_options()
+    budget.check_memory(f"rendering {anim.size[0]}x{anim.size[1]} frames",
+                        budget.render_bytes(*anim.size, cache_mb=opts.cache_mb if np.isfinite(opts.cache_mb) else 0))
     # the store must open here too: a bad path or URL is an error before anything is written;
-    # so is a scheduler that cannot be reached
-    _renderer(anim)
+    # so is a damaged chunk (a full read costs seconds, the frames minutes), and a scheduler
+    # that cannot be reached
+    _renderer(anim).store.verify()
     client = cluster = None
     if scheduler is not None or workers is not None:
         from srf.cluster import dask_client

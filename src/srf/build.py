@@ -45,6 +45,9 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
     from the store, this process writes the codes). ``codec_psnr_db``: re-encode every view at
     this codec target (the store must keep its raw images).
     """
+    from srf.cluster import check_cluster_args
+
+    check_cluster_args(scheduler, workers)
     store = SrfStore.open(path, mode="r+", require=("acquire",))
     # every check before anything changes: a refused build leaves the store as it was
     target = None
@@ -56,6 +59,10 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         raise StoreError(f"surfel spacing must be in [0.05, 20] pixels, got {spacing_px}")
     if hull_resolution is not None and not (16 <= hull_resolution <= 1024):
         raise StoreError(f"hull resolution must be in [16, 1024], got {hull_resolution}")
+    stages = store.attrs.get("stages", {})
+    if (force or target is not None or spacing_px is not None or hull_resolution is not None
+            or not stages.get("codes", {}).get("complete") or not stages.get("impostor", {}).get("complete")):
+        store.check_writable()  # a build that cannot write would stop half-way
     # a cheap full read: checksums catch corrupted chunks before we build on them (and before a
     # complete stage is cleared for new settings)
     store.verify()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import os
 
 # Small batched eigendecompositions (the codec) run up to 25x slower with OpenBLAS's own threads
@@ -19,6 +20,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+from typer.core import TyperGroup
 
 from srf.errors import SrfError
 from srf.render.options import DEFAULTS as RENDER
@@ -26,14 +28,47 @@ from srf.render.options import option_doc
 from srf.settings import TARGET_PSNR_DB
 from srf.viz import MAX_EXPOSURE_EV
 
+out = Console()
+err = Console(stderr=True)
+
+
+class _Group(TyperGroup):
+    """The `srf` group: a usage error (a missing argument, a value typer cannot convert) is one
+    line on stderr and exit status 2, like every other refusal, not typer's boxed panel."""
+
+    def main(self, *args, standalone_mode: bool = True, **kwargs):
+        import sys
+
+        try:  # typer >= 0.23 vendors click
+            from typer._click.exceptions import ClickException, NoArgsIsHelpError
+        except ImportError:
+            from click.exceptions import ClickException
+            NoArgsIsHelpError = getattr(__import__("click.exceptions").exceptions, "NoArgsIsHelpError", ())
+        try:
+            code = super().main(*args, standalone_mode=False, **kwargs)
+        except NoArgsIsHelpError as e:
+            e.show()
+            code = 2
+        except ClickException as e:
+            where = f" (see `{e.ctx.command_path} --help`)" if getattr(e, "ctx", None) is not None else ""
+            msg = " ".join(e.format_message().split())
+            err.print(f"[bold red]error:[/] {msg}{where}", highlight=False, soft_wrap=True)
+            code = 2
+        except typer.Abort:
+            err.print("interrupted", highlight=False)
+            code = 130
+        if not standalone_mode:
+            return code
+        sys.exit(code if isinstance(code, int) else 0)
+
+
 app = typer.Typer(
+    cls=_Group,
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     help="srf: render deformable surface reflectance fields.",
 )
-out = Console()
-err = Console(stderr=True)
 
 
 def user_errors(fn):
@@ -59,14 +94,18 @@ def user_errors(fn):
     return wrapper
 
 
-def _output(path: Optional[Path], folder: bool = False) -> Optional[Path]:
-    """Check an output path before any work (None passes): a file output must not be a folder,
-    a folder output not a file, and the folder it goes in must be creatable and writable
-    (created here). InputError with one line otherwise."""
+def _output(path: Optional[Path], folder: bool = False, suffixes: tuple[str, ...] = ()) -> Optional[Path]:
+    """Check an output path before any work (None passes): a file output must not be a folder
+    (and must end in one of ``suffixes`` when given), a folder output not a file, and the folder
+    it goes in must be creatable and writable (created here). InputError with one line otherwise."""
     from srf.errors import InputError
 
     if path is None:
         return None
+    if "\0" in str(path):
+        raise InputError("an output path must not contain a NUL character")
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise InputError(f"output must end in {' or '.join(suffixes)}, got {path.name!r}")
     if folder and path.exists() and not path.is_dir():
         raise InputError(f"cannot write into {path}: it is a file, not a folder")
     if not folder and path.is_dir():
@@ -108,8 +147,10 @@ class _LazyProgress:
     def __enter__(self) -> "_LazyProgress":
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, exc_type, *exc) -> None:
         if self.prog is not None:
+            if exc_type is not None:  # a refusal prints its one line alone
+                self.prog.live.transient = True
             self.prog.stop()
 
 
@@ -123,6 +164,7 @@ def acquire(
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Also store the raw float16 images."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store or partial acquisition."),
     codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help=f"Codec PSNR target in dB (default {TARGET_PSNR_DB:g}; higher: more detail, more bytes)."),
+    force: bool = typer.Option(False, "--force", help="Run even an acquisition estimated to take more than a day."),
 ):
     """Render a builtin scene in the virtual light stage into a new SRF store (resumable)."""
     from srf.acquire import acquire as run
@@ -137,7 +179,7 @@ def acquire(
             prog.update(f"acquire {scene}/{preset}", done, total)
 
         res = run(output, scene=scene, preset=preset, rig=the_rig, keep_raw=keep_raw,
-                  overwrite=overwrite, progress=cb, codec_psnr_db=codec_psnr)
+                  overwrite=overwrite, progress=cb, codec_psnr_db=codec_psnr, force=force)
     rate = ""
     if res.seconds > 0 and res.rays:
         rate = f", {res.rays / res.seconds / 1e6:.1f} Mrays/s"
@@ -159,11 +201,9 @@ def build(
 ):
     """Build the impostor (visual hull surfels with visibility) and the codes of a store."""
     from srf.build import build as run
-    from srf.errors import InputError
+    from srf.cluster import check_cluster_args
 
-    if scheduler is not None and workers is not None:
-        raise InputError("give --scheduler or --workers, not both")
-
+    check_cluster_args(scheduler, workers)
     with _LazyProgress() as prog:
         cb = prog.update
 
@@ -213,14 +253,17 @@ def sheet(
     output: Path = typer.Option(..., "-o", "--output", help="PNG to write."),
     views: int = typer.Option(4, "--views", min=1, max=64),
     lights: int = typer.Option(6, "--lights", min=1, max=64),
+    verify: bool = typer.Option(True, "--verify/--no-verify", help="Read every chunk to check its checksum first."),
 ):
     """Write a tone-mapped contact sheet of reflectance images (decoded) and masks."""
     from srf.files import write_png
     from srf.store import SrfStore
     from srf.viz import contact_sheet
 
-    _output(output)
+    _output(output, suffixes=(".png",))
     s = SrfStore.open(store, require=("acquire", "codes"))
+    if verify:  # the sheet shows a few views: a damaged other one would pass unseen
+        s.verify()
     img = contact_sheet(s, views=views, lights=min(lights, s.n_lights))
     write_png(output, img)
     out.print(f"wrote {output}", highlight=False)
@@ -238,6 +281,10 @@ def _parse_size(size: Optional[str]) -> Optional[tuple[int, int]]:
         raise InputError(f"bad --size {size!r}: expected WxH, e.g. 512x512") from None
     if not sep or not (8 <= W <= 16384 and 8 <= H <= 16384):
         raise InputError(f"bad --size {size!r}: expected WxH with sides in [8, 16384]")
+    from srf import budget
+
+    # before anything is read: the frame's buffers alone may not fit
+    budget.check_memory(f"rendering a {W}x{H} frame", budget.render_bytes(W, H))
     return W, H
 
 
@@ -285,6 +332,9 @@ def render(
     if suffix not in (".exr", ".png"):
         raise InputError(f"output must end in .exr or .png, got {output.name!r}")
     _output(output)
+    wh = _parse_size(size)
+    if not math.isfinite(time_) or abs(time_) > 1e9:
+        raise InputError(f"bad --time {time_!r}: must be a finite number of seconds")
     lights = [parse_light(s) for s in light]
     envmap = None
     if env is not None:
@@ -293,7 +343,7 @@ def render(
         else:
             envmap = EnvironmentMap.from_exr(env, rotate_deg=env_rotate, scale=env_scale)
     s = SrfStore.open(store, require=("acquire", "codes", "impostor"))
-    cam = camera_from_spec(camera, s.rig, _parse_size(size))
+    cam = camera_from_spec(camera, s.rig, wh)
     if not lights and envmap is None:
         lights = [parse_light("dir:dir=0.5,-0.6,0.62:rgb=1,1,1")]
     warp_obj = _warp_stack(warp, warp_file)
@@ -355,9 +405,9 @@ def eval_cmd(
     """Measure renders against the virtual light stage's ground truth (PSNR, SSIM, FLIP)."""
     from srf.errors import InputError
 
-    _output(json_out)
+    _output(json_out, suffixes=(".json",))
     _output(figures, folder=True)
-    _output(markdown)
+    _output(markdown, suffixes=(".md",))
 
     if suite == "static":
         from srf.eval.static import format_table, run_static_suite, write_report
@@ -396,10 +446,9 @@ def animate(
 ):
     """Render an animation: every frame of a scene file, then the video (resumes where it stopped)."""
     from srf.animate import animate as run
-    from srf.errors import InputError
+    from srf.cluster import check_cluster_args
 
-    if scheduler is not None and workers is not None:
-        raise InputError("give --scheduler or --workers, not both")
+    check_cluster_args(scheduler, workers)
     _output(output, folder=True)
     with _LazyProgress() as prog:
         res = run(scene, output, scheduler=scheduler, workers=workers, overwrite=overwrite,
@@ -420,7 +469,7 @@ def bench(
     store: Optional[str] = typer.Option(None, "--store", help="Benchmark this built store instead of the cached one of --preset."),
     preset: str = typer.Option("doll", "--preset", help="Cached benchmark store: the doll scene at this preset, generated on first use (tiny: seconds; doll: about 50 min)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the figures as JSON."),
-    frames: int = typer.Option(8, "--frames", min=1, help="Frames of the orbit (after a warm-up pass)."),
+    frames: int = typer.Option(8, "--frames", min=1, max=10_000, help="Frames of the orbit (after a warm-up pass)."),
     size: str = typer.Option("512x512", "--size", help="WxH of the frames."),
     cache_mb: float = typer.Option(RENDER.cache_mb, "--cache-mb", help="Chunk cache budget of the cold runs (MB)."),
     views: Optional[int] = typer.Option(None, "--views", help="Blend over this many acquisition views (spread over the rig; the scaling table)."),
@@ -467,7 +516,7 @@ def rig_cmd(
     """Export a preset's rig as JSON (edit it to describe your own scanner)."""
     from srf.rig import get_preset
 
-    _output(output)
+    _output(output, suffixes=(".json",))
     get_preset(preset).rig().to_json(output)
     out.print(f"wrote {output}", highlight=False)
 

@@ -9,6 +9,24 @@ from __future__ import annotations
 
 from srf.errors import InputError
 
+#: Local worker processes srf starts at most.
+MAX_WORKERS = 256
+
+
+def check_cluster_args(scheduler: str | None, workers: int | None) -> None:
+    """InputError (one line) unless at most one of them is given, ``workers`` is in
+    1..MAX_WORKERS and ``scheduler`` looks like an address (``tcp://host:port`` or ``host:port``).
+    Cheap: callers check before any work, even when there may be nothing to distribute."""
+    if scheduler is not None and workers is not None:
+        raise InputError("give --scheduler or --workers, not both")
+    if workers is not None and (isinstance(workers, bool) or not 1 <= int(workers) <= MAX_WORKERS):
+        raise InputError(f"--workers must be between 1 and {MAX_WORKERS}, got {workers}")
+    if scheduler is not None:
+        import re
+
+        if not re.fullmatch(r"(?:(?:tcp|tls|inproc|ucx|ws|wss)://)?[A-Za-z0-9_.\-\[\]:]+:\d{1,5}", scheduler.strip()):
+            raise InputError(f"--scheduler {scheduler!r} is not an address (expected tcp://host:port)")
+
 
 def dask_client(scheduler: str | None = None, workers: int | None = None):
     """(client, cluster): a client of the scheduler at ``scheduler`` (an address such as

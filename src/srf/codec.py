@@ -183,8 +183,12 @@ class ViewCode:
         ):
             if arr.shape != shape or arr.dtype not in dts:
                 raise InputError(f"codec: {name} must be {shape} {dts[0].__name__}, got {arr.shape} {arr.dtype}")
-        if self.rank.size and int(self.rank.max()) > K:
-            raise InputError(f"codec: rank {int(self.rank.max())} exceeds the {K} basis rows")
+        for name in ("scale", "color"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise InputError(f"codec: {name} holds values that are not finite")
+        if self.rank.size and int(self.rank.max()) > min(K, b.shape[-1]):
+            raise InputError(f"codec: rank {int(self.rank.max())} exceeds the {min(K, b.shape[-1])} "
+                             "basis rows a tile can use")
         if np.any(self.wide > self.rank):
             raise InputError("codec: wide (8-bit rows) must not exceed rank")
 

@@ -1,4 +1,4 @@
-"""Output files written atomically, and EXR reading.
+"""Output files written atomically; EXR and text inputs read with their limits.
 
 Every writer renders into a temporary sibling ``NAME.tmp`` and renames it over ``NAME`` only
 when complete, so a failed or interrupted write never leaves a file that looks valid; a write
@@ -14,7 +14,30 @@ import numpy as np
 
 from srf.errors import InputError
 
-__all__ = ["atomic", "write_text", "write_png", "write_exr", "read_exr"]
+__all__ = ["atomic", "write_text", "write_png", "write_exr", "read_exr", "read_text", "MAX_TEXT_BYTES"]
+
+#: Text inputs (rig, camera, scene and warp files) larger than this are refused before they are
+#: read: parsing one costs many times its size in memory.
+MAX_TEXT_BYTES = 64 << 20
+
+
+def read_text(path: str | Path, what: str) -> str:
+    """The UTF-8 text of an input file; InputError (one line) when it is missing, unreadable,
+    not UTF-8 or larger than :data:`MAX_TEXT_BYTES`."""
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        if p.is_dir():
+            raise InputError(f"{what} {p} is a folder, not a file")
+        if size > MAX_TEXT_BYTES:
+            raise InputError(f"{what} {p} is larger than {MAX_TEXT_BYTES >> 20} MB")
+        return p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"no such {what}: {p}") from None
+    except OSError as e:
+        raise InputError(f"cannot read {what} {p}: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{what} {p} is not UTF-8 text") from None
 
 
 @contextmanager

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from dataclasses import fields as dataclass_fields
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,13 @@ import numpy as np
 from srf.errors import RigError
 
 RIG_FORMAT = 1
+
+#: Limits of a rig (docs/rig.md): beyond them a rig is refused when it is read, before its arrays
+#: are built (a million cameras would take gigabytes first). The largest real light stages have
+#: hundreds of cameras and lights.
+MAX_VIEWS = 20_000
+MAX_LIGHTS = 4_096
+MAX_IMAGE_SIDE = 16_384
 
 
 # --------------------------------------------------------------------------------------------
@@ -190,7 +198,7 @@ class Rig:
         self.K = np.asarray(self.K, np.float64)
         self.R = np.asarray(self.R, np.float64)
         self.t = np.asarray(self.t, np.float64)
-        self.size = np.asarray(self.size, np.int32)
+        self.size = _image_sizes(self.size)
         self.light_dir = np.asarray(self.light_dir, np.float64)
         self.light_rgb = np.asarray(self.light_rgb, np.float64)
         self.validate()
@@ -254,6 +262,10 @@ class Rig:
             raise RigError(f"rig light_dir must have shape ({V}, L, 3), got {self.light_dir.shape}")
         if self.light_dir.shape[1] < 1:
             raise RigError("rig has no lights")
+        if V > MAX_VIEWS:
+            raise RigError(f"rig has {V} cameras, more than srf takes ({MAX_VIEWS})")
+        if self.light_dir.shape[1] > MAX_LIGHTS:
+            raise RigError(f"rig has {self.light_dir.shape[1]} lights per view, more than srf takes ({MAX_LIGHTS})")
         if self.light_rgb.shape != self.light_dir.shape:
             raise RigError(
                 f"rig light_rgb must have shape {self.light_dir.shape}, got {self.light_rgb.shape}"
@@ -291,6 +303,53 @@ class Rig:
             raise RigError("light directions must be unit vectors")
         if np.any(self.light_rgb < 0):
             raise RigError("light intensities must be non-negative")
+        self._validate_meta()
+
+    def _validate_meta(self) -> None:
+        """``meta`` is free-form, but its ``turntable`` entry (read by the sheet, the static
+        suite and orbit cameras) must describe this rig."""
+        if not isinstance(self.meta, dict):
+            raise RigError(f"rig meta must be an object, got {type(self.meta).__name__}")
+        if not isinstance(self.name, str):
+            raise RigError(f"rig name must be a string, got {self.name!r}")
+        if "turntable" not in self.meta:
+            return
+        spec = TurntableSpec.from_dict(self.meta["turntable"], what="rig meta 'turntable'")
+        V, L = self.n_views, self.n_lights
+        if len(spec.camera_elevations_deg) * spec.steps != V:
+            raise RigError(f"rig meta 'turntable' describes {len(spec.camera_elevations_deg) * spec.steps} "
+                           f"cameras, the rig has {V}")
+        if len(spec.light_elevations_deg) * spec.light_rotations != L:
+            raise RigError(f"rig meta 'turntable' describes {len(spec.light_elevations_deg) * spec.light_rotations} "
+                           f"lights, the rig has {L}")
+
+    def check_sees(self, center, radius: float) -> None:
+        """RigError naming the first camera that cannot see the sphere (center (3,), radius):
+        the sphere lies behind the camera or entirely outside its image. Such a camera would
+        carve nothing and see nothing (a box-shaped hull, black images)."""
+        center = np.asarray(center, np.float64)
+        Xc = np.einsum("vij,j->vi", self.R, center) + self.t  # (V, 3) camera frame
+        z = Xc[:, 2]
+        dist = np.linalg.norm(Xc, axis=1)
+        for v in np.flatnonzero(dist <= radius)[:1]:
+            raise RigError(f"camera {v} lies inside the object's bounding sphere (distance {dist[v]:.3g} "
+                           f"from its centre, radius {radius:.3g})")
+        for v in np.flatnonzero(z <= 0)[:1]:
+            raise RigError(f"camera {v} does not see the object: it lies behind the camera "
+                           f"(depth {z[v]:.3g}, object radius {radius:.3g})")
+        zz = z
+        fx, fy, cx, cy = self.K[:, 0, 0], self.K[:, 1, 1], self.K[:, 0, 2], self.K[:, 1, 2]
+        x = fx * Xc[:, 0] / zz + self.K[:, 0, 1] * Xc[:, 1] / zz + cx
+        y = fy * Xc[:, 1] / zz + cy
+        # the sphere's image is within (its projected radius, grown for the tilt) of the centre's
+        # the sphere's image lies within its projected radius (grown for the tilt) of the centre's
+        r_img = np.max(np.abs(self.K[:, :2, :2]), axis=(1, 2)) * radius / np.sqrt(np.maximum(zz * zz - radius * radius, 1e-12))
+        W, H = self.size[:, 0], self.size[:, 1]
+        out = (z <= radius) | (x + r_img < 0) | (x - r_img > W) | (y + r_img < 0) | (y - r_img > H)
+        out &= ~((z > radius) & (x >= 0) & (x <= W) & (y >= 0) & (y <= H))  # the centre is in view
+        for v in np.flatnonzero(out)[:1]:
+            raise RigError(f"camera {v} does not see the object: it lies outside the camera's "
+                           f"{W[v]}x{H[v]} image")
 
     # -- turntable presets ------------------------------------------------------------------
     @staticmethod
@@ -368,18 +427,32 @@ class Rig:
         if fmt != RIG_FORMAT:
             raise RigError(f"rig JSON: unsupported or missing 'srf_rig' format {fmt!r} (expected {RIG_FORMAT})")
         if "turntable" in d:
-            try:
-                spec = TurntableSpec(**d["turntable"])
-            except TypeError as e:
-                raise RigError(f"rig JSON 'turntable': {e}") from None
-            return Rig.turntable(spec)
+            return Rig.turntable(TurntableSpec.from_dict(d["turntable"], what="rig JSON 'turntable'"))
+        cams = d.get("cameras")
+        if not isinstance(cams, list) or not cams:
+            raise RigError("rig JSON: 'cameras' must be a non-empty list of cameras")
+        if len(cams) > MAX_VIEWS:
+            raise RigError(f"rig JSON: {len(cams)} cameras, more than srf takes ({MAX_VIEWS})")
+        lights = d.get("lights")
+        if not isinstance(lights, dict):
+            raise RigError("rig JSON: missing key 'lights' (an object)")
+        sets = lights.get("per_view") if "per_view" in lights else [lights]
+        if not isinstance(sets, list) or any(not isinstance(ls, dict) for ls in sets):
+            raise RigError("rig JSON: 'lights.per_view' must be a list of light sets")
+        for ls in sets:
+            if isinstance(ls.get("directions"), list) and len(ls["directions"]) > MAX_LIGHTS:
+                raise RigError(f"rig JSON: {len(ls['directions'])} lights, more than srf takes ({MAX_LIGHTS})")
+        meta = d.get("meta", {})
+        if not isinstance(meta, dict):
+            raise RigError("rig JSON: 'meta' must be an object")
+        name = d.get("name", "custom")
+        if not isinstance(name, str):
+            raise RigError(f"rig JSON: 'name' must be a string, got {name!r}")
         try:
-            cams = d["cameras"]
             K = np.array([c["K"] for c in cams], np.float64)
             R = np.array([c["R"] for c in cams], np.float64)
             t = np.array([c["t"] for c in cams], np.float64)
-            size = np.array([[c["width"], c["height"]] for c in cams], np.int64)
-            lights = d["lights"]
+            size = [[c["width"], c["height"]] for c in cams]
             if "per_view" in lights:
                 ld = np.array([pv["directions"] for pv in lights["per_view"]], np.float64)
                 lr = np.array([pv.get("rgb", np.ones_like(pv["directions"])) for pv in lights["per_view"]], np.float64)
@@ -390,25 +463,15 @@ class Rig:
                 lr = np.broadcast_to(rgb, (len(cams),) + rgb.shape).copy()
         except KeyError as e:
             raise RigError(f"rig JSON: missing key {e}") from None
-        except (TypeError, ValueError) as e:
-            raise RigError(f"rig JSON: malformed arrays ({e})") from None
-        if K.ndim != 3 or len(cams) == 0:
+        except (TypeError, ValueError, OverflowError, RecursionError) as e:
+            raise RigError(f"rig JSON: malformed arrays ({type(e).__name__}: {str(e)[:80]})") from None
+        if K.ndim != 3:
             raise RigError("rig JSON: 'cameras' must be a non-empty list of cameras")
-        return Rig(K=K, R=R, t=t, size=size, light_dir=ld, light_rgb=lr,
-                   name=str(d.get("name", "custom")), meta=dict(d.get("meta", {})))
+        return Rig(K=K, R=R, t=t, size=size, light_dir=ld, light_rgb=lr, name=name, meta=meta)
 
     @staticmethod
     def from_json(path: str | Path) -> "Rig":
-        p = Path(path)
-        try:
-            text = p.read_text()
-        except OSError as e:
-            raise RigError(f"cannot read rig file {p}: {e.strerror}") from None
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise RigError(f"rig file {p} is not valid JSON (line {e.lineno}: {e.msg})") from None
-        return Rig.from_dict(d)
+        return Rig.from_dict(read_json(path, "rig file"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -436,6 +499,32 @@ class TurntableSpec:
         object.__setattr__(self, "camera_elevations_deg", tuple(float(e) for e in self.camera_elevations_deg))
         object.__setattr__(self, "light_elevations_deg", tuple(float(e) for e in self.light_elevations_deg))
 
+    @staticmethod
+    def from_dict(d: Any, what: str = "turntable") -> "TurntableSpec":
+        """A spec from a JSON object: known keys only, numbers of the right kinds, checked."""
+        if not isinstance(d, dict):
+            raise RigError(f"{what} must be an object")
+        known = {f.name: f for f in dataclass_fields(TurntableSpec)}
+        unknown = sorted(set(d) - set(known))
+        if unknown:
+            raise RigError(f"{what}: unknown key {unknown[0]!r} (known: {', '.join(known)})")
+        for k, v in d.items():
+            default = known[k].default
+            if isinstance(default, str):
+                ok = isinstance(v, str)
+            elif isinstance(default, tuple):
+                ok = (isinstance(v, (list, tuple)) and len(v) <= MAX_VIEWS
+                      and all(_is_number(e) for e in v))
+            elif isinstance(default, int):
+                ok = isinstance(v, int) and not isinstance(v, bool)
+            else:
+                ok = _is_number(v)
+            if not ok:
+                raise RigError(f"{what}: {k} has the wrong type or value ({str(v)[:40]!r})")
+        spec = TurntableSpec(**d)
+        spec.check()
+        return spec
+
     def check(self) -> None:
         if self.steps < 1 or self.light_rotations < 1:
             raise RigError("turntable steps and light rotations must be at least 1")
@@ -449,6 +538,20 @@ class TurntableSpec:
             raise RigError("camera distance must exceed 1 (the scene's bounding sphere)")
         if self.width < 8 or self.height < 8:
             raise RigError("image size must be at least 8 x 8")
+        if max(self.width, self.height) > MAX_IMAGE_SIDE:
+            raise RigError(f"image size {self.width}x{self.height} exceeds {MAX_IMAGE_SIDE} pixels a side")
+        if not 0 < self.fov_deg < 180:
+            raise RigError(f"turntable fov_deg must lie in (0, 180), got {self.fov_deg:g}")
+        if self.steps * len(self.camera_elevations_deg) > MAX_VIEWS:
+            raise RigError(f"turntable has {self.steps * len(self.camera_elevations_deg)} cameras, "
+                           f"more than srf takes ({MAX_VIEWS})")
+        if self.light_rotations * len(self.light_elevations_deg) > MAX_LIGHTS:
+            raise RigError(f"turntable has {self.light_rotations * len(self.light_elevations_deg)} lights, "
+                           f"more than srf takes ({MAX_LIGHTS})")
+        vals = (self.distance, self.fov_deg, self.azimuth0_deg, self.light_azimuth0_deg,
+                *self.camera_elevations_deg, *self.light_elevations_deg)
+        if not all(math.isfinite(x) for x in vals):
+            raise RigError("turntable angles and distance must be finite")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -583,12 +686,54 @@ def camera_from_spec(spec: str | None, rig: Rig, size: tuple[int, int] | None = 
     p = Path(spec)
     if not p.is_file():
         raise RigError(f"bad camera spec {spec!r}: not orbit:..., view:N or an existing camera JSON")
+    d = read_json(p, "camera file")
+    if not isinstance(d, dict):
+        raise RigError(f"camera file {p}: expected an object with K, R, t, width, height")
     try:
-        d = json.loads(p.read_text())
+        w, h = (int(x) for x in _image_sizes([[d["width"], d["height"]]])[0])
         cam = Camera(K=np.array(d["K"], np.float64), R=np.array(d["R"], np.float64),
-                     t=np.array(d["t"], np.float64), width=int(d["width"]), height=int(d["height"]))
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise RigError(f"camera file {p}: {type(e).__name__}: {e}") from None
+                     t=np.array(d["t"], np.float64), width=w, height=h)
+    except KeyError as e:
+        raise RigError(f"camera file {p}: missing key {e}") from None
+    except (TypeError, ValueError, OverflowError, RecursionError) as e:
+        raise RigError(f"camera file {p}: {type(e).__name__}: {str(e)[:80]}") from None
     Rig(K=cam.K[None], R=cam.R[None], t=cam.t[None], size=[[cam.width, cam.height]],
         light_dir=[[[0.0, 0.0, 1.0]]], light_rgb=[[[1.0, 1.0, 1.0]]])  # validates K and R
     return _scaled(cam, size)
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _image_sizes(size) -> np.ndarray:
+    """(V, 2) int32 image sizes from any array-like of whole numbers in 1..MAX_IMAGE_SIDE;
+    RigError otherwise (a cast alone would wrap 2**32 + 64 to 64, and truncate 64.5)."""
+    try:
+        a = np.asarray(size)
+        if a.dtype == object or a.dtype.kind not in "iuf":
+            raise ValueError
+        a = a.astype(np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise RigError("camera image sizes must be whole numbers") from None
+    if not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+        raise RigError("camera image sizes must be whole numbers")
+    if a.size and (a.min() < 1 or a.max() > MAX_IMAGE_SIDE):
+        raise RigError(f"camera image sizes must lie in 1..{MAX_IMAGE_SIDE} pixels, got "
+                       f"{int(a.min()) if a.min() < 1 else int(a.max())}")
+    return a.astype(np.int32)
+
+
+def read_json(path: str | Path, what: str) -> Any:
+    """A JSON document from a file; a one-line error when it cannot be read (see
+    :func:`srf.files.read_text`), is not JSON or nests too deeply."""
+    from srf.files import read_text
+
+    p = Path(path)
+    text = read_text(p, what)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise RigError(f"{what} {p} is not valid JSON (line {e.lineno}: {e.msg})") from None
+    except RecursionError:
+        raise RigError(f"{what} {p} nests too deeply") from None

@@ -295,25 +295,41 @@ class ChunkReader:
         return out
 
 
-def array_max(reader: "ChunkReader"):
-    """The largest value of the whole array behind ``reader`` (the fill value counts where a
-    chunk was never written): every chunk file read once, its frames decompressed together.
-    About 0.3 s for the doll preset's ranks (432 shards of 256 inner chunks), where zarr's
-    array API takes 18 s."""
+def outer_grid(reader: "ChunkReader") -> tuple[list[int], list[int], tuple[int, ...]]:
+    """(inner chunks per axis, outer chunks (files) per axis, inner chunks per outer chunk)."""
     per = reader._per_shard or (1,) * len(reader.shape)
     grid = [-(-s // c) for s, c in zip(reader.shape, reader.chunk)]
-    outer_grid = [-(-g // p) for g, p in zip(grid, per)]
-    best = None
+    return grid, [-(-g // p) for g, p in zip(grid, per)], tuple(per)
+
+
+def check_file(reader: "ChunkReader", outer) -> None:
+    """StoreError unless the chunk file at outer chunk ``outer`` is intact as far as its layout
+    says without decoding: a shard's index (its crc32c) and every inner chunk inside the file.
+    A missing file passes (callers decide whether it must exist)."""
+    outer = tuple(int(o) for o in outer)
+    rec = reader._shard(outer, outer)
+    if rec is None or rec[2] is None:
+        return
+    _, size, index = rec
+    ok = ~((index[:, 0] == _EMPTY_INT) & (index[:, 1] == _EMPTY_INT))
+    if ok.any() and int((index[ok, 0] + index[ok, 1]).max()) > size:
+        raise reader._fail(outer, "inner chunk beyond the end of its shard")
+
+
+def blocks(reader: "ChunkReader"):
+    """Every chunk of the array behind ``reader``, decoded (checksums checked), one chunk file
+    at a time: yields (outer coordinates, [(inner index, array), ...] of the inner chunks
+    written, number of inner chunks inside the array that were never written). A chunk file's
+    frames are decompressed together on zstd's threads."""
+    grid, og, per = outer_grid(reader)
     n_inner = int(np.prod(per))
-    for outer in np.ndindex(*outer_grid):
+    for outer in np.ndindex(*og):
         rec = reader._shard(tuple(outer), outer)
-        # inner chunks of this outer chunk that lie inside the array's chunk grid
-        inside = 1
-        for g, p, o in zip(grid, per, outer):
-            inside *= min(p, g - o * p)
-        if rec is None:
-            frames, written = [], 0
-        else:
+        inside = 1  # inner chunks of this outer chunk that lie inside the array's chunk grid
+        for g, p_, o in zip(grid, per, outer):
+            inside *= min(p_, g - o * p_)
+        frames, which = [], []
+        if rec is not None:
             fd, size, index = rec
             if fd is None:
                 with open(reader._file(tuple(outer)), "rb") as f:
@@ -321,18 +337,32 @@ def array_max(reader: "ChunkReader"):
             else:
                 blob = os.pread(fd, size, 0)
             if index is None:
-                frames = [reader._checked(blob, outer)]
+                frames, which = [reader._checked(blob, outer)], [0]
             else:
-                ok = ~((index[:, 0] == _EMPTY_INT) & (index[:, 1] == _EMPTY_INT))
-                for o, nb in index[ok]:
-                    if int(o) + int(nb) > size:
-                        raise reader._fail(outer, "inner chunk beyond the end of its shard")
-                frames = [reader._checked(blob[int(o):int(o) + int(nb)], outer) for o, nb in index[ok]]
-            written = len(frames)
-        for buf in decompress_many(frames, [reader._chunk_bytes] * len(frames), os.cpu_count() or 1):
-            m = reader.array(buf, outer).max()
+                check_file(reader, outer)
+                for i in np.flatnonzero(~((index[:, 0] == _EMPTY_INT) & (index[:, 1] == _EMPTY_INT))):
+                    o, nb = int(index[i, 0]), int(index[i, 1])
+                    frames.append(reader._checked(blob[o:o + nb], outer))
+                    which.append(int(i))
+        try:
+            bufs = decompress_many(frames, [reader._chunk_bytes] * len(frames), os.cpu_count() or 1)
+            arrays = [reader.array(b, outer) for b in bufs]
+        except zstandard.ZstdError:
+            arrays = [reader._decode(f, outer) for f in frames]  # names the bad chunk
+        yield tuple(outer), list(zip(which, arrays)), max(0, min(inside, n_inner) - len(arrays))
+
+
+def array_max(reader: "ChunkReader"):
+    """The largest value of the whole array behind ``reader`` (the fill value counts where a
+    chunk was never written): every chunk file read once, its frames decompressed together.
+    About 0.3 s for the doll preset's ranks (432 shards of 256 inner chunks), where zarr's
+    array API takes 18 s."""
+    best = None
+    for _outer, arrays, unwritten in blocks(reader):
+        for _, a in arrays:
+            m = a.max()
             best = m if best is None else max(best, m)
-        if written < min(inside, n_inner):
+        if unwritten:
             best = reader.fill[()] if best is None else max(best, reader.fill[()])
     return best
 

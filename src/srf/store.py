@@ -37,8 +37,8 @@ import numpy as np
 import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
-from srf import __version__
-from srf.errors import StoreError
+from srf import __version__, integrity
+from srf.errors import InputError, StoreError
 from srf.rig import Rig
 
 SRF_FORMAT = 1
@@ -96,9 +96,16 @@ class SrfStore:
         """Create an empty store for ``rig`` at ``path`` (which must not exist)."""
         if Path(path).exists():
             raise StoreError(f"{path} already exists")
-        V, L, W, H = rig.n_views, rig.n_lights, rig.width, rig.height
+        W, H = rig.width, rig.height
         if H % tile or W % tile:
             raise StoreError(f"image size {W}x{H} is not a multiple of the tile size {tile}")
+        with zarr.config.set(integrity.WRITE_EMPTY):
+            return cls._create(path, rig, scene=scene, preset=preset, settings=settings,
+                               keep_raw=keep_raw, tile=tile)
+
+    @classmethod
+    def _create(cls, path, rig: Rig, *, scene, preset, settings, keep_raw: bool, tile: int) -> "SrfStore":
+        V, L, W, H = rig.n_views, rig.n_lights, rig.width, rig.height
         g = zarr.open_group(str(path), mode="w-")
         g.attrs.update(
             {
@@ -157,7 +164,7 @@ class SrfStore:
         fmt = a.get("srf_format")
         if fmt is None:
             raise StoreError(f"{self.path} is not an SRF store (no srf_format attribute)")
-        if fmt != SRF_FORMAT:
+        if type(fmt) is not int or fmt != SRF_FORMAT:  # True == 1, but is no format
             raise StoreError(
                 f"{self.path}: unsupported srf_format {fmt!r} (this srf reads format {SRF_FORMAT})"
             )
@@ -168,24 +175,39 @@ class SrfStore:
         except Exception as e:
             raise StoreError(f"{self.path}: invalid rig: {e}") from None
         V, L, H, W = rig.n_views, rig.n_lights, rig.height, rig.width
+        integrity.check_attrs(self.path, dict(a), V, H, W)
         self._check("masks", (V, H, W), ("float16",))
         self._check("progress/acquired", (V,), ("uint8",))
         if self.has("images"):
             self._check("images", (V, L, H, W, 3), ("float16",))
         stages = a.get("stages", {})
+        if stages.get("acquire", {}).get("complete") and not self.views_done().all():
+            missing = int(np.argmin(self.views_done()))
+            raise StoreError(f"{self.path}: the acquisition is marked complete, but view {missing} "
+                             "is not flagged as written (progress/acquired)")
         if stages.get("codes", {}).get("complete"):
             self._validate_codes(V, L, H, W)
         if stages.get("impostor", {}).get("complete"):
             n = self._require_array("impostor/p0").shape[0]
+            if n == 0:
+                raise StoreError(f"{self.path}: the impostor has no surfels (the masks carve "
+                                 "nothing: rebuild with `srf build --force`, or check the cameras)")
             for name in ("p0", "u0", "v0", "r0"):
                 self._check(f"impostor/{name}", (n, 3), ("float32",))
             self._check("impostor/vis", (n, (V + 7) // 8), ("uint8",))
-            self._require_array("impostor/hull_vertices")
-            self._require_array("impostor/hull_faces")
+            for name, dt in (("hull_vertices", "float32"), ("hull_faces", "int32")):
+                shape = self._require_array(f"impostor/{name}").shape
+                self._check(f"impostor/{name}", (shape[0] if shape else 0, 3), (dt,))
+            integrity.check_impostor_attrs(self.path, dict(self._require_group("impostor").attrs))
+            self.hull()  # small: its face indices and vertices are checked here, once
+        if not is_url(self.path):
+            problem = integrity.missing_chunks(self.path, self._written())
+            if problem:
+                raise StoreError(f"{self.path}: {problem}")
         for st in require:
             if not stages.get(st, {}).get("complete"):
                 if st == "acquire":
-                    done = int(np.count_nonzero(self.group["progress/acquired"][...]))
+                    done = int(np.count_nonzero(self.read("progress/acquired")))
                     raise StoreError(
                         f"{self.path}: incomplete store, acquisition finished {done}/{V} views "
                         "(rerun the same `srf acquire` command to resume)"
@@ -196,10 +218,13 @@ class SrfStore:
         from srf.codec import CODE_ARRAYS, LAYOUT
 
         cg = self._require_array("codes/coef")
-        layout = self.group["codes"].attrs.get("layout")
+        layout = self._require_group("codes").attrs.get("layout")
         if layout != LAYOUT:
             raise StoreError(f"{self.path}: codes have layout {layout!r}, this srf reads {LAYOUT!r}")
         K = int(cg.shape[-1])
+        if cg.ndim != 5:
+            raise StoreError(f"{self.path}: array 'codes/coef' has shape {tuple(cg.shape)}, expected (V, H, W, 3, K)")
+        integrity.check_codes_attrs(self.path, dict(self.group["codes"].attrs), self.tile, K)
         t = int(self.group["codes"].attrs["tile"])
         nty, ntx = -(-H // t), -(-W // t)
         shapes = {
@@ -215,6 +240,49 @@ class SrfStore:
             self._check(f"codes/{name}", shape, dts)
         for name in CODE_STATS:
             self._check(f"codes/{name}", (V,), None)
+        rec = (self.stage("codes") or {}).get("max_rank")
+        if rec is not None and rec > min(K, L):
+            raise StoreError(f"{self.path}: the codes stage records a largest rank of {rec}, "
+                             f"beyond the {min(K, L)} basis rows a tile can use")
+
+    def _written(self) -> list[tuple[str, Any, np.ndarray | None]]:
+        """(name, array, views) of every array whose chunk files the store says were written:
+        views None = all chunks (see :func:`srf.integrity.missing_chunks`)."""
+        stages = self.group.attrs.get("stages", {})
+        done = np.flatnonzero(self.views_done())
+        out: list = [(f"rig/{n}", self.group[f"rig/{n}"], None) for n in RIG_ARRAYS]
+        if done.size:
+            out.append(("progress/acquired", self.group["progress/acquired"], None))
+            out.append(("masks", self.group["masks"], done))
+            if self.has("images"):
+                out.append(("images", self.group["images"], done))
+        if self.has("codes/coef"):
+            from srf.codec import CODE_ARRAYS
+
+            if stages.get("codes", {}).get("complete"):
+                coded = np.arange(self.n_views)
+            else:  # views coded by a build, and by an acquisition that encodes as it goes
+                coded = set(int(v) for v in self.group.attrs.get("codes_done", []))
+                if self.settings.get("encode"):
+                    coded |= set(done.tolist())
+                coded = np.array(sorted(coded), np.int64)
+            if coded.size:
+                out += [(f"codes/{n}", self.group[f"codes/{n}"], coded) for n in CODE_ARRAYS]
+                out += [(f"codes/{n}", self.group[f"codes/{n}"], None) for n in CODE_STATS]
+        if stages.get("impostor", {}).get("complete"):
+            out += [(f"impostor/{n}", self.group[f"impostor/{n}"], None) for n in IMPOSTOR_ARRAYS]
+        return out
+
+    def _require_group(self, name: str):
+        try:
+            g = self.group[name]
+        except KeyError:
+            raise StoreError(f"{self.path}: missing group '{name}'") from None
+        except Exception as e:
+            raise StoreError(f"{self.path}: cannot read group '{name}' ({type(e).__name__})") from None
+        if not isinstance(g, zarr.Group):
+            raise StoreError(f"{self.path}: '{name}' is not a group")
+        return g
 
     def _require_array(self, name: str):
         try:
@@ -225,6 +293,7 @@ class SrfStore:
             raise StoreError(f"{self.path}: cannot read array '{name}' ({e})") from None
         if not isinstance(arr, zarr.Array):
             raise StoreError(f"{self.path}: '{name}' is not an array")
+        integrity.check_codecs(self.path, name, arr)
         return arr
 
     def _check(self, name: str, shape: tuple[int, ...], dtypes: tuple[str, ...] | None) -> None:
@@ -234,12 +303,32 @@ class SrfStore:
         if dtypes is not None and str(arr.dtype) not in dtypes:
             raise StoreError(f"{self.path}: array '{name}' has dtype {arr.dtype}, expected {' or '.join(dtypes)}")
 
+    def read(self, name: str, sel=Ellipsis) -> np.ndarray:
+        """``array[sel]`` of the store's array ``name`` as NumPy; a chunk that fails its checksum
+        or does not decode is a StoreError naming the array (zarr raises many kinds)."""
+        try:
+            return np.asarray(self.group[name][sel])
+        except (StoreError, KeyboardInterrupt):
+            raise
+        except Exception as e:
+            msg = " ".join(str(e).split())[:160]
+            raise StoreError(f"{self.path}: cannot read '{name}' ({type(e).__name__}: {msg})") from None
+
     def has(self, name: str) -> bool:
         try:
             self.group[name]
             return True
         except KeyError:
             return False
+
+    def check_writable(self) -> None:
+        """StoreError unless this process may write everywhere in the (local) store: every
+        folder writable, every file replaceable."""
+        if is_url(self.path):
+            return
+        for root, _dirs, _files in os.walk(self.path):
+            if not os.access(root, os.W_OK | os.X_OK):
+                raise StoreError(f"{self.path}: the store is read-only ({root} is not writable)")
 
     def verify(self, progress=None) -> None:
         """Read every chunk of every array, so checksums are checked; StoreError on corruption."""
@@ -254,17 +343,73 @@ class SrfStore:
                     names.append(full)
 
         walk(self.group, "")
+        names.sort()  # codes/rank before codes/wide, whose check needs the ranks
+        self._rank_hi = None
+        from srf import shardio
+
+        rank_blocks: dict = {}
         for name in names:
+            r = None if is_url(self.path) else shardio.ChunkReader.open(Path(self.path) / name, label=name)
+            if r is not None:  # srf's own layout: direct reads, ~20x faster than zarr's
+                try:
+                    if name == "codes/wide":
+                        ranks = rank_blocks
+                    n0 = r.shape[0] if r.shape else 1
+                    for outer, arrays, _ in shardio.blocks(r):
+                        s0 = outer[0] * r._outer[0] if r.shape else 0
+                        for i, a in arrays:
+                            if name == "codes/rank":
+                                rank_blocks[(outer, i)] = a
+                            self._check_values(name, a, s0,
+                                               rank=ranks.get((outer, i)) if name == "codes/wide" else None)
+                        if progress is not None:
+                            progress(name, s0, n0)
+                except StoreError as e:
+                    msg = str(e)
+                    raise StoreError(msg if msg.startswith(self.path) else f"{self.path}: {msg}") from None
+                finally:
+                    r.close()
+                continue
             arr = self.group[name]
             n0 = arr.shape[0] if arr.ndim else 1
             step = max(1, arr.chunks[0] if arr.ndim else 1)
             for s in range(0, n0, step):
                 try:
-                    _ = arr[s:s + step] if arr.ndim else arr[...]
+                    block = arr[s:s + step] if arr.ndim else arr[...]
                 except Exception as e:
-                    raise StoreError(f"{self.path}: corrupted chunk in '{name}' near index {s} ({e})") from None
+                    msg = " ".join(str(e).split())[:160]
+                    raise StoreError(f"{self.path}: corrupted chunk in '{name}' near index {s} ({msg})") from None
+                self._check_values(name, np.asarray(block), s)
                 if progress is not None:
                     progress(name, s, n0)
+
+    def _rank_limit(self) -> int:
+        """The largest rank a codec tile may have: its slots, the lights, the codes stage's record."""
+        if getattr(self, "_rank_hi", None) is None:
+            K = int(self.group["codes/coef"].shape[-1])
+            rec = (self.stage("codes") or {}).get("max_rank")
+            self._rank_hi = min(K, self.n_lights, rec if rec is not None else K)
+        return self._rank_hi
+
+    def _check_values(self, name: str, block: np.ndarray, s: int, rank: np.ndarray | None = None) -> None:
+        """The value checks of :meth:`verify` on a block of array ``name`` as read (from row s;
+        ``rank``: the ranks of the same block, for codes/wide): what kernels index with within
+        range, what they compute with finite (design §16)."""
+        p = self.path
+        if name in ("masks", "images"):
+            hi = 1.0 if name == "masks" else np.inf
+            integrity.check_finite(p, f"{name} near view {s}:", block.astype(np.float32), 0.0, hi, row="row")
+        elif name in ("codes/scale", "codes/color"):
+            integrity.check_finite(p, f"{name} near view {s}:", block.astype(np.float32), row="row")
+        elif name == "codes/rank":
+            integrity.check_finite(p, f"{name} near view {s}:", block, 0, self._rank_limit(), row="row")
+        elif name == "codes/wide":
+            if rank is None:
+                rank = self.read("codes/rank", slice(s, s + len(block)))
+            if np.any(block > rank):
+                raise StoreError(f"{p}: codes/wide near view {s} holds more 8-bit rows than the rank")
+        elif name in ("impostor/p0", "impostor/u0", "impostor/v0", "impostor/r0"):
+            integrity.check_finite(p, f"{name} near surfel {s}:", block, row="row")
 
     # ---------------------------------------------------------------- attributes
     @property
@@ -302,7 +447,7 @@ class SrfStore:
     def rig(self) -> Rig:
         if self._rig is None:
             rg = self.group["rig"]
-            arrs = {n: np.asarray(rg[n][...]) for n in RIG_ARRAYS}
+            arrs = {n: self.read(f"rig/{n}") for n in RIG_ARRAYS}
             self._rig = Rig(**arrs, name=str(rg.attrs.get("name", "custom")),
                             meta=dict(rg.attrs.get("meta", {})))
         return self._rig
@@ -326,27 +471,32 @@ class SrfStore:
     # ---------------------------------------------------------------- per-view data
     def views_done(self) -> np.ndarray:
         """(V,) bool: views whose arrays are completely written."""
-        return np.asarray(self.group["progress/acquired"][...]) > 0
+        return self.read("progress/acquired") > 0
 
     def masks(self) -> np.ndarray:
-        """(V, H, W) float32 coverage."""
-        return np.asarray(self.group["masks"][...], np.float32)
+        """(V, H, W) float32 coverage in [0, 1] (StoreError naming a view with other values)."""
+        m = self.read("masks").astype(np.float32)
+        integrity.check_finite(self.path, "masks (coverage)", m, 0.0, 1.0, row="of view")
+        return m
 
     def mask(self, v: int) -> np.ndarray:
-        return np.asarray(self.group["masks"][v], np.float32)
+        """(H, W) float32 coverage of view v, in [0, 1]."""
+        m = self.read("masks", v).astype(np.float32)
+        integrity.check_finite(self.path, f"masks (coverage) of view {v},", m, 0.0, 1.0)
+        return m
 
     def images(self, v: int) -> np.ndarray:
         """(L, H, W, 3) float32 raw reflectance images of view v (only with keep_raw)."""
         if not self.has("images"):
             raise StoreError(f"{self.path}: store keeps no raw images (acquired without --keep-raw)")
-        return np.asarray(self.group["images"][v], np.float32)
+        return self.read("images", v).astype(np.float32)
 
     def _ensure_code_arrays(self, code) -> None:
         from srf.codec import LAYOUT
 
         if self.has("codes/coef"):
             return
-        V, L, H, W, T = self.n_views, self.n_lights, self.height, self.width, self.tile
+        V, T = self.n_views, self.tile
         t = int(code.tile)
         if T % t:
             raise StoreError(f"codec tile {t} does not divide the chunk tile {T}")
@@ -366,6 +516,10 @@ class SrfStore:
 
     def write_code(self, v: int, code) -> None:
         """Write one view's codec output (a :class:`srf.codec.ViewCode`)."""
+        with zarr.config.set(integrity.WRITE_EMPTY):
+            self._write_code(v, code)
+
+    def _write_code(self, v: int, code) -> None:
         self._ensure_code_arrays(code)
         cg = self.group["codes"]
         for name, a in code.arrays().items():
@@ -376,25 +530,28 @@ class SrfStore:
 
     def write_view(self, v: int, mask: np.ndarray, images: np.ndarray | None, code) -> None:
         """Write every array of view v, then mark the view done (the flag is written last)."""
-        self.group["masks"][v] = mask.astype(np.float16)
-        if images is not None and self.has("images"):
-            self.group["images"][v] = images.astype(np.float16)
-        if code is not None:
-            self.write_code(v, code)
-        self.group["progress/acquired"][v] = 1
+        with zarr.config.set(integrity.WRITE_EMPTY):
+            self.group["masks"][v] = mask.astype(np.float16)
+            if images is not None and self.has("images"):
+                self.group["images"][v] = images.astype(np.float16)
+            if code is not None:
+                self._write_code(v, code)
+            self.group["progress/acquired"][v] = 1
 
     def code(self, v: int):
         """Read one view's code back as a :class:`srf.codec.ViewCode`."""
         from srf.codec import CODE_ARRAYS, ViewCode
 
-        cg = self.group["codes"]
-        return ViewCode.from_arrays(
-            {name: np.asarray(cg[name][v]) for name in CODE_ARRAYS},
-            tile=self.code_tile,
-            psnr_db=float(cg["psnr_db"][v]),
-            raw_bytes=int(cg["raw_bytes"][v]),
-            code_bytes=int(cg["code_bytes"][v]),
-        )
+        try:
+            return ViewCode.from_arrays(
+                {name: self.read(f"codes/{name}", v) for name in CODE_ARRAYS},
+                tile=self.code_tile,
+                psnr_db=float(self.read("codes/psnr_db", v)),
+                raw_bytes=int(self.read("codes/raw_bytes", v)),
+                code_bytes=int(self.read("codes/code_bytes", v)),
+            )
+        except InputError as e:
+            raise StoreError(f"{self.path}: codes of view {v}: {str(e).removeprefix('codec: ')}") from None
 
     def max_rank(self) -> int:
         """The largest rank of any codec tile (``codes/rank``), 0 without codes: from the codes
@@ -413,15 +570,14 @@ class SrfStore:
             m = shardio.array_max(r)
             r.close()
             return int(m) if m is not None else 0
-        return int(np.asarray(self.group["codes/rank"][...]).max(initial=0))
+        return int(self.read("codes/rank").max(initial=0))
 
     def codec_stats(self) -> dict[str, float] | None:
         if not self.has("codes/psnr_db"):
             return None
-        cg = self.group["codes"]
-        psnr = np.asarray(cg["psnr_db"][...], np.float64)
-        raw = float(np.sum(cg["raw_bytes"][...]))
-        code = float(np.sum(cg["code_bytes"][...]))
+        psnr = self.read("codes/psnr_db").astype(np.float64)
+        raw = float(np.sum(self.read("codes/raw_bytes")))
+        code = float(np.sum(self.read("codes/code_bytes")))
         disk = dir_bytes(os.path.join(self.path, "codes"))
         return {
             "codec_psnr_db": float(np.mean(psnr)),
@@ -436,6 +592,10 @@ class SrfStore:
     # ---------------------------------------------------------------- impostor
     def write_impostor(self, surfels, hull_vertices: np.ndarray, hull_faces: np.ndarray) -> None:
         """Write (replacing) the impostor arrays. The caller marks the stage complete after."""
+        with zarr.config.set(integrity.WRITE_EMPTY):
+            self._write_impostor(surfels, hull_vertices, hull_faces)
+
+    def _write_impostor(self, surfels, hull_vertices: np.ndarray, hull_faces: np.ndarray) -> None:
         if self.has("impostor"):
             del self.group["impostor"]
         ig = self.group.create_group("impostor")
@@ -459,15 +619,22 @@ class SrfStore:
         from srf.impostor.surfels import Surfels
 
         ig = self.group["impostor"]
-        return Surfels(
-            p0=np.asarray(ig["p0"][...]), u0=np.asarray(ig["u0"][...]),
-            v0=np.asarray(ig["v0"][...]), r0=np.asarray(ig["r0"][...]),
-            vis=np.asarray(ig["vis"][...]), spacing=float(ig.attrs["spacing"]),
-        )
+        arrays = {name: self.read(f"impostor/{name}") for name in ("p0", "u0", "v0", "r0")}
+        for name, a in arrays.items():
+            # a NaN position or frame would move or blank splats without a word
+            integrity.check_finite(self.path, f"impostor/{name}", a, row="surfel")
+        for name in ("u0", "v0"):  # a zero tangent axis is a splat of no area
+            n2 = np.einsum("ij,ij->i", arrays[name], arrays[name])
+            if len(n2) and n2.min() <= 0:
+                raise StoreError(f"{self.path}: impostor/{name} surfel {int(np.argmin(n2))} has a zero tangent axis")
+        return Surfels(**arrays, vis=self.read("impostor/vis"), spacing=float(ig.attrs["spacing"]))
 
     def hull(self) -> tuple[np.ndarray, np.ndarray]:
-        ig = self.group["impostor"]
-        return np.asarray(ig["hull_vertices"][...]), np.asarray(ig["hull_faces"][...])
+        """The visual hull's mesh: vertices (Nv, 3) f4, finite; faces (F, 3) i4 into them."""
+        hv, hf = self.read("impostor/hull_vertices"), self.read("impostor/hull_faces")
+        integrity.check_finite(self.path, "impostor/hull_vertices", hv, row="vertex")
+        integrity.check_finite(self.path, "impostor/hull_faces", hf, 0, len(hv) - 1, row="face")
+        return hv, hf
 
     @property
     def n_surfels(self) -> int:

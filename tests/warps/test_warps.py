@@ -398,7 +398,7 @@ def test_file_errors_name_the_file_warp_and_key(tmp_path):
         f.write_text(text)
         with pytest.raises(InputError, match=word):
             W.load_warps(f)
-    with pytest.raises(InputError, match="cannot read"):
+    with pytest.raises(InputError, match="no such warp file"):
         W.load_warps(tmp_path / "missing.toml")
 
 

@@ -1,0 +1,4 @@
+"""The virtual light stage's builtin content: scenes, materials and the stage itself."""
+
+#: Names of the builtin scenes (``srf.capture.scenes.builtin_scene``).
+SCENES = ("doll", "materials", "bunny")

@@ -35,11 +35,9 @@ from importlib import resources
 import numpy as np
 import trimesh
 
-from srf.capture import doll
+from srf.capture import SCENES, doll  # SCENES re-exported: the builtin names
 from srf.capture.materials import MATERIAL_CLASSES, Material, builtin_materials
 from srf.errors import InputError, SceneError
-
-SCENES = ("doll", "materials", "bunny")
 
 # Radius that every builtin scene stays inside (the rig presets assume the unit sphere).
 SCENE_RADIUS = 0.95

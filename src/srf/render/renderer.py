@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from srf import viz
+from srf import budget, viz
 from srf._kernels import frame as _kf
 from srf.errors import InputError
 from srf.render import lookup, ops, splat, ulr
@@ -63,10 +63,10 @@ class Renderer:
         self.rig = store.rig
         self.surfels = store.surfels()
         self.source = CodeChunkSource(store)
-        budget = self.options.cache_mb
+        cache_mb = self.options.cache_mb
         # an infinite budget: a cache that grows to what the frames touch
         self.cache = ChunkCache(self.source.geometry,
-                                        int(budget * 2**20) if np.isfinite(budget) else None)
+                                int(cache_mb * 2**20) if np.isfinite(cache_mb) else None)
         sampling = self.options.sampling
         if sampling == "auto":
             px = float(AcquireSettings.from_attrs(store.settings).surfel_spacing_px)
@@ -144,8 +144,10 @@ class Renderer:
         Returns a :class:`srf.warps.Deformed` to pass as ``render(..., deformed=)``."""
         from srf import warps
 
+        if not isinstance(t, (int, float, np.floating, np.integer)) or not np.isfinite(t):
+            raise InputError(f"deform: time t must be a finite number, got {t!r}")
         sf = self.surfels
-        d = warps.deform_surfels(warp, sf.p0, sf.u0, sf.v0, t)
+        d = warps.deform_surfels(warp, sf.p0, sf.u0, sf.v0, float(t))
         d.keep = warps.check_degenerate(d, warps.describe(warp), allow=allow_degenerate, warn=warn)
         return d
 
@@ -225,6 +227,9 @@ class Renderer:
         to keep) or a tuple (p, u, v[, J]) of (N, 3) object-space positions and tangent axes.
         """
         opt = self.options
+        cache = opt.cache_mb if np.isfinite(opt.cache_mb) else 0.0
+        budget.check_memory(f"rendering a {camera.width}x{camera.height} frame",
+                            budget.render_bytes(camera.width, camera.height, len(self.surfels.p0), cache))
         lights = list(lights)
         if not lights and env is None and opt.viz in (None, "blend-lights"):
             raise InputError("nothing lights the scene: give at least one light or an environment map")

@@ -337,6 +337,7 @@ class CodeChunkSource:
         out = self._buffers(n, reuse)
         if self._direct is not None:
             self._read_direct(ids, out)
+            self._check(ids, out)
             self.stats.chunks += n
             self.stats.seconds += time.perf_counter() - t0
             return CodeChunks(**out, nbytes=n * g.chunk_bytes)
@@ -351,9 +352,36 @@ class CodeChunkSource:
             # (ny * side, nx * side, ...) -> (ny, nx, side, side, ...), one chunk per (ry, rx)
             reg = reg.reshape((y1 - y0, side, x1 - x0, side) + reg.shape[2:]).swapaxes(1, 2)
             out[name][idx] = reg[cy[idx] - y0, cx[idx] - x0]
+        self._check(ids, out)
         self.stats.chunks += n
         self.stats.seconds += time.perf_counter() - t0
         return CodeChunks(**out, nbytes=n * g.chunk_bytes)
+
+
+    def _check(self, ids: np.ndarray, out: dict) -> None:
+        """The values the decode kernels index with or trust, as read: ranks within the code
+        slots delivered, widths within ranks, coverage in [0, 1], scales and colors finite.
+        StoreError naming the first bad chunk (a kernel would read out of bounds, or draw
+        wrong pixels without a word)."""
+        if not len(ids):
+            return
+        g = self.geometry
+        n = len(ids)
+        with np.errstate(invalid="ignore"):
+            checks = (
+                ("codes/rank", (out["rank"] <= g.k_eff).reshape(n, -1).all(axis=1),
+                 f"a rank beyond the store's largest rank {g.k_eff}"),
+                ("codes/wide", (out["wide"] <= out["rank"]).reshape(n, -1).all(axis=1),
+                 "more 8-bit rows than the rank"),
+                ("masks", ((out["mask"] >= 0) & (out["mask"] <= 1)).reshape(n, -1).all(axis=1),
+                 "coverage that is not finite in [0, 1]"),
+                ("codes/scale", np.isfinite(out["scale"]).reshape(n, -1).all(axis=1), "scales that are not finite"),
+                ("codes/color", np.isfinite(out["color"]).reshape(n, -1).all(axis=1), "colors that are not finite"),
+            )
+        for name, ok, what in checks:
+            if not ok.all():
+                v, ty, tx = (int(x[0]) for x in g.split_id(ids[np.argmin(ok)].reshape(1)))
+                raise StoreError(f"{self.store.path}: {name} of view {v}, pixel tile ({ty}, {tx}) holds {what}")
 
 
 def _rectangles(cy: np.ndarray, cx: np.ndarray, idx: np.ndarray):

@@ -540,5 +540,6 @@ def restrict_views(rig: Rig, vis: np.ndarray, views) -> tuple[Rig, np.ndarray, n
     if v.ndim != 1 or not len(v) or len(np.unique(v)) != len(v) or v.min() < 0 or v.max() >= rig.n_views:
         raise InputError(f"views must be distinct view indices 0..{rig.n_views - 1}")
     sub = Rig(K=rig.K[v], R=rig.R[v], t=rig.t[v], size=rig.size[v], light_dir=rig.light_dir[v],
-              light_rgb=rig.light_rgb[v], name=rig.name, meta=rig.meta)
+              light_rgb=rig.light_rgb[v], name=rig.name,
+              meta={k: m for k, m in rig.meta.items() if k != "turntable"})  # a subset is no turntable
     return sub, pack_bits(unpack_bits(vis, rig.n_views)[:, v]), v.astype(np.int32)

@@ -25,6 +25,10 @@ _COORD = {"x": 0, "y": 1, "z": 2}
 # --------------------------------------------------------------------------------------------
 
 
+#: Keyframes one parameter may have.
+MAX_KEYFRAMES = 100_000
+
+
 class Keyframes:
     """A parameter keyframed over time: keys (t_k, v_k) with strictly increasing t_k.
 
@@ -47,6 +51,8 @@ class Keyframes:
         times are finite and strictly increasing."""
         if len(pairs) == 0:
             raise InputError(f"{where}: key {key!r}: keyframes need at least one (time, value) pair")
+        if len(pairs) > MAX_KEYFRAMES:
+            raise InputError(f"{where}: key {key!r}: {len(pairs)} keyframes, more than srf takes ({MAX_KEYFRAMES})")
         times = [float(t) for t, _ in pairs]
         if not all(math.isfinite(t) for t in times):
             raise InputError(f"{where}: key {key!r}: keyframe times must be finite")

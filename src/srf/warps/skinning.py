@@ -15,6 +15,10 @@ from srf.warps.params import Keyframes, Param, coerce, number, value_at, where_o
 # Linear-blend skinning
 # --------------------------------------------------------------------------------------------
 
+#: Bones a skin may have (a character's skeleton has tens to a couple of hundred).
+MAX_BONES = 256
+
+
 class Skin(Warp):
     """Linear-blend skinning: x* = w_root x + sum_b w_b(x) T_b(t) x.
 
@@ -81,6 +85,9 @@ class Skin(Warp):
             raise InputError(f"{where}: key 'rig': give rig=doll or bones (file form)")
         if not isinstance(raw, list) or not raw:
             raise InputError(f"{where}: key 'bones' must be a non-empty list of tables")
+        if len(raw) > MAX_BONES:
+            # weights and their gradients are (N, B) and (N, B, 3) per frame
+            raise InputError(f"{where}: key 'bones': {len(raw)} bones, more than srf takes ({MAX_BONES})")
         self._bones = [self._bone(i, b, raw) for i, b in enumerate(raw)]
         if "bones" in p:
             p["bones"] = [{k: v for k, v in b.items() if not k.startswith("_")} for b in self._bones]

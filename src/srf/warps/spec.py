@@ -19,10 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from srf.errors import InputError
+from srf.files import read_text
 from srf.warps.base import Compose, Identity, Warp
 from srf.warps.library import FFD, RBF, Bend, Rigid, Scale, Shear, Sinusoid, Stretch, Taper, Twist
 from srf.warps.params import Keyframes, fmt, where_of
 from srf.warps.skinning import Skin
+
+#: Warps one stack may compose (command line and files together count per source).
+MAX_WARPS = 64
 
 # Registry, construction, parsing
 # --------------------------------------------------------------------------------------------
@@ -80,6 +84,9 @@ def parse_warp(spec: str) -> Warp:
 def parse_warps(specs) -> Warp:
     """Warps of command line specs composed in order; :class:`Identity` for none, the warp
     itself for one."""
+    specs = list(specs)
+    if len(specs) > MAX_WARPS:
+        raise InputError(f"{len(specs)} warps, more than srf composes ({MAX_WARPS})")
     ws = [parse_warp(s) for s in specs]
     if not ws:
         return Identity()
@@ -102,6 +109,9 @@ def warps_from_dict(doc, source: str = "warps") -> Warp:
         items = [items]
     if not isinstance(items, list):
         raise InputError(f"{source}: 'warp' must be a list of tables")
+    if len(items) > MAX_WARPS:
+        # every warp of a stack runs on every surfel of every frame
+        raise InputError(f"{source}: {len(items)} warps, more than srf composes ({MAX_WARPS})")
     ws = []
     for i, item in enumerate(items):
         if not isinstance(item, dict) or "name" not in item:
@@ -127,10 +137,7 @@ def load_warps(path) -> Warp:
     Keyframes are ``[[t, v], ...]``. Errors name the file, the warp and the key.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read warp file {path}: {e.strerror if isinstance(e, OSError) else e}") from None
+    text = read_text(path, "warp file")
     suffix = path.suffix.lower()
     try:
         if suffix == ".toml" or (suffix != ".json" and not text.lstrip().startswith(("{", "["))):
@@ -139,7 +146,12 @@ def load_warps(path) -> Warp:
             doc = json.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
         raise InputError(f"{path}: not valid {'TOML' if suffix == '.toml' else 'JSON/TOML'}: {e}") from None
-    return warps_from_dict(doc, str(path))
+    except RecursionError:
+        raise InputError(f"{path}: nests too deeply") from None
+    try:
+        return warps_from_dict(doc, str(path))
+    except RecursionError:
+        raise InputError(f"{path}: nests too deeply") from None
 
 
 def describe(warp) -> str:
