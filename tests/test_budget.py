@@ -79,3 +79,21 @@ def test_acquisition_of_more_than_a_day_asks_for_force(tmp_path):
     res = runner.invoke(app, ["acquire", "--preset", "demo", "--rig", str(rig), "-o", str(out)])
     assert res.exit_code == 2 and "--force" in res.output and "hours" in res.output, res.output
     assert not out.exists() and not (tmp_path / "big.srf.partial").exists()
+
+
+def test_build_beyond_the_limit_is_refused_and_changes_nothing(store_copy, monkeypatch):
+    import hashlib
+
+    def digest():
+        h = hashlib.sha256()
+        for f in sorted(store_copy.rglob("*")):
+            if f.is_file():
+                h.update(str(f.relative_to(store_copy)).encode() + f.read_bytes())
+        return h.hexdigest()
+
+    before = digest()
+    monkeypatch.setenv("SRF_MEMORY_LIMIT", "100M")
+    res = runner.invoke(app, ["build", str(store_copy), "--force"])
+    assert res.exit_code == 2 and "building 24 views" in res.output, res.output
+    assert digest() == before
+    assert budget.build_bytes(432, 60, 512, 512, 128) > budget.build_bytes(150, 30, 128, 128, 128)

@@ -58,8 +58,8 @@ FORMATS = ("png", "exr", "mp4")
 # numbers are finite and really numbers (no true for 1, no "3" for 3, no nan)
 Number = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 Vec3 = tuple[Number, Number, Number]
-KeyNumber = Union[Number, list[tuple[Number, Number]]]
-KeyVec3 = Union[Vec3, list[tuple[Number, Vec3]]]
+KeyNumber = Union[Number, Annotated[list[tuple[Number, Number]], Field(min_length=1)]]
+KeyVec3 = Union[Vec3, Annotated[list[tuple[Number, Vec3]], Field(min_length=1)]]
 
 
 def _values(v) -> list:
@@ -217,8 +217,13 @@ class LightSpec(_Model):
             raise ValueError("a point light needs 'position' (and no 'direction')")
         if self.type == "directional" and (self.direction is None or self.position is not None):
             raise ValueError("a directional light needs 'direction' (and no 'position')")
+        from srf.render.lights import MAX_INTENSITY
+
         _check_range("rgb", self.rgb, 0.0)
         _check_range("intensity", self.intensity, 0.0)
+        peak = max(max(x) for x in _values(self.rgb)) * max(_values(self.intensity))
+        if peak > MAX_INTENSITY:
+            raise ValueError(f"rgb times intensity must be at most {MAX_INTENSITY:g}, got {peak:g}")
         _check_range("attenuation", self.attenuation, 0.0)
         _check_nonzero("attenuation", self.attenuation)
         if self.direction is not None:
@@ -296,9 +301,15 @@ def line_of(text: str, loc: tuple) -> int | None:
 
 
 def _fmt_loc(loc) -> str:
+    """A pydantic location as the user writes the key; a key with characters that are not
+    printable (a newline in a quoted TOML key) is shown escaped, so a message stays one line."""
     out = ""
     for part in loc:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+        if not isinstance(part, int):
+            part = str(part)
+            if not part.isprintable():
+                part = part.encode("unicode_escape").decode("ascii")
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else part)
     return out
 
 
@@ -603,9 +614,8 @@ def animate(scene_path, out_dir, scheduler: str | None = None, workers: int | No
     out_dir = Path(out_dir)
     from srf import budget
 
-    opts = anim.render_options()
-    budget.check_memory(f"rendering {anim.size[0]}x{anim.size[1]} frames",
-                        budget.render_bytes(*anim.size, cache_mb=opts.cache_mb if np.isfinite(opts.cache_mb) else 0))
+    # the frame's own buffers (the renderer adds its cache and surfels when it draws)
+    budget.check_memory(f"rendering {anim.size[0]}x{anim.size[1]} frames", budget.render_bytes(*anim.size))
     # the store must open here too: a bad path or URL is an error before anything is written;
     # so is a damaged chunk (a full read costs seconds, the frames minutes), and a scheduler
     # that cannot be reached

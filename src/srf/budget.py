@@ -9,7 +9,7 @@ memory and a cgroup's limit); ``SRF_MEMORY_LIMIT`` overrides it: bytes with an o
 or T suffix (``12G``), or a share of the machine's memory (``0.8``).
 
 The estimates are linear models fitted to measured peaks (``/usr/bin/time -f %M``; the figures
-are in docs/measurements.md), rounded up: they decide refusals, not allocations.
+are in docs/measurements.md, "Trust"), rounded up: they decide refusals, not allocations.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import re
 from srf.errors import InputError
 
 __all__ = ["DEFAULT_SHARE", "MAX_WORK_HOURS", "machine_memory", "memory_limit", "check_memory",
-           "check_work", "render_bytes", "acquire_bytes", "acquire_seconds", "gb"]
+           "check_work", "render_bytes", "acquire_bytes", "build_bytes", "acquire_seconds", "gb"]
 
 #: Share of the machine's memory a command may plan to use unless SRF_MEMORY_LIMIT says otherwise.
 DEFAULT_SHARE = 0.5
@@ -45,8 +45,11 @@ _RAYS_PER_SECOND = 0.6e6
 
 
 def gb(n: float) -> str:
-    """Bytes as GiB, one decimal."""
-    return f"{n / (1 << 30):.1f} GiB"
+    """Bytes as GiB with one decimal (MiB below 1 GiB, three significant digits beyond 10^6 GiB)."""
+    g = n / (1 << 30)
+    if g < 1:
+        return f"{n / (1 << 20):.1f} MiB"
+    return f"{g:.1f} GiB" if g < 1e6 else f"{g:.3g} GiB"
 
 
 def _cgroup_limit() -> int | None:
@@ -120,6 +123,14 @@ def acquire_bytes(n_lights: int, width: int, height: int, spp: int) -> float:
     """Peak bytes of acquiring one view (views are acquired one at a time)."""
     px = float(width) * float(height)
     return _ACQ_BASE + _ACQ_PER_IMAGE_VALUE * n_lights * px * 3 + _ACQ_PER_SAMPLE * px * spp * spp
+
+
+def build_bytes(n_views: int, n_lights: int, width: int, height: int, hull_resolution: int) -> float:
+    """Peak bytes of a build: every view's coverage in float32 twice (read, and carved from),
+    the carving grid (8 bytes a voxel), and one view's images and codec work arrays."""
+    px = float(width) * float(height)
+    return (_ACQ_BASE + 2 * 4 * n_views * px + 8 * float(hull_resolution) ** 3
+            + _ACQ_PER_IMAGE_VALUE * n_lights * px * 3)
 
 
 def acquire_seconds(n_views: int, width: int, height: int, spp: int) -> float:

@@ -63,6 +63,12 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
     if (force or target is not None or spacing_px is not None or hull_resolution is not None
             or not stages.get("codes", {}).get("complete") or not stages.get("impostor", {}).get("complete")):
         store.check_writable()  # a build that cannot write would stop half-way
+    from srf import budget
+
+    acq0 = AcquireSettings.from_attrs(store.settings)
+    budget.check_memory(f"building {store.n_views} views of {store.width}x{store.height} pixels",
+                        budget.build_bytes(store.n_views, store.n_lights, store.width, store.height,
+                                           int(hull_resolution or acq0.hull_resolution)))
     # a cheap full read: checksums catch corrupted chunks before we build on them (and before a
     # complete stage is cleared for new settings)
     store.verify()

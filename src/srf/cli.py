@@ -18,6 +18,7 @@ from typing import Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 from typer.core import TyperGroup
@@ -52,7 +53,7 @@ class _Group(TyperGroup):
         except ClickException as e:
             where = f" (see `{e.ctx.command_path} --help`)" if getattr(e, "ctx", None) is not None else ""
             msg = " ".join(e.format_message().split())
-            err.print(f"[bold red]error:[/] {msg}{where}", highlight=False, soft_wrap=True)
+            err.print(f"[bold red]error:[/] {escape(one_line(msg + where))}", highlight=False, soft_wrap=True)
             code = 2
         except typer.Abort:
             err.print("interrupted", highlight=False)
@@ -71,6 +72,14 @@ app = typer.Typer(
 )
 
 
+def one_line(msg: str) -> str:
+    """A message as one printable line: line breaks and other control characters (a key or a
+    path from a file may hold them) escaped, so a refusal is always one line on the terminal."""
+    if msg.isprintable():
+        return msg
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in msg)
+
+
 def user_errors(fn):
     """Turn SrfError into a one-line message and exit status 2 (no traceback)."""
 
@@ -79,13 +88,14 @@ def user_errors(fn):
         try:
             return fn(*args, **kwargs)
         except SrfError as e:
-            err.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+            err.print(f"[bold red]error:[/] {escape(one_line(str(e)))}", highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
         except OSError as e:
             # the file system refused (permissions, a full disk, a path that is not a folder):
             # the user's environment, not a bug
             where = f": {e.filename}" if getattr(e, "filename", None) else ""
-            err.print(f"[bold red]error:[/] {e.strerror or e}{where}", highlight=False, soft_wrap=True)
+            err.print(f"[bold red]error:[/] {escape(one_line(f'{e.strerror or e}{where}'))}", highlight=False,
+                      soft_wrap=True)
             raise typer.Exit(2) from None
         except KeyboardInterrupt:
             err.print("interrupted", highlight=False)

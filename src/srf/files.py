@@ -14,7 +14,8 @@ import numpy as np
 
 from srf.errors import InputError
 
-__all__ = ["atomic", "write_text", "write_png", "write_exr", "read_exr", "read_text", "MAX_TEXT_BYTES"]
+__all__ = ["atomic", "write_text", "write_png", "write_exr", "read_exr", "check_exr_fits", "read_text",
+           "MAX_TEXT_BYTES"]
 
 #: Text inputs (rig, camera, scene and warp files) larger than this are refused before they are
 #: read: parsing one costs many times its size in memory.
@@ -103,9 +104,25 @@ def write_exr(path: str | Path, rgb: np.ndarray, alpha: np.ndarray | None = None
             f.write(str(tmp))
 
 
+def check_exr_fits(path: str | Path) -> None:
+    """InputError (srf.budget) when reading the EXR at ``path`` would pass the memory limit:
+    its pixels as float32 and a copy or two on the way, from the header alone (a damaged
+    header raises OpenEXR's own error)."""
+    import OpenEXR
+
+    from srf import budget
+
+    with OpenEXR.File(str(path), header_only=True) as f:
+        (x0, y0), (x1, y1) = f.header()["dataWindow"]
+        n_ch = len(f.header().get("channels", [])) or 4
+    w, h = float(x1) - float(x0) + 1, float(y1) - float(y0) + 1
+    budget.check_memory(f"reading the {w:.0f}x{h:.0f} EXR {Path(path).name}", 3.0 * 4 * n_ch * w * h)
+
+
 def read_exr(path: str | Path) -> dict[str, np.ndarray]:
     """Channels of an EXR file by name (e.g. 'RGBA' (H, W, 4), 'Z' (H, W)), float32."""
     import OpenEXR
 
+    check_exr_fits(path)
     with OpenEXR.File(str(path)) as f:
         return {k: np.asarray(v.pixels, np.float32) for k, v in f.channels().items()}

@@ -157,7 +157,8 @@ def check_impostor_attrs(path: str, attrs: dict) -> None:
 
 def check_codecs(path: str, name: str, arr) -> None:
     """StoreError unless the array's chunks carry a crc32c checksum (srf writes every chunk
-    with one, design §4): without it, a damaged chunk could decode to wrong values unnoticed."""
+    with one, design §4: without it, a damaged chunk could decode to wrong values unnoticed) and
+    its fill value is 0 (what srf writes)."""
     try:
         codecs = arr.metadata.to_dict().get("codecs", [])
         names = [c.get("name") for c in codecs]
@@ -172,6 +173,13 @@ def check_codecs(path: str, name: str, arr) -> None:
         ok = False
     if not ok:
         raise StoreError(f"{path}: array '{name}' is stored without crc32c checksums (not written by srf)")
+    try:
+        fill = arr.metadata.fill_value
+        zero = bool(np.all(np.asarray(fill) == 0))
+    except (AttributeError, TypeError, ValueError, OverflowError):
+        zero = False
+    if not zero:  # srf writes 0; another fill value would change what an empty chunk reads as
+        raise StoreError(f"{path}: array '{name}' has a fill value other than 0 (srf writes 0)")
 
 
 def _grid(arr) -> tuple[tuple[int, ...], tuple[int, ...]]:

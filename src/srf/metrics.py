@@ -41,13 +41,23 @@ def psnr_masked(a: np.ndarray, b: np.ndarray, mask: np.ndarray, peak: float = 1.
     return float("inf") if mse == 0 else float(10.0 * np.log10(peak * peak / mse))
 
 
+# side of SSIM's Gaussian window (sigma 1.5: skimage's 2 * int(3.5 * sigma + 0.5) + 1)
+_SSIM_WIN = 11
+
+
+def _span(lo: int, hi: int, n: int, w: int) -> tuple[int, int]:
+    """[lo, hi) grown about its centre to at least w (and shifted) inside [0, n)."""
+    if hi - lo >= w:
+        return lo, hi
+    lo = max(0, min(lo - (w - (hi - lo)) // 2, n - w))
+    return lo, lo + w
+
+
 def _bbox(mask: np.ndarray, shape) -> tuple[int, int, int, int]:
+    """The mask's bounding box, grown to SSIM's window (the image must be that large)."""
     ys, xs = np.nonzero(mask > 0.5)
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    # the Gaussian window needs at least 7 pixels per side
-    pad = max(0, 7 - (y1 - y0), 7 - (x1 - x0))
-    y0, x0 = max(0, y0 - pad), max(0, x0 - pad)
-    y1, x1 = min(shape[0], y1 + pad), min(shape[1], x1 + pad)
+    y0, y1 = _span(int(ys.min()), int(ys.max()) + 1, shape[0], _SSIM_WIN)
+    x0, x1 = _span(int(xs.min()), int(xs.max()) + 1, shape[1], _SSIM_WIN)
     return y0, y1, x0, x1
 
 
@@ -57,7 +67,7 @@ def ssim_map(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> tuple[float, np.
     from skimage.metrics import structural_similarity
 
     out = np.full(mask.shape, np.nan)
-    if not (mask > 0.5).any():
+    if not (mask > 0.5).any() or min(mask.shape) < _SSIM_WIN:  # no SSIM below its window's size
         return float("nan"), out
     y0, y1, x0, x1 = _bbox(mask, a.shape)
     mean, full = structural_similarity(

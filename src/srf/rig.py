@@ -424,8 +424,8 @@ class Rig:
         if not isinstance(d, dict):
             raise RigError("rig JSON must be an object")
         fmt = d.get("srf_rig")
-        if fmt != RIG_FORMAT:
-            raise RigError(f"rig JSON: unsupported or missing 'srf_rig' format {fmt!r} (expected {RIG_FORMAT})")
+        if type(fmt) is not int or fmt != RIG_FORMAT:  # true == 1, but is no version
+            raise RigError(f"rig JSON: unsupported or missing 'srf_rig' format {short_repr(fmt)} (expected {RIG_FORMAT})")
         if "turntable" in d:
             return Rig.turntable(TurntableSpec.from_dict(d["turntable"], what="rig JSON 'turntable'"))
         cams = d.get("cameras")
@@ -447,7 +447,7 @@ class Rig:
             raise RigError("rig JSON: 'meta' must be an object")
         name = d.get("name", "custom")
         if not isinstance(name, str):
-            raise RigError(f"rig JSON: 'name' must be a string, got {name!r}")
+            raise RigError(f"rig JSON: 'name' must be a string, got {short_repr(name)}")
         try:
             K = np.array([c["K"] for c in cams], np.float64)
             R = np.array([c["R"] for c in cams], np.float64)
@@ -520,7 +520,7 @@ class TurntableSpec:
             else:
                 ok = _is_number(v)
             if not ok:
-                raise RigError(f"{what}: {k} has the wrong type or value ({str(v)[:40]!r})")
+                raise RigError(f"{what}: {k} has the wrong type or value ({short_repr(v)})")
         spec = TurntableSpec(**d)
         spec.check()
         return spec
@@ -674,8 +674,8 @@ def camera_from_spec(spec: str | None, rig: Rig, size: tuple[int, int] | None = 
             raise RigError(f"bad camera spec {spec!r}: values must be finite")
         if abs(params["el"]) >= 90:
             raise RigError("orbit elevation must lie strictly between -90 and 90 degrees")
-        if params["dist"] <= 0:
-            raise RigError("orbit distance must be positive")
+        if not 0 < params["dist"] <= 1e6:
+            raise RigError(f"orbit distance must be in (0, 1e6], got {params['dist']:g}")
         return Camera.orbit(params["az"], params["el"], params["dist"], params["fov"], W, H)
     if spec.startswith("view:"):
         try:
@@ -703,7 +703,19 @@ def camera_from_spec(spec: str | None, rig: Rig, size: tuple[int, int] | None = 
 
 
 def _is_number(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    """A finite int or float (not a bool; an int too large for a float is not a number here)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return False
+    return abs(x) < 1e300 if isinstance(x, int) else math.isfinite(x)
+
+
+def short_repr(v, n: int = 40) -> str:
+    """repr of a value from a file, at most n characters (a deeply nested one cannot recurse)."""
+    try:
+        r = repr(v)
+    except (RecursionError, ValueError):  # ValueError: an int too long to print
+        r = f"<{type(v).__name__} nested too deeply>"
+    return r if len(r) <= n else r[:n - 3] + "..."
 
 
 def _image_sizes(size) -> np.ndarray:

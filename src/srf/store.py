@@ -315,11 +315,15 @@ class SrfStore:
             raise StoreError(f"{self.path}: cannot read '{name}' ({type(e).__name__}: {msg})") from None
 
     def has(self, name: str) -> bool:
+        """True when the store holds ``name``; StoreError when its metadata cannot be read."""
         try:
             self.group[name]
             return True
         except KeyError:
             return False
+        except Exception as e:  # zarr raises many kinds for malformed metadata
+            raise StoreError(f"{self.path}: cannot read '{name}' ({type(e).__name__}: "
+                             f"{' '.join(str(e).split())[:120]})") from None
 
     def check_writable(self) -> None:
         """StoreError unless this process may write everywhere in the (local) store: every

@@ -173,9 +173,15 @@ def _read_exr(path: Path) -> np.ndarray:
         import OpenEXR
     except ImportError:  # pragma: no cover - a declared dependency
         raise InputError("reading EXR files needs the 'openexr' package (pip install openexr)") from None
+    from srf.errors import SrfError
+    from srf.files import check_exr_fits
+
     try:
+        check_exr_fits(path)
         with OpenEXR.File(str(path), separate_channels=True) as f:
             chans = {name: np.asarray(c.pixels) for name, c in f.channels().items()}
+    except SrfError:
+        raise
     except Exception as e:  # OpenEXR raises RuntimeError and others on damaged files
         msg = str(e).strip().splitlines()
         raise InputError(f"{where}: cannot read EXR ({msg[0] if msg else type(e).__name__})") from None

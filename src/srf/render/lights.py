@@ -20,6 +20,19 @@ from srf.errors import InputError
 __all__ = ["PointLight", "DirectionalLight", "Light", "parse_light"]
 
 
+#: Largest light intensity (per channel): radiance is float32, and a reflectance of up to ~10
+#: times weights and several lights must stay far from its 3.4e38.
+MAX_INTENSITY = 1e15
+
+
+def _intensity(rgb, what: str) -> np.ndarray:
+    """A light's RGB intensity: finite, non-negative, at most :data:`MAX_INTENSITY`."""
+    a = validate.rgb(rgb, what)
+    if np.any(a > MAX_INTENSITY):
+        raise InputError(f"{what} must be at most {MAX_INTENSITY:g}, got {a.max():g}")
+    return a
+
+
 @dataclass(frozen=True, eq=False)
 class PointLight:
     """A point light at ``position`` (3,) f8, world frame, with RGB intensity ``rgb`` (3,) f8 and
@@ -32,7 +45,7 @@ class PointLight:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "position", validate.frozen(validate.vec3(self.position, "point light position")))
-        object.__setattr__(self, "rgb", validate.frozen(validate.rgb(self.rgb, "point light rgb")))
+        object.__setattr__(self, "rgb", validate.frozen(_intensity(self.rgb, "point light rgb")))
         a = validate.vec3(self.attenuation, "point light attenuation")
         if np.any(a < 0) or not np.any(a > 0):
             raise InputError(
@@ -79,7 +92,7 @@ class DirectionalLight:
         if n < 1e-12:
             raise InputError("directional light direction must be a nonzero vector")
         object.__setattr__(self, "direction", validate.frozen(d / n))
-        object.__setattr__(self, "rgb", validate.frozen(validate.rgb(self.rgb, "directional light rgb")))
+        object.__setattr__(self, "rgb", validate.frozen(_intensity(self.rgb, "directional light rgb")))
 
     def directions_at(self, p) -> tuple[np.ndarray, np.ndarray]:
         """``l`` (N, 3) f4 (the light's direction) and intensity ``rgb`` (N, 3) f4, ``A = 1``."""

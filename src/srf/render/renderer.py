@@ -227,7 +227,9 @@ class Renderer:
         to keep) or a tuple (p, u, v[, J]) of (N, 3) object-space positions and tangent axes.
         """
         opt = self.options
-        cache = opt.cache_mb if np.isfinite(opt.cache_mb) else 0.0
+        # the cache grows to its budget at most, and to the store's decoded codes at most
+        g = self.source.geometry
+        cache = min(opt.cache_mb, g.n_chunks * g.slot_bytes / 2**20)
         budget.check_memory(f"rendering a {camera.width}x{camera.height} frame",
                             budget.render_bytes(camera.width, camera.height, len(self.surfels.p0), cache))
         lights = list(lights)

@@ -64,7 +64,8 @@ def deform_surfels(warp, p0, u0, v0, t: float = 0.0) -> Deformed:
         raise InputError(f"warp {_describe(warp)!r} returned shapes {p.shape} and {J.shape}")
     # the axes J u0, J v0 and det J in one parallel pass (a quarter of the NumPy time)
     u, v, det = _kw.carry_axes(np.ascontiguousarray(J), np.ascontiguousarray(u0), np.ascontiguousarray(v0))
-    return Deformed(p=p.astype(np.float32), u=u, v=v, J=J, det=det)
+    with np.errstate(over="ignore"):  # beyond float32: inf, refused by check_degenerate
+        return Deformed(p=p.astype(np.float32), u=u, v=v, J=J, det=det)
 
 
 def check_degenerate(deformed: Deformed, warp_name: str, allow: bool = False, warn=None) -> np.ndarray:
