@@ -22,7 +22,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import math
 import os
 import resource
 import shutil
@@ -38,6 +37,7 @@ import pytest
 from typer.testing import CliRunner
 
 from srf.cli import app
+from tests.helpers import dump_toml
 
 LIMIT_S = 5.0  # a refusal must come within this
 GUARD_S = 6.0  # the watchdog stops a case that runs this long
@@ -617,44 +617,6 @@ MUTATIONS: dict[str, Callable[[Path], None]] = {
 # --------------------------------------------------------------------------------------------
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(v)
-
-
-def _is_table_array(v) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-
-def toml_dumps(doc: dict) -> str:
-    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items()
-             if not isinstance(v, dict) and not _is_table_array(v)]
-    for k, v in doc.items():
-        if isinstance(v, dict):
-            lines.append(f"\n[{k}]")
-            lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
-        elif _is_table_array(v):
-            for item in v:
-                lines.append(f"\n[[{k}]]")
-                lines += [f"{kk} = {_toml_value(vv)}" for kk, vv in item.items()]
-    return "\n".join(lines) + "\n"
-
-
 def base_scene(store) -> dict:
     """A valid one-frame 32x32 scene on ``store`` (fixed exposure: no extra auto-exposure frame)."""
     return {
@@ -712,7 +674,7 @@ def cmd_bench(c):
 
 
 def cmd_animate(c):
-    scene = c.write("scene.toml", toml_dumps(base_scene(c.store)))
+    scene = c.write("scene.toml", dump_toml(base_scene(c.store)))
     return ["animate", scene, "-o", c.out / "anim"]
 
 
@@ -1127,7 +1089,7 @@ def _scene_case(name: str, edit) -> Case:
         doc = base_scene(c.store)
         content = edit(doc) if callable(edit) else edit
         if isinstance(content, dict):
-            content = toml_dumps(content)
+            content = dump_toml(content)
         f = c.write("scene.toml", content)
         return ["animate", f, "-o", c.out / "anim"]
     return Case(f"animate-scene-{name}", make)
@@ -1149,7 +1111,7 @@ def _sc(path: tuple, value=...):
 def _raw_after(text: str):
     """The valid scene followed by ``text``."""
     def edit(doc):
-        return toml_dumps(doc) + text
+        return dump_toml(doc) + text
     return edit
 
 
@@ -1198,7 +1160,7 @@ def _scene_is_dir(c: Ctx):
 
 def _animate_opts(*extra):
     def make(c: Ctx):
-        f = c.write("scene.toml", toml_dumps(base_scene(c.store)))
+        f = c.write("scene.toml", dump_toml(base_scene(c.store)))
         return ["animate", f, "-o", c.out / "anim", *extra]
     return make
 
@@ -1269,7 +1231,7 @@ OPTION_CASES = [
 def _outputs(kind: str) -> dict[str, Callable[[Ctx, Path], list]]:
     """command id -> make(ctx, target): argv writing its output at ``target``."""
     def scene(c):
-        return c.write("scene.toml", toml_dumps(base_scene(c.store)))
+        return c.write("scene.toml", dump_toml(base_scene(c.store)))
 
     return {
         "render": lambda c, t: ["render", c.store, "-o", t / "x.png" if kind != "is-dir" else t],

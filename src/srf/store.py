@@ -273,26 +273,24 @@ class SrfStore:
             out += [(f"impostor/{n}", self.group[f"impostor/{n}"], None) for n in IMPOSTOR_ARRAYS]
         return out
 
-    def _require_group(self, name: str):
+    def _member(self, name: str, kind: type, what: str):
+        """The group's member ``name``, which must be a ``kind`` (zarr.Group or zarr.Array)."""
         try:
-            g = self.group[name]
+            m = self.group[name]
         except KeyError:
-            raise StoreError(f"{self.path}: missing group '{name}'") from None
-        except Exception as e:
-            raise StoreError(f"{self.path}: cannot read group '{name}' ({type(e).__name__})") from None
-        if not isinstance(g, zarr.Group):
-            raise StoreError(f"{self.path}: '{name}' is not a group")
-        return g
+            raise StoreError(f"{self.path}: missing {what} '{name}'") from None
+        except Exception as e:  # zarr raises many kinds for malformed metadata
+            raise StoreError(f"{self.path}: cannot read {what} '{name}' ({type(e).__name__}: "
+                             f"{' '.join(str(e).split())[:120]})") from None
+        if not isinstance(m, kind):
+            raise StoreError(f"{self.path}: '{name}' is not {'an' if what == 'array' else 'a'} {what}")
+        return m
+
+    def _require_group(self, name: str):
+        return self._member(name, zarr.Group, "group")
 
     def _require_array(self, name: str):
-        try:
-            arr = self.group[name]
-        except KeyError:
-            raise StoreError(f"{self.path}: missing array '{name}'") from None
-        except Exception as e:
-            raise StoreError(f"{self.path}: cannot read array '{name}' ({e})") from None
-        if not isinstance(arr, zarr.Array):
-            raise StoreError(f"{self.path}: '{name}' is not an array")
+        arr = self._member(name, zarr.Array, "array")
         integrity.check_codecs(self.path, name, arr)
         return arr
 
