@@ -62,12 +62,17 @@ def contact_sheet(store, views: int = 4, lights: int = 6, gap: int = 2) -> np.nd
     else:
         vs = [int(round(x)) for x in np.linspace(0, V - 1, min(views, V))]
     ls = [int(round(x)) for x in np.linspace(0, L - 1, lights)]
+    from srf import budget
+
+    # one view decoded at a time (all its lights), the chosen lights of every view kept
+    budget.check_memory(f"a contact sheet of {len(vs)} views x {len(ls)} lights",
+                        4.0 * 3 * H * W * (2 * L + 2 * len(vs) * (len(ls) + 2)))
     cells: list[list[np.ndarray]] = []
     masks = []
     for v in vs:
         imgs = codec.decode_view(store.code(v))  # (L, H, W, 3)
         m = store.mask(v)
-        cells.append([imgs[j] for j in ls])
+        cells.append([imgs[j].copy() for j in ls])  # copies: the view's other lights are freed
         masks.append(m)
     vals = np.concatenate([img[m > 0].ravel() for row, m in zip(cells, masks) for img in row])
     k = auto_exposure(vals, percentile=97.0)  # highlights may clip; the materials stay readable
