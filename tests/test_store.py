@@ -245,3 +245,27 @@ def test_reflectance_images_do_not_depend_on_the_lamps_intensity(tiny_store, tmp
     for v in (0, white.n_views // 2):
         a, b = white.images(v).astype(np.float32), lamps.images(v).astype(np.float32)
         assert a.max() > 0 and np.array_equal(a, b), v
+
+
+def test_every_chunk_file_written_exists_even_for_an_empty_view(tmp_path):
+    # zarr skips a chunk that holds only zeros; opening a store counts on the files, so a view
+    # with an empty mask (and empty codes) must still leave its chunk files
+    from srf.rig import get_preset
+
+    rig = get_preset("tiny").rig()
+    st = SrfStore.create(tmp_path / "e.srf", rig, scene={"name": "doll", "builtin": True}, preset="tiny",
+                         settings={"codec_tile": 8, "k_max": 4}, keep_raw=True, tile=16)
+    H, W, L = rig.height, rig.width, rig.n_lights
+    zero = np.zeros((L, H, W, 3), np.float32)
+    code = codec.encode_view(zero, np.zeros((H, W), np.float32), tile=8, k_max=4)
+    st.write_view(0, np.zeros((H, W), np.float32), zero, code)
+    root = tmp_path / "e.srf"
+    for name in ("masks", "images", "codes/coef", "codes/rank", "codes/basis"):
+        assert any((root / name / "c" / "0").rglob("*")) or (root / name / "c" / "0").is_file(), name
+    assert (root / "progress" / "acquired" / "c" / "0").is_file()
+    from srf import integrity
+
+    assert integrity.missing_chunks(str(root), st._written()) is None
+    # and a deleted one is named
+    (root / "masks" / "c" / "0" / "0" / "0").unlink()
+    assert "masks/c/0/0/0 of view 0 is missing" in integrity.missing_chunks(str(root), st._written())

@@ -7,9 +7,11 @@
    the root group's, the codes group's and the impostor group's attributes against a schema
    (types, ranges, finite numbers), so no later read of an attribute can fail or mislead;
 2. **chunk files** (:func:`missing_chunks`): every chunk file that the store's progress says
-   was written exists, is a file and is not empty (a local store; one ``stat`` per file). srf
-   writes every chunk it writes, empty ones included (:data:`WRITE_EMPTY`), so a missing file
-   is always damage, never a chunk that zarr skipped because it held only the fill value.
+   was written exists, is a file and is not empty (a local store; one ``stat`` per file, and a
+   shard's index read). srf makes sure every chunk file it writes exists: zarr skips one that
+   holds only the fill value, so the few arrays of one chunk write empty chunks too
+   (:data:`WRITE_EMPTY`), and a view that is all zero is written with its empty chunks
+   (``SrfStore._put_view``). A missing file is then always damage.
 
 Values are checked where they are read (:mod:`srf.store`'s readers, the renderer's chunk source):
 ranks and widths against the code slots a kernel indexes, surfel geometry and coverage finite,
@@ -32,8 +34,9 @@ from srf.settings import CODEC_PSNR_RANGE
 __all__ = ["WRITE_EMPTY", "check_codecs", "check_attrs", "check_codes_attrs", "check_impostor_attrs", "missing_chunks",
            "check_finite", "first_bad"]
 
-#: zarr configuration under which srf writes: chunks equal to the fill value are written too
-#: (zarr skips them by default), so "no chunk file" means "never written" or "deleted".
+#: zarr configuration under which srf writes arrays of one or few chunks (rig, progress, codec
+#: statistics, impostor): chunks equal to the fill value are written too (zarr skips them by
+#: default), so "no chunk file" means "never written" or "deleted".
 WRITE_EMPTY = {"array.write_empty_chunks": True}
 
 Finite = Annotated[float, Field(allow_inf_nan=False), Field(strict=True)]

@@ -516,28 +516,33 @@ class SrfStore:
                             compressors=_COMPRESSORS)
         cg.attrs.update({"k_max": int(code.coef.shape[-1]), "tile": t, "layout": LAYOUT})
 
+    def _put_view(self, name: str, v: int, a: np.ndarray) -> None:
+        """Write view v of the view-chunked array ``name``. Its chunk file must exist once
+        written (opening checks it): zarr skips a chunk that holds only the fill value, so a view
+        that is all zero is written with empty chunks kept (any other view's shard is written
+        anyway, its empty inner chunks marked in the index at no cost)."""
+        with zarr.config.set({"array.write_empty_chunks": not np.any(a)}):
+            self.group[name][v] = a
+
     def write_code(self, v: int, code) -> None:
         """Write one view's codec output (a :class:`srf.codec.ViewCode`)."""
-        with zarr.config.set(integrity.WRITE_EMPTY):
-            self._write_code(v, code)
-
-    def _write_code(self, v: int, code) -> None:
         self._ensure_code_arrays(code)
-        cg = self.group["codes"]
         for name, a in code.arrays().items():
-            cg[name][v] = a
-        cg["psnr_db"][v] = code.psnr_db
-        cg["raw_bytes"][v] = code.raw_bytes
-        cg["code_bytes"][v] = code.code_bytes
+            self._put_view(f"codes/{name}", v, a)
+        with zarr.config.set(integrity.WRITE_EMPTY):
+            cg = self.group["codes"]
+            cg["psnr_db"][v] = code.psnr_db
+            cg["raw_bytes"][v] = code.raw_bytes
+            cg["code_bytes"][v] = code.code_bytes
 
     def write_view(self, v: int, mask: np.ndarray, images: np.ndarray | None, code) -> None:
         """Write every array of view v, then mark the view done (the flag is written last)."""
+        self._put_view("masks", v, mask.astype(np.float16))
+        if images is not None and self.has("images"):
+            self._put_view("images", v, images.astype(np.float16))
+        if code is not None:
+            self.write_code(v, code)
         with zarr.config.set(integrity.WRITE_EMPTY):
-            self.group["masks"][v] = mask.astype(np.float16)
-            if images is not None and self.has("images"):
-                self.group["images"][v] = images.astype(np.float16)
-            if code is not None:
-                self._write_code(v, code)
             self.group["progress/acquired"][v] = 1
 
     def code(self, v: int):
