@@ -297,11 +297,13 @@ def m_garbage(name, view=3):
 
 
 def m_shard_index(name, view=3):
-    """Overwrite the shard index (the file's last 16 bytes before its checksum) with 0xff."""
+    """Garble the shard index's last entry (the 16 bytes before its checksum): every bit flipped,
+    so the entry always changes (0xff bytes alone would be a no-op where the last inner chunk is
+    already marked empty)."""
     def f(s):
         p = _chunk_file(s, name, view)
         b = bytearray(p.read_bytes())
-        b[-20:-4] = b"\xff" * 16
+        b[-20:-4] = bytes(x ^ 0xFF for x in b[-20:-4])
         p.write_bytes(bytes(b))
     return f
 
