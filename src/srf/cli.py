@@ -107,7 +107,8 @@ def user_errors(fn):
 def _output(path: Optional[Path], folder: bool = False, suffixes: tuple[str, ...] = ()) -> Optional[Path]:
     """Check an output path before any work (None passes): a file output must not be a folder
     (and must end in one of ``suffixes`` when given), a folder output not a file, and the folder
-    it goes in must be creatable and writable (created here). InputError with one line otherwise."""
+    it goes in must be creatable and writable (nothing is created here). InputError with one
+    line otherwise."""
     from srf.errors import InputError
 
     if path is None:
@@ -120,18 +121,16 @@ def _output(path: Optional[Path], folder: bool = False, suffixes: tuple[str, ...
         raise InputError(f"cannot write into {path}: it is a file, not a folder")
     if not folder and path.is_dir():
         raise InputError(f"cannot write {path}: it is a folder")
+    # the nearest folder that exists must take new entries; missing folders below it are
+    # made by the writer once there is something to write (a refusal creates nothing)
     parent = path.parent
     for p in (parent, *parent.parents):
         if p.exists():
             if not p.is_dir():
                 raise InputError(f"cannot write {path}: {p} is not a folder")
+            if not os.access(p, os.W_OK | os.X_OK):
+                raise InputError(f"cannot write {path}: {p} is not writable")
             break
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"cannot write {path}: {e.strerror or e}") from None
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"cannot write {path}: {parent} is not writable")
     return path
 
 

@@ -80,7 +80,7 @@ def write_png(path: str | Path, ldr: np.ndarray, alpha: np.ndarray | None = None
     img = to_uint8(ldr)
     if alpha is not None:
         img = np.concatenate([img, to_uint8(alpha)[..., None]], axis=-1)
-    with atomic(path) as tmp:
+    with atomic(path, mkdir=True) as tmp:
         Image.fromarray(img).save(tmp, format="PNG")
 
 
@@ -99,7 +99,7 @@ def write_exr(path: str | Path, rgb: np.ndarray, alpha: np.ndarray | None = None
     if depth is not None:
         channels["Z"] = np.ascontiguousarray(np.where(np.isfinite(depth), depth, 0.0), np.float32)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    with atomic(path) as tmp:
+    with atomic(path, mkdir=True) as tmp:
         with OpenEXR.File(header, channels) as f:
             f.write(str(tmp))
 

@@ -417,7 +417,10 @@ class Rig:
         return d
 
     def to_json(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1))
+        """Write the rig as JSON (atomically; missing folders are made)."""
+        from srf.files import write_text
+
+        write_text(path, json.dumps(self.to_dict(), indent=1))
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> "Rig":
