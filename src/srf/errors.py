@@ -26,3 +26,19 @@ class SceneError(SrfError):
 
 class InputError(SrfError):
     """Any other invalid argument (option values, files that are not what they claim to be)."""
+
+
+def short_repr(v, n: int = 40) -> str:
+    """repr of a value from a file for a message: at most n characters, and one a deeply nested
+    value or a huge int cannot break (no RecursionError, no ValueError)."""
+    try:
+        r = repr(v)
+    except (RecursionError, ValueError):
+        r = f"<{type(v).__name__} nested too deeply>"
+    return r if len(r) <= n else r[:n - 3] + "..."
+
+
+def summary(err: BaseException, n: int = 160) -> str:
+    """``TypeName: message`` of a foreign library's exception as one line of at most n
+    characters of message (zarr's and OpenEXR's span several lines)."""
+    return f"{type(err).__name__}: {' '.join(str(err).split())[:n]}"

@@ -28,7 +28,7 @@ from typing import Annotated, Any, Iterator
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, StrictStr, ValidationError
 
-from srf.errors import StoreError
+from srf.errors import StoreError, short_repr
 from srf.settings import CODEC_PSNR_RANGE
 
 __all__ = ["WRITE_EMPTY", "check_codecs", "check_attrs", "check_codes_attrs", "check_impostor_attrs", "missing_chunks",
@@ -116,8 +116,7 @@ def _validated(model: type[BaseModel], attrs: Any, where: str, prefix: str = "")
     except ValidationError as e:
         err = e.errors()[0]
         key = ".".join(str(p) for p in err["loc"]) or "attributes"
-        got = repr(err.get("input"))
-        got = got if len(got) <= 40 else got[:37] + "..."
+        got = short_repr(err.get("input"))
         msg = err["msg"].removeprefix("Value error, ")
         raise StoreError(f"{where}: attribute {prefix}{key}: {msg} (got {got})") from None
     except RecursionError:

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from srf.errors import RigError
+from srf.errors import RigError, short_repr
 
 RIG_FORMAT = 1
 
@@ -711,14 +711,6 @@ def _is_number(x) -> bool:
         return False
     return abs(x) < 1e300 if isinstance(x, int) else math.isfinite(x)
 
-
-def short_repr(v, n: int = 40) -> str:
-    """repr of a value from a file, at most n characters (a deeply nested one cannot recurse)."""
-    try:
-        r = repr(v)
-    except (RecursionError, ValueError):  # ValueError: an int too long to print
-        r = f"<{type(v).__name__} nested too deeply>"
-    return r if len(r) <= n else r[:n - 3] + "..."
 
 
 def _image_sizes(size) -> np.ndarray:

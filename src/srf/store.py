@@ -38,7 +38,7 @@ import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
 from srf import __version__, integrity
-from srf.errors import InputError, StoreError
+from srf.errors import InputError, StoreError, summary
 from srf.rig import Rig
 
 SRF_FORMAT = 1
@@ -280,8 +280,7 @@ class SrfStore:
         except KeyError:
             raise StoreError(f"{self.path}: missing {what} '{name}'") from None
         except Exception as e:  # zarr raises many kinds for malformed metadata
-            raise StoreError(f"{self.path}: cannot read {what} '{name}' ({type(e).__name__}: "
-                             f"{' '.join(str(e).split())[:120]})") from None
+            raise StoreError(f"{self.path}: cannot read {what} '{name}' ({summary(e, 120)})") from None
         if not isinstance(m, kind):
             raise StoreError(f"{self.path}: '{name}' is not {'an' if what == 'array' else 'a'} {what}")
         return m
@@ -309,8 +308,7 @@ class SrfStore:
         except (StoreError, KeyboardInterrupt):
             raise
         except Exception as e:
-            msg = " ".join(str(e).split())[:160]
-            raise StoreError(f"{self.path}: cannot read '{name}' ({type(e).__name__}: {msg})") from None
+            raise StoreError(f"{self.path}: cannot read '{name}' ({summary(e)})") from None
 
     def has(self, name: str) -> bool:
         """True when the store holds ``name``; StoreError when its metadata cannot be read."""
@@ -320,8 +318,7 @@ class SrfStore:
         except KeyError:
             return False
         except Exception as e:  # zarr raises many kinds for malformed metadata
-            raise StoreError(f"{self.path}: cannot read '{name}' ({type(e).__name__}: "
-                             f"{' '.join(str(e).split())[:120]})") from None
+            raise StoreError(f"{self.path}: cannot read '{name}' ({summary(e, 120)})") from None
 
     def check_writable(self) -> None:
         """StoreError unless this process may write everywhere in the (local) store: every
@@ -354,16 +351,14 @@ class SrfStore:
             r = None if is_url(self.path) else shardio.ChunkReader.open(Path(self.path) / name, label=name)
             if r is not None:  # srf's own layout: direct reads, ~20x faster than zarr's
                 try:
-                    if name == "codes/wide":
-                        ranks = rank_blocks
                     n0 = r.shape[0] if r.shape else 1
                     for outer, arrays, _ in shardio.blocks(r):
                         s0 = outer[0] * r._outer[0] if r.shape else 0
                         for i, a in arrays:
                             if name == "codes/rank":
                                 rank_blocks[(outer, i)] = a
-                            self._check_values(name, a, s0,
-                                               rank=ranks.get((outer, i)) if name == "codes/wide" else None)
+                            self._check_values(name, a, s0, rank=rank_blocks.get((outer, i))
+                                               if name == "codes/wide" else None)
                         if progress is not None:
                             progress(name, s0, n0)
                 except StoreError as e:
@@ -379,8 +374,8 @@ class SrfStore:
                 try:
                     block = arr[s:s + step] if arr.ndim else arr[...]
                 except Exception as e:
-                    msg = " ".join(str(e).split())[:160]
-                    raise StoreError(f"{self.path}: corrupted chunk in '{name}' near index {s} ({msg})") from None
+                    raise StoreError(f"{self.path}: corrupted chunk in '{name}' near index {s} "
+                                     f"({summary(e).split(': ', 1)[-1]})") from None
                 self._check_values(name, np.asarray(block), s)
                 if progress is not None:
                     progress(name, s, n0)

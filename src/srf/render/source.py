@@ -365,7 +365,13 @@ class CodeChunkSource:
         wrong pixels without a word)."""
         if not len(ids):
             return
-        g = self.geometry
+        g, m = self.geometry, out["mask"]
+        # one reduction each on the whole batch (this is on every frame's path); per chunk only
+        # to name a bad one
+        if (out["rank"].max() <= g.k_eff and np.all(out["wide"] <= out["rank"])
+                and m.min() >= 0 and m.max() <= 1  # NaN fails both
+                and np.isfinite(out["scale"]).all() and np.isfinite(out["color"]).all()):
+            return
         n = len(ids)
         with np.errstate(invalid="ignore"):
             checks = (
@@ -373,7 +379,7 @@ class CodeChunkSource:
                  f"a rank beyond the store's largest rank {g.k_eff}"),
                 ("codes/wide", (out["wide"] <= out["rank"]).reshape(n, -1).all(axis=1),
                  "more 8-bit rows than the rank"),
-                ("masks", ((out["mask"] >= 0) & (out["mask"] <= 1)).reshape(n, -1).all(axis=1),
+                ("masks", ((m >= 0) & (m <= 1)).reshape(n, -1).all(axis=1),
                  "coverage that is not finite in [0, 1]"),
                 ("codes/scale", np.isfinite(out["scale"]).reshape(n, -1).all(axis=1), "scales that are not finite"),
                 ("codes/color", np.isfinite(out["color"]).reshape(n, -1).all(axis=1), "colors that are not finite"),
