@@ -160,6 +160,10 @@ def _render_spec() -> type[BaseModel]:
         fields[name] = (typ, Field(f.default, description=m["doc"]))
     fields["allow_degenerate"] = (bool, Field(False, description="warn and skip surfels where the "
                                               "warp's Jacobian is singular or flips orientation"))
+    from srf.render.options import VIZ
+
+    fields["viz"] = (Union[Literal[VIZ], None], Field(None, description="a visualization instead of "
+                                                     "shading (PNG frames then skip exposure and tone)"))
     return create_model("RenderSpec", __base__=_Model, __doc__="[render]: the renderer's options "
                         "(srf.render.RenderOptions).", **fields)
 
@@ -323,10 +327,16 @@ def load_scene(path) -> "Animation":
         raise InputError(f"{path}: not valid TOML: {e}") from None
     except RecursionError:
         raise InputError(f"{path}: not valid TOML: nests too deeply") from None
+    return Animation(validate_scene(doc, str(path), text), path, text)
+
+
+def validate_scene(doc: dict, where: str, text: str = "") -> SceneFile:
+    """A parsed scene document (a TOML file's, or the viewer's) as a validated SceneFile;
+    InputError ``WHERE[:LINE]: key: problem`` (the line found in ``text`` where given)."""
     try:
-        scene = SceneFile.model_validate(doc)
+        return SceneFile.model_validate(doc)
     except RecursionError:
-        raise InputError(f"{path}: nests too deeply") from None
+        raise InputError(f"{where}: nests too deeply") from None
     except ValidationError as e:
         err = e.errors()[0]
         loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and ("[" in p or p in (
@@ -335,12 +345,11 @@ def load_scene(path) -> "Animation":
         m = re.match(r"(?:the camera's )?(\w+) must", err["msg"].removeprefix("Value error, "))
         if m and err["type"] == "value_error":  # a model's range check names its field
             loc = loc + (m.group(1),)
-        line = line_of(text, loc)
-        where = f"{path}:{line}" if line else str(path)
+        line = line_of(text, loc) if text else None
+        at = f"{where}:{line}" if line else where
         msg = err["msg"].removeprefix("Value error, ")
         key = _fmt_loc(loc) or "scene"
-        raise InputError(f"{where}: {key}: {msg}") from None
-    return Animation(scene, path, text)
+        raise InputError(f"{at}: {key}: {msg}") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -352,7 +361,10 @@ class Animation:
     """A validated scene file with its keyframes compiled: camera, lights, environment and warp
     at any time t (seconds)."""
 
-    def __init__(self, scene: SceneFile, path: Path, text: str):
+    def __init__(self, scene: SceneFile, path: Path, text: str, env_maps: dict | None = None):
+        """``path``: the scene file (relative paths in it are relative to its folder; a
+        document without a file passes a path in the folder it is relative to); ``env_maps``:
+        a cache of loaded environment maps by name, shared across Animations (the viewer)."""
         from srf import warps
 
         self.scene = scene
@@ -371,6 +383,7 @@ class Animation:
             self._lights.append((l, _keys(pos), _keys(l.rgb), _keys(l.intensity)))
         self._env = None
         self._env_map = None
+        self._env_maps = env_maps if env_maps is not None else {}
         if scene.environment is not None:
             self._env = (_keys(scene.environment.rotate), _keys(scene.environment.scale))
         try:
@@ -387,7 +400,9 @@ class Animation:
         self.frames = scene.output.frame_range()
         if scene.environment is not None:
             self._load_env_map()  # a missing or malformed map is an error before any frame
-        self.digest = hashlib.sha256(scene.model_dump_json().encode()).hexdigest()[:16]
+        # (without viz when it is off: frames rendered before the key existed stay valid)
+        dump = scene.model_dump_json(exclude={"render": {"viz"}} if scene.render.viz is None else None)
+        self.digest = hashlib.sha256(dump.encode()).hexdigest()[:16]
 
     @property
     def size(self) -> tuple[int, int]:
@@ -426,10 +441,12 @@ class Animation:
         if self._env_map is None:
             m = self.scene.environment.map
             if m in ("studio", "sunset"):
-                self._env_map = EnvironmentMap.builtin(m)
+                key = m
             else:
-                p = Path(m) if os.path.isabs(m) else self.path.parent / m
-                self._env_map = EnvironmentMap.from_exr(p)
+                key = str(Path(m) if os.path.isabs(m) else self.path.parent / m)
+            if key not in self._env_maps:
+                self._env_maps[key] = EnvironmentMap.builtin(m) if key == m else EnvironmentMap.from_exr(key)
+            self._env_map = self._env_maps[key]
 
     def environment(self, t: float):
         from srf.render.envmap import EnvironmentMap
@@ -449,7 +466,7 @@ class Animation:
         from srf.render.options import SCENE_KEYS
 
         r = self.scene.render
-        return RenderOptions(**{k: getattr(r, k) for k in SCENE_KEYS}, naive_stats=False)
+        return RenderOptions(**{k: getattr(r, k) for k in SCENE_KEYS}, viz=r.viz, naive_stats=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -478,18 +495,34 @@ def frame_paths(out_dir: Path, frame: int, formats) -> dict[str, Path]:
 
 def render_frame(anim: Animation, frame: int):
     """The frame's image: (Frame, time s) rendered at t = frame / fps."""
-    r = _renderer(anim)
     t = anim.time_of(frame)
-    deformed = None
-    if anim.warp is not None:
-        deformed = r.deform(anim.warp, t, allow_degenerate=anim.scene.render.allow_degenerate)
-    return r.render(anim.camera(t), anim.lights(t), env=anim.environment(t), deformed=deformed), t
+    return render_at(_renderer(anim), anim, t), t
 
 
-def _ldr(anim: Animation, rgb, alpha, exposure_ev: float) -> np.ndarray:
+def render_at(renderer, anim: Animation, t: float, size: tuple[int, int] | None = None, deformed=None,
+              **render_kw):
+    """The scene at time ``t`` (seconds) rendered by ``renderer`` (a Renderer of the scene's
+    store and options): a Frame of ``size`` (W, H; default the scene's, the camera's
+    intrinsics scaled with it). ``deformed``: the warp's deformation at t where the caller
+    keeps it (the viewer), else computed here; ``render_kw`` go to ``Renderer.render`` (the
+    viewer's previews)."""
+    from srf.rig import _scaled
+
+    if deformed is None and anim.warp is not None:
+        deformed = renderer.deform(anim.warp, t, allow_degenerate=anim.scene.render.allow_degenerate)
+    cam = _scaled(anim.camera(t), size)
+    return renderer.render(cam, anim.lights(t), env=anim.environment(t), deformed=deformed, **render_kw)
+
+
+def ldr_frame(anim: Animation, rgb, alpha, exposure_ev: float) -> np.ndarray:
+    """A frame's PNG pixels: tone-mapped (a visualization's colours as they are) over the
+    background colour."""
     from srf.viz import tonemap
 
-    ldr = tonemap(rgb, exposure_ev, anim.scene.output.tone)
+    if anim.scene.render.viz is not None:
+        ldr = np.clip(rgb, 0.0, 1.0)  # visualizations are colours in [0, 1]
+    else:
+        ldr = tonemap(rgb, exposure_ev, anim.scene.output.tone)
     bg = np.asarray(anim.scene.output.background, np.float32)
     return ldr * alpha[..., None] + bg * (1.0 - alpha[..., None])
 
@@ -504,7 +537,7 @@ def write_frame(anim: Animation, out_dir: Path, frame: int, exposure_ev: float) 
     if "exr" in paths:
         write_exr(paths["exr"], f.rgb, f.alpha, f.depth)
     if "png" in paths:
-        write_png(paths["png"], _ldr(anim, f.rgb, f.alpha, exposure_ev))
+        write_png(paths["png"], ldr_frame(anim, f.rgb, f.alpha, exposure_ev))
     return float(f.stats.get("ms_total", 0.0))
 
 
@@ -596,9 +629,14 @@ def _exposure(anim: Animation, out_dir: Path) -> float:
             pass
     mid = anim.frames[len(anim.frames) // 2]
     f, _ = render_frame(anim, mid)
-    # photographic: the object's median luminance to middle grey (a percentile near the top
-    # would be set by the metals' highlights and leave everything else dark)
-    lum = f.rgb[f.alpha > 0.5] @ np.array([0.2126, 0.7152, 0.0722])
+    return median_exposure(f)
+
+
+def median_exposure(frame) -> float:
+    """The exposure (stops) that takes a Frame's median object luminance to 0.18, middle grey
+    (photographic: a percentile near the top would be set by the metals' highlights and leave
+    everything else dark); 0 for an empty frame."""
+    lum = frame.rgb[frame.alpha > 0.5] @ np.array([0.2126, 0.7152, 0.0722])
     med = float(np.median(lum)) if lum.size else 0.0
     return float(np.log2(0.18 / med)) if med > 0 else 0.0
 
@@ -716,5 +754,5 @@ def write_contact_sheet(anim: Animation, out_dir: Path, count: int = 8, cols: in
     return path
 
 
-__all__ = ["SceneFile", "Animation", "AnimateResult", "load_scene", "animate", "render_frame",
+__all__ = ["SceneFile", "Animation", "AnimateResult", "load_scene", "validate_scene", "ldr_frame", "render_at", "median_exposure", "animate", "render_frame",
            "write_frame", "encode_video", "write_contact_sheet", "line_of", "SrfError"]

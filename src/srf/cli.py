@@ -370,8 +370,10 @@ def _parse_size(size: Optional[str]) -> Optional[tuple[int, int]]:
 @app.command()
 @user_errors
 def render(
-    store: str = typer.Argument(..., help="Built SRF store."),
+    ctx: typer.Context,
+    store: Optional[str] = typer.Argument(None, help="Built SRF store (not with --scene: the scene file names it)."),
     output: Path = typer.Option(..., "-o", "--output", help="Image to write: .exr (linear HDR + alpha + depth) or .png."),
+    scene: Optional[Path] = typer.Option(None, "--scene", help="Render a scene file (docs/scene-files.md; what `srf view` exports) at --time: its store, size, camera, lights, environment, warps and render settings."),
     camera: Optional[str] = typer.Option(None, "--camera", help="orbit:az=..,el=..,dist=..,fov=..  |  view:N  |  camera.json"),
     light: list[str] = typer.Option([], "--light", help="point:pos=x,y,z:rgb=r,g,b[:atten=c,l,q]  |  dir:dir=x,y,z:rgb=r,g,b (repeatable)"),
     env: Optional[str] = typer.Option(None, "--env", help="Lat-long HDR environment map (EXR), or a builtin: studio, sunset."),
@@ -410,10 +412,21 @@ def render(
     suffix = output.suffix.lower()
     if suffix not in (".exr", ".png"):
         raise InputError(f"output must end in .exr or .png, got {output.name!r}")
-    _output(output)
-    wh = _parse_size(size)
     if not math.isfinite(time_) or abs(time_) > 1e9:
         raise InputError(f"bad --time {time_!r}: must be a finite number of seconds")
+    if scene is not None:
+        # (by name: typer may carry its own copy of click's ParameterSource)
+        given = [p.opts[0] for p in ctx.command.params if p.name not in ("output", "scene", "time_", "stats")
+                 and getattr(ctx.get_parameter_source(p.name), "name", "DEFAULT") != "DEFAULT"]
+        if given:
+            raise InputError(f"{given[0] if given[0].startswith('-') else 'STORE'} conflicts with --scene "
+                             "(the scene file sets the store, camera, lights, size and render settings)")
+        _output(output)
+        return _render_scene(scene, output, time_, stats)
+    if store is None:
+        raise InputError("give a STORE to render, or --scene FILE")
+    _output(output)
+    wh = _parse_size(size)
     lights = [parse_light(s) for s in light]
     envmap = None
     if env is not None:
@@ -450,12 +463,45 @@ def render(
             ev = exposure
         write_png(output, tonemap(frame.rgb, ev, "filmic" if filmic else "clip"), frame.alpha)
     if stats:
-        t = Table(title="frame statistics", show_header=False, box=None)
-        for k, v in frame.stats.items():
-            t.add_row(k, f"{v:.2f}" if isinstance(v, float) else str(v))
-        out.print(t)
+        _print_stats(frame.stats)
     out.print(f"wrote {output} ({cam.width}x{cam.height}, {frame.stats.get('ms_total', 0):.0f} ms)",
               highlight=False)
+
+
+def _render_scene(scene: Path, output: Path, t: float, stats: bool) -> None:
+    """`srf render --scene`: the scene file's frame at time t, written as `srf animate` writes
+    its frames (EXR linear; PNG with the file's exposure and tone; "auto" exposure as animate
+    decides it, from the frame itself here)."""
+    from srf import animate as am
+    from srf import budget
+    from srf.files import write_exr, write_png
+
+    anim = am.load_scene(scene)
+    budget.check_memory(f"rendering a {anim.size[0]}x{anim.size[1]} frame", budget.render_bytes(*anim.size))
+    r = am._renderer(anim)
+    deformed = None
+    if anim.warp is not None:
+        deformed = r.deform(anim.warp, t, allow_degenerate=anim.scene.render.allow_degenerate,
+                            warn=lambda m: err.print(f"[yellow]warning:[/] {m}", highlight=False))
+    frame = am.render_at(r, anim, t, deformed=deformed)
+    if output.suffix.lower() == ".exr":
+        write_exr(output, frame.rgb, frame.alpha, frame.depth)
+    else:
+        ev = anim.scene.output.exposure
+        if ev == "auto":
+            ev = am.median_exposure(frame)
+        write_png(output, am.ldr_frame(anim, frame.rgb, frame.alpha, float(ev)))
+    if stats:
+        _print_stats(frame.stats)
+    W, H = anim.size
+    out.print(f"wrote {output} ({W}x{H}, t={t:g} s, {frame.stats.get('ms_total', 0):.0f} ms)", highlight=False)
+
+
+def _print_stats(stats: dict) -> None:
+    t = Table(title="frame statistics", show_header=False, box=None)
+    for k, v in stats.items():
+        t.add_row(k, f"{v:.2f}" if isinstance(v, float) else str(v))
+    out.print(t)
 
 
 def _warp_stack(specs: list[str], path: Optional[Path]):
@@ -579,6 +625,7 @@ def bench(
     cache_mb: float = typer.Option(RENDER.cache_mb, "--cache-mb", help="Chunk cache budget of the cold runs (MB)."),
     views: Optional[int] = typer.Option(None, "--views", help="Blend over this many acquisition views (spread over the rig; the scaling table)."),
     cold: bool = typer.Option(True, "--cold/--no-cold", help="Also measure cold frames and the orbit's cache traffic at --cache-mb."),
+    viewer: bool = typer.Option(False, "--viewer", help="Measure `srf view` in headless Chromium instead: time to the first frame (Numba compile apart), latency from a changed field to the new image, frames per second while dragging (needs chromium and playwright)."),
 ):
     """Measure frame time per stage, compile time, memory and cache traffic (sorted vs naive)."""
     import json as _json
@@ -592,6 +639,22 @@ def bench(
     if not cache_mb > 0:
         raise InputError("--cache-mb must be positive")
     _output(json_out)
+    if viewer:
+        from srf.viewer.bench import format_viewer_report, run_viewer_bench
+
+        wh = _parse_size(size)
+        if wh[0] != wh[1]:
+            raise InputError("--viewer measures square frames: give --size NxN")
+        with _LazyProgress() as prog:
+            path = store if store is not None else str(ensure_store("doll", preset, progress=prog.update))
+        SrfStore.open(path, require=("acquire", "codes", "impostor"))
+        res = run_viewer_bench(path, size=wh[0], cold=cold)
+        if json_out is not None:
+            from srf.files import write_text
+
+            write_text(json_out, _json.dumps(res, indent=2) + "\n")
+        out.print(format_viewer_report(res), highlight=False)
+        return
     with _LazyProgress() as prog:
         made = store is None and not (cache_dir() / store_name("doll", preset)).exists()
         path = store if store is not None else str(ensure_store("doll", preset, progress=prog.update))
@@ -610,6 +673,60 @@ def bench(
 
         write_text(json_out, _json.dumps(res, indent=2) + "\n")
     out.print(format_report(res), highlight=False)
+
+
+@app.command()
+@user_errors
+def view(
+    store: str = typer.Argument(..., help="Built SRF store to look at."),
+    scene: Optional[Path] = typer.Argument(None, help="Scene file to start from (docs/scene-files.md): its camera, lights, environment, warps, keys and settings."),
+    host: str = typer.Option("127.0.0.1", "--host", help="Address to listen on (127.0.0.1: this machine only; anything else exposes the viewer and warns)."),
+    port: int = typer.Option(8080, "--port", help="Port to listen on."),
+    env: list[Path] = typer.Option([], "--env", help="An EXR environment map the page may choose besides the builtins (repeatable; the page reads no other file)."),
+    resolution: int = typer.Option(512, "--resolution", help="Full frames: pixels on the longer side (the canvas's aspect ratio sets the other)."),
+    preview: float = typer.Option(0.4, "--preview", help="Preview frames while dragging, as a fraction of the full frame's sides."),
+):
+    """Look at, light, deform and stage a store interactively in the browser."""
+    import time as _time
+
+    from srf.errors import InputError
+    from srf.render import Renderer
+    from srf.render.envmap import EnvironmentMap
+    from srf.store import SrfStore
+    from srf.viewer import Session, doc_from_scene_file, serve
+    from srf.viewer.app import check_port
+
+    if not 64 <= resolution <= 4096:
+        raise InputError(f"bad --resolution {resolution}: pixels on the longer side, 64 to 4096")
+    if not 0.05 <= preview <= 1.0:
+        raise InputError(f"bad --preview {preview}: a fraction of the frame's sides, 0.05 to 1")
+    t0 = _time.perf_counter()
+    s = SrfStore.open(store, require=("acquire", "codes", "impostor"))
+    doc, base = doc_from_scene_file(scene) if scene is not None else (None, None)
+    if doc is not None and doc.get("store") and os.path.abspath(str(base / doc["store"])) != os.path.abspath(store) \
+            and doc["store"] != store:
+        err.print(f"[yellow]note:[/] viewing {store}, not the scene's store {doc['store']}", highlight=False)
+    env_files: dict[str, str] = {}
+    for p in env:
+        EnvironmentMap.from_exr(p)  # a missing or malformed map is refused before the server starts
+        name = p.name if p.name not in env_files and p.name not in ("studio", "sunset", "none") else str(p)
+        env_files[name] = str(p.resolve())
+    store_path = store if "://" in store else os.path.abspath(store)
+    session = Session(store_path, doc, env_files, resolution=resolution, base_dir=base)
+    check_port(host, port)
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        err.print(f"[yellow]warning:[/] listening on {host}: anyone who reaches this address can use the viewer "
+                  "and read the store", highlight=False)
+    renderer = Renderer(s, session.anim.render_options())
+    viewer = serve(session, renderer, host=host, port=port, preview_scale=preview)
+    shown = "localhost" if host in ("127.0.0.1", "::1") else host
+    out.print(f"srf view: http://{shown}:{port}  ({s.rig.n_views} views x {s.rig.n_lights} lights; "
+              f"opened in {_time.perf_counter() - t0:.1f} s; Ctrl-C stops)", highlight=False)
+    try:
+        while True:
+            _time.sleep(3600)
+    finally:
+        viewer.stop()
 
 
 @app.command("rig")

@@ -66,7 +66,10 @@ def test_docs_scene_file_table_matches_the_defaults():
     text = (ROOT / "docs" / "scene-files.md").read_text()
     table = text[text.index("## `[render]`"):text.index("## `[camera]`")]
     rows = dict(re.findall(r"^\| `(\w+)` \| `([^`]+)` \|", table, re.M))
+    unset = set(re.findall(r"^\| `(\w+)` \| - \|", table, re.M))  # no default (None)
     want = RenderSpec().model_dump()
+    assert unset == {k for k, v in want.items() if v is None}
+    want = {k: v for k, v in want.items() if v is not None}
     assert set(rows) == set(want)
     for key, value in rows.items():
         assert tomllib.loads(f"x = {value}")["x"] == want[key], key

@@ -61,25 +61,39 @@ class Renderer:
 
     def __init__(self, store: SrfStore, options: RenderOptions | None = None):
         self.store = store
-        self.options = options if options is not None else RenderOptions()
-        if not isinstance(self.options, RenderOptions):
-            raise InputError(f"options must be RenderOptions, got {type(self.options).__name__}")
         self.rig = store.rig
         self.surfels = store.surfels()
         self.source = CodeChunkSource(store)
-        cache_mb = self.options.cache_mb
-        # an infinite budget: a cache that grows to what the frames touch
-        self.cache = ChunkCache(self.source.geometry,
-                                int(cache_mb * 2**20) if np.isfinite(cache_mb) else None)
-        sampling = self.options.sampling
-        if sampling == "auto":
-            px = float(AcquireSettings.from_attrs(store.settings).surfel_spacing_px)
-            sampling = "nearest" if px <= 0.5 else "bilinear"
-        self.sampling = sampling
+        self.options = None
+        self.cache = None
         self._fit = None  # the fitted-brdf baseline's parameters, loaded on first use
         self._keep_all = None  # (N,) all-True keep mask of the cull, made on first use
         self._light_cand = ulr.LightCandidates()  # kept across frames
         self._dense_buf = None  # the buffer of the dense light weights (_dense_out)
+        self.reconfigure(options if options is not None else RenderOptions())
+
+    def reconfigure(self, options: RenderOptions) -> None:
+        """Render the next frames with ``options``, keeping the surfels and, unless the budget
+        changes, the warm chunk cache (the viewer switches look-ups and visualizations this
+        way). InputError for options that are not RenderOptions or do not suit the store."""
+        if not isinstance(options, RenderOptions):
+            raise InputError(f"options must be RenderOptions, got {type(options).__name__}")
+        if options.lights is not None and options.lookup == "fitted-brdf":
+            raise InputError("lookup 'fitted-brdf' uses every acquisition light (its fit); "
+                             "it does not take a subset of the lights")
+        old, self.options = self.options, options
+        if old is not None and (old.views, old.lights) != (options.views, options.lights):
+            self._light_cand = ulr.LightCandidates()  # candidates of another light set
+        if old is None or old.cache_mb != options.cache_mb:
+            cache_mb = options.cache_mb
+            # an infinite budget: a cache that grows to what the frames touch
+            self.cache = ChunkCache(self.source.geometry,
+                                    int(cache_mb * 2**20) if np.isfinite(cache_mb) else None)
+        sampling = options.sampling
+        if sampling == "auto":
+            px = float(AcquireSettings.from_attrs(self.store.settings).surfel_spacing_px)
+            sampling = "nearest" if px <= 0.5 else "bilinear"
+        self.sampling = sampling
         # the cameras ULR chooses from: all views, or a subset (its own rig and visibility bits)
         self.ulr_rig, self.ulr_vis, self.view_map = self.rig, self.surfels.vis, None
         if self.options.views is not None:
@@ -89,9 +103,6 @@ class Renderer:
         # store's indices before the look-ups
         self.light_rig, self.light_map = self.rig, None
         if self.options.lights is not None:
-            if self.options.lookup == "fitted-brdf":
-                raise InputError("lookup 'fitted-brdf' uses every acquisition light (its fit); "
-                                 "it does not take a subset of the lights")
             self.light_rig, self.light_map = ulr.restrict_lights(self.rig, self.options.lights)
 
     def check_camera(self, camera: Camera, deformed=None) -> None:
@@ -157,20 +168,37 @@ class Renderer:
         return buf[:size].reshape(n, Lr, 3)
 
     # ------------------------------------------------------------------ deformation
-    def deform(self, warp, t: float = 0.0, allow_degenerate: bool = False, warn=None):
+    def deform(self, warp, t: float = 0.0, allow_degenerate: bool = False, warn=None, subset=None):
         """The store's surfels deformed by ``warp`` at time ``t`` (srf.warps): positions and
         tangent axes by the warp and its Jacobian (design §8). A Jacobian singular or flipping
         orientation at some surfels is an InputError naming the warp and the fraction affected;
         with ``allow_degenerate`` a warning, and those surfels are not rendered.
+        ``subset`` (n,) i8: deform only these surfels (a preview, with ``render(...,
+        splat_scale=)``); the others keep their rest pose and are not rendered.
         Returns a :class:`srf.warps.Deformed` to pass as ``render(..., deformed=)``."""
         from srf import warps
 
         if not isinstance(t, (int, float, np.floating, np.integer)) or not np.isfinite(t):
             raise InputError(f"deform: time t must be a finite number, got {t!r}")
         sf = self.surfels
-        d = warps.deform_surfels(warp, sf.p0, sf.u0, sf.v0, float(t))
-        d.keep = warps.check_degenerate(d, warps.describe(warp), allow=allow_degenerate, warn=warn)
-        return d
+        if subset is None:
+            d = warps.deform_surfels(warp, sf.p0, sf.u0, sf.v0, float(t))
+            d.keep = warps.check_degenerate(d, warps.describe(warp), allow=allow_degenerate, warn=warn)
+            return d
+        idx = np.asarray(subset, np.int64)
+        ds = warps.deform_surfels(warp, sf.p0[idx], sf.u0[idx], sf.v0[idx], float(t))
+        ks = warps.check_degenerate(ds, warps.describe(warp), allow=allow_degenerate, warn=warn)
+        N = len(sf.p0)
+        p, u, v = (np.array(x, np.float32) for x in (sf.p0, sf.u0, sf.v0))
+        p[idx], u[idx], v[idx] = ds.p, ds.u, ds.v
+        J = np.empty((N, 3, 3))
+        J[:] = np.eye(3)
+        J[idx] = ds.J
+        det = np.ones(N)
+        det[idx] = ds.det
+        keep = np.zeros(N, bool)
+        keep[idx] = True if ks is None else ks
+        return warps.Deformed(p=p, u=u, v=v, J=J, det=det, keep=keep)
 
     def _geometry(self, deformed):
         """(p, u, v, J, keep) of the surfels to render: rest surfels or the deformed ones."""
@@ -240,12 +268,14 @@ class Renderer:
 
     # ------------------------------------------------------------------ frame
     def render(self, camera: Camera, lights: list[Light] = (), env: EnvironmentMap | None = None,
-               deformed=None) -> Frame:
+               deformed=None, keep: np.ndarray | None = None, splat_scale: float = 1.0) -> Frame:
         """Render ``camera``'s view under ``lights`` (point/directional) and ``env``.
 
         deformed: None renders the undeformed object; else the deformed surfels, a
         :class:`srf.warps.Deformed` (from :meth:`deform`; carries the Jacobians and the surfels
         to keep) or a tuple (p, u, v[, J]) of (N, 3) object-space positions and tangent axes.
+        keep (N,) bool: render only these surfels (with the deformation's own); splat_scale:
+        grow every splat by this factor (a preview drawing every k-th surfel uses sqrt(k)).
         """
         opt = self.options
         # the cache grows to its budget at most, and to the store's decoded codes at most
@@ -259,10 +289,15 @@ class Renderer:
         stats: dict = {"lookup": opt.lookup if deformed is not None else "identity"}
         t_all = time.perf_counter()
         t0 = time.perf_counter()
-        p, u, v, J, keep = self._geometry(deformed)
-        a = self._active(camera, p, u, v, keep)
+        p, u, v, J, kept = self._geometry(deformed)
+        if kept is not None and keep is None:
+            stats["surfels_dropped"] = int(np.count_nonzero(~kept))
         if keep is not None:
-            stats["surfels_dropped"] = int(np.count_nonzero(~keep))
+            keep = np.asarray(keep, bool)
+            if keep.shape != (len(p),):
+                raise InputError(f"keep must have shape ({len(p)},), got {keep.shape}")
+            kept = keep if kept is None else kept & keep
+        a = self._active(camera, p, u, v, kept)
         pa, ua, va = _kf.gather_rows(p, u, v, a)
         stats["surfels"] = len(p)
         stats["surfels_active"] = len(a)
@@ -286,6 +321,8 @@ class Renderer:
         # radiance cannot
         np.maximum(radiance, 0.0, out=radiance)
         t0 = time.perf_counter()
+        if splat_scale != 1.0:
+            ua, va = ua * np.float32(splat_scale), va * np.float32(splat_scale)
         img = splat.splat(camera, pa, ua, va, radiance, lowpass_px=opt.lowpass_px)
         stats["ms_splat"] = 1e3 * (time.perf_counter() - t0)
         stats["ms_total"] = 1e3 * (time.perf_counter() - t_all)
