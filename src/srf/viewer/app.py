@@ -337,7 +337,8 @@ class Viewer:
     def _build_gui(self) -> None:
         g = self.server.gui
         s = self.session
-        self.status_md = g.add_markdown("**waiting for the first frame**")
+        self.status_md = g.add_markdown("**rendering the first frame** (the first one after installing srf "
+                                        "compiles its kernels: about a minute; they are cached)")
         self.error_md = g.add_markdown("", visible=False)
         self.note_md = g.add_markdown("", visible=False)
         tabs = g.add_tab_group()
