@@ -500,7 +500,7 @@ def test_decode_and_exec_twins(store, source):
     a = kern.reduce_ops(fstart, num, den, osurf, 30, 1e-3)
     b = kern.reduce_ops_ref(fstart, num, den, osurf, 30, 1e-3)
     np.testing.assert_allclose(a[0], b[0], rtol=1e-10, atol=1e-12)
-    assert a[1] == b[1]
+    assert a[1] == b[1] and np.array_equal(a[2], b[2]) and a[1] == np.count_nonzero(~a[2])
 
 
 def test_dense_merged_ops_matches_its_twin_and_the_merge_of_raw_ops():
@@ -555,3 +555,46 @@ def test_scatter_light_weights_matches_its_twin():
     K.scatter_light_weights(d, np.array([[1, 1]], np.int32), np.array([[0.25, 0.5]], np.float32),
                             np.ones((1, 3), np.float32))
     assert np.allclose(d[0, 1], 0.75) and d[0, [0, 2]].sum() == 0
+
+
+def test_renormalize_empty_divides_by_the_sampled_share():
+    """Operations whose samples fell outside every mask drop out of their surfel's blend: the
+    surfel is divided by the weight share that did sample (ULR's invalid samples), and a surfel
+    with no sampled operation is listed as unsampled."""
+    # ops: surfel 0 has a sampled op (weight 0.75) and an empty one (0.25); surfel 1 only an
+    # empty one; surfel 2 one sampled op; surfel 3 none
+    op_surfel = np.array([0, 0, 1, 2], np.int32)
+    ok = np.array([True, False, False, True])
+    ent_start = np.array([0, 2, 3, 4, 5], np.int64)
+    ent_w = np.array([[0.5, 0.5, 0.5], [0.25, 0.25, 0.5], [0.25, 0.25, 0.0], [1.0, 1.0, 1.0],
+                      [0.3, 0.3, 0.3]], np.float32)
+    rad = np.array([[0.3, 0.6, 0.9], [0.0, 0.0, 0.0], [0.2, 0.2, 0.2], [0.0, 0.0, 0.0]])
+    before = rad.copy()
+    unsampled = ex.renormalize_empty(rad, ok, op_surfel, ent_start, ent_w)
+    assert unsampled.tolist() == [1]
+    # surfel 0: sampled mass (0.75, 0.75, 1.0) of (1.0, 1.0, 1.0) per channel
+    np.testing.assert_allclose(rad[0], before[0] / np.array([0.75, 0.75, 1.0]))
+    np.testing.assert_array_equal(rad[1:], before[1:])
+
+
+def test_execute_renormalizes_ops_outside_the_image(store, source):
+    """Through execute: a surfel's operation that samples nothing (here: outside the image)
+    leaves the others' blend undarkened; without renormalize it darkens the surfel."""
+    rng = np.random.default_rng(5)
+    ops = random_ops(store, rng, 600, n_surfels=50, spread=0.0)  # pixel centres: every op samples
+    lost = np.flatnonzero(ops.surfel < 10)[::2]  # half of the ops of surfels 0-9 sample nothing
+    ops.x[lost] = -50.0
+    plain, st0 = ex.execute(ops, source, 50)
+    fixed, st1 = ex.execute(ops, source, 50, renormalize=True)
+    assert st1.empty_ops >= len(lost)
+    np.testing.assert_array_equal(fixed[10:], plain[10:])  # untouched where nothing was lost
+    hit = np.unique(ops.surfel[lost])
+    kept = np.setdiff1d(hit, st1.unsampled)
+    assert len(kept) and np.all(fixed[kept].sum(axis=1) > plain[kept].sum(axis=1))
+    # each is its sampled operations' blend: their weights renormalized to the whole
+    for sf in kept:
+        mine = ops.surfel == sf
+        w_all = ops.rgb[mine].astype(np.float64).sum(axis=0)
+        ok = mine & ~np.isin(np.arange(len(ops)), lost)
+        w_ok = ops.rgb[ok].astype(np.float64).sum(axis=0)
+        np.testing.assert_allclose(fixed[sf], plain[sf] * w_all / w_ok, rtol=1e-4)

@@ -736,9 +736,11 @@ def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk
 def reduce_ops(frag_start, num, den, op_surfel, n_surfels, min_den):
     """Per op: value = sum num / sum den over its fragments frag_start[m] <= f < frag_start[m+1],
     added to radiance[op_surfel[m]] when sum den > min_den (sequential: race-free, float64).
-    Returns radiance (n_surfels, 3) f8 and the number of ops that contributed nothing."""
+    Returns radiance (n_surfels, 3) f8, the number of ops that contributed nothing and which
+    did (G,) bool."""
     G = op_surfel.shape[0]
     out = np.zeros((n_surfels, 3), np.float64)
+    ok = np.zeros(G, np.bool_)
     empty = 0
     for m in range(G):
         d = 0.0
@@ -755,9 +757,10 @@ def reduce_ops(frag_start, num, den, op_surfel, n_surfels, min_den):
             out[sf, 0] += n0 / d
             out[sf, 1] += n1 / d
             out[sf, 2] += n2 / d
+            ok[m] = True
         else:
             empty += 1
-    return out, empty
+    return out, empty, ok
 
 
 def reduce_ops_ref(frag_start, num, den, op_surfel, n_surfels, min_den):
@@ -769,4 +772,4 @@ def reduce_ops_ref(frag_start, num, den, op_surfel, n_surfels, min_den):
     ok = d > min_den
     out = np.zeros((n_surfels, 3))
     np.add.at(out, op_surfel[ok], n[ok] / d[ok][:, None])
-    return out, int(G - ok.sum())
+    return out, int(G - ok.sum()), ok

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numba
 import numpy as np
@@ -77,6 +77,9 @@ class ExecStats:
     chunk_reads: int = 0
     bytes_read: int = 0
     cache_hits: int = 0
+    #: surfels whose every operation was empty (no captured pixel under any of their cameras'
+    #: samples: they project outside the masks), when ``renormalize``; indices (k,) i8
+    unsampled: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
     naive_chunk_reads: int = -1
     naive_bytes_read: int = -1
     naive_cache_hits: int = -1
@@ -151,10 +154,40 @@ def _runs(seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(seq[starts[:-1]]), starts
 
 
+def renormalize_empty(rad, ok, op_surfel, ent_start, ent_w) -> np.ndarray:
+    """Divide each surfel's radiance ``rad`` (n, 3) f8, in place, by the share of its weight
+    carried by operations that sampled something (``ok`` (G,) bool, from the reduction): an
+    operation's weight is the sum of its entries' RGB weights ``ent_w`` (its camera's ULR weight
+    times the light weights), so with one light set for all cameras the share is exactly the
+    sampled cameras' weight. Only surfels with an empty operation are touched. Returns the
+    surfels (k,) i8 whose operations were all empty (their radiance stays 0)."""
+    hit = np.unique(op_surfel[np.flatnonzero(~ok)])
+    if not len(hit):
+        return np.zeros(0, np.int64)
+    flag = np.zeros(len(rad), bool)
+    flag[hit] = True
+    sel = np.flatnonzero(flag[op_surfel])  # every operation of those surfels
+    # their weights: the sums of their entries (a few per op; not a pass over all entries)
+    n_ent = ent_start[sel + 1] - ent_start[sel]
+    ent = np.repeat(ent_start[sel] - np.cumsum(n_ent) + n_ent, n_ent) + np.arange(int(n_ent.sum()))
+    mass = np.zeros((len(sel), 3))
+    np.add.at(mass, np.repeat(np.arange(len(sel)), n_ent), ent_w[ent].astype(np.float64))
+    where = np.searchsorted(hit, op_surfel[sel])
+    w_all = np.zeros((len(hit), 3))
+    w_ok = np.zeros((len(hit), 3))
+    np.add.at(w_all, where, mass)
+    np.add.at(w_ok, where, mass * ok[sel][:, None])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(w_ok > 0, w_all / w_ok, 1.0)
+    rad[hit] *= scale
+    return hit[(w_all.sum(axis=1) > 0) & (w_ok.sum(axis=1) == 0)].astype(np.int64)
+
+
 def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
             cache_bytes: int | None = DEFAULT_CACHE_BYTES, order: str = "sorted", *,
             merge: bool = True, cache: ChunkCache | None = None, simulate_naive: bool = True,
-            min_coverage: float = MIN_COVERAGE, impl: str = "numba") -> tuple[np.ndarray, ExecStats]:
+            min_coverage: float = MIN_COVERAGE, impl: str = "numba",
+            renormalize: bool = False) -> tuple[np.ndarray, ExecStats]:
     """Execute shading operations; returns per-surfel radiance (n_surfels, 3) f32 and stats.
 
     ops: the frame's operations, ShadingOps or already merged :class:`MergedOps` (indices
@@ -166,7 +199,11 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     across frames) instead of a fresh one of ``cache_bytes`` (None: unlimited). simulate_naive:
     also simulate the naive order's cache traffic for the statistics (about 50 ms per million
     operations). min_coverage: see the module docstring. impl="ref" runs the reference twins of
-    the kernels (tests).
+    the kernels (tests). renormalize: a surfel whose operations are partly empty (a camera
+    sample that falls outside that camera's mask) is divided by the share of its weight that
+    did sample (:func:`renormalize_empty`; ULR's treatment of invalid samples), and a surfel
+    whose operations are all empty is listed in ``stats.unsampled`` (the renderer does not
+    splat it: black otherwise).
     """
     t_start = time.perf_counter()
     if not isinstance(ops, (ShadingOps, MergedOps)):
@@ -279,7 +316,9 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
 
     # 5. divide and accumulate into surfels
     t0 = time.perf_counter()
-    rad, st.empty_ops = kern.reduce_ops(frag_start, num, den, op_surfel, int(n_surfels), float(min_coverage))
+    rad, st.empty_ops, op_ok = kern.reduce_ops(frag_start, num, den, op_surfel, int(n_surfels), float(min_coverage))
+    if renormalize and st.empty_ops:
+        st.unsampled = renormalize_empty(rad, op_ok, op_surfel, ent_start, ent_w)
     t1 = time.perf_counter()
     st.seconds_reduce = t1 - t0
     st.source_calls = getattr(getattr(source, "stats", None), "calls", 0) - calls0

@@ -70,6 +70,7 @@ class Renderer:
         self._keep_all = None  # (N,) all-True keep mask of the cull, made on first use
         self._light_cand = ulr.LightCandidates()  # kept across frames
         self._dense_buf = None  # the buffer of the dense light weights (_dense_out)
+        self._unsampled = None  # the frame's surfels with no captured sample (render)
         self.reconfigure(options if options is not None else RenderOptions())
 
     def reconfigure(self, options: RenderOptions) -> None:
@@ -307,6 +308,7 @@ class Renderer:
         L, v_obj, v_acq = self._lookup_view(camera, a, pa, ua, va, J, deformed is not None)
         stats["ms_lookup"] = 1e3 * (time.perf_counter() - t0)
 
+        self._unsampled = None  # set by the reflectance field's execution
         if opt.viz == "anisotropy":
             radiance = viz.anisotropy_colors(ua, va)
         elif opt.lookup == "fitted-brdf" and opt.viz is None:
@@ -321,6 +323,12 @@ class Renderer:
         # radiance cannot
         np.maximum(radiance, 0.0, out=radiance)
         t0 = time.perf_counter()
+        if self._unsampled is not None and len(self._unsampled):
+            # no captured pixel under any of their samples (outside every chosen camera's
+            # mask): not drawn, so that their neighbours cover them (they would be black)
+            drawn = np.ones(len(pa), bool)
+            drawn[self._unsampled] = False
+            pa, ua, va, radiance = pa[drawn], ua[drawn], va[drawn], radiance[drawn]
         if splat_scale != 1.0:
             ua, va = ua * np.float32(splat_scale), va * np.float32(splat_scale)
         img = splat.splat(camera, pa, ua, va, radiance, lowpass_px=opt.lowpass_px)
@@ -387,7 +395,9 @@ class Renderer:
 
         t0 = time.perf_counter()
         radiance, es = execute(frame_ops, self.source, len(a), order=opt.order, cache=self.cache,
-                                       simulate_naive=opt.naive_stats)
+                               simulate_naive=opt.naive_stats, renormalize=True)
+        stats["surfels_unsampled"] = len(es.unsampled)
+        self._unsampled = es.unsampled
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
         for name in ("ops", "merged_ops", "chunks_needed", "chunk_reads", "bytes_read", "cache_hits",
                      "naive_chunk_reads", "naive_bytes_read"):
