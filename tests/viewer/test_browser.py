@@ -280,3 +280,21 @@ def test_degenerate_warp_is_shown_in_the_page(page, viewer):
     assert viewer.session.doc["render"]["allow_degenerate"] is True
     page.wait_for_function("document.body.innerText.includes('warning:')", timeout=60_000)
     assert "not rendering those surfels" in page.inner_text("body")
+
+
+def test_play_advances_time_and_stops_on_a_full_frame(page, viewer):
+    """"play" runs the timeline (previews of the newest time); unticking it renders the full
+    frame where it stopped."""
+    page.get_by_role("tab", name="Time").click()
+    _idle(page, viewer)
+    s = viewer.session
+    t_before = s.t
+    page.get_by_text("play (previews, looping)").click()
+    page.wait_for_function(
+        "/frame \\d+ · preview .* t = (\\d+\\.\\d+) s/.test(document.body.innerText)", timeout=30_000)
+    page.wait_for_timeout(1500)
+    page.get_by_text("play (previews, looping)").click()
+    assert viewer.scheduler.wait_idle(60)
+    n = _wait_frame(page, 0, full=True)
+    assert s.t != t_before and 0.0 <= s.t <= s.duration()
+    assert f"t = {s.t:.2f} s" in page.inner_text("body") and n > 0

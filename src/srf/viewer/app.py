@@ -154,6 +154,7 @@ class Viewer:
         self._latency: list[float] = []
         self._aspects: dict[int, float] = {}
         self._frame_failed = False
+        self._player: threading.Thread | None = None
         self._warp_note: str | None = None  # the deformation's warning (surfels skipped)
         self._gui_lock = threading.RLock()
         self.server = viser.ViserServer(host=host, port=port, label="srf view", verbose=verbose)
@@ -204,6 +205,8 @@ class Viewer:
             client.camera.fov = _vfov_rad(fov, aspect, None if self.session.follow_canvas else self._frame_aspect())
 
     def _camera_moved(self, cam) -> None:
+        if self.play.value:  # playback moves the page's camera; the user's moves wait for it to stop
+            return
         aspect = max(cam.aspect, 1e-3)
         frame = None if self.session.follow_canvas else self._frame_aspect()
         try:
@@ -405,6 +408,15 @@ class Viewer:
             kb.on_click(lambda ev: self._apply(lambda: s.add_key(), rebuild=True))
             cb = g.add_button("Clear keys")
             cb.on_click(lambda ev: self._apply(lambda: s.clear_keys(), rebuild=True))
+            self.play = g.add_checkbox("play (previews, looping)", False,
+                                       hint="Plays the timeline in real time with preview frames; the view "
+                                            "follows the camera's keys, and does not move the camera while playing.")
+
+            @self.play.on_update
+            def _(ev):
+                if ev.client is not None and self.play.value:
+                    self._start_playback()
+
             self.keys_md = g.add_markdown("")
 
         with tabs.add_tab("Render"):
@@ -458,6 +470,38 @@ class Viewer:
         for c in self.server.get_clients().values():
             self._push_camera(c)
         self._sync_fov()
+
+    def _start_playback(self) -> None:
+        """Advance t in real time (looping over the duration) while "play" is ticked: preview
+        frames of the newest time, the page's camera following a keyed camera; the full frame
+        of the time where it stops."""
+        if self._player is not None and self._player.is_alive():
+            return
+        s = self.session
+
+        def run():
+            fps = float(s.anim.scene.output.fps)
+            t0, wall0 = s.t, time.perf_counter()
+            keyed = s.camera_keyed()
+            while self.play.value:
+                t = (t0 + time.perf_counter() - wall0) % max(s.duration(), 1e-6)
+                t = round(t * fps) / fps  # on the scene's frames
+                try:
+                    s.set_time(min(t, s.duration()))
+                except InputError:
+                    break
+                if keyed:
+                    for c in self.server.get_clients().values():
+                        self._push_camera(c)
+                with self._gui_lock:
+                    self.time.value = s.t
+                self._request_all(interactive=True)
+                time.sleep(1.0 / fps)
+            self._sync_gui()
+            self._request_all()
+
+        self._player = threading.Thread(target=run, name="srf-view-play", daemon=True)
+        self._player.start()
 
     def _set_time(self, v) -> None:
         self.session.set_time(float(v))
@@ -638,5 +682,8 @@ class Viewer:
 
     # ------------------------------------------------------------------ running
     def stop(self) -> None:
+        self.play.value = False
+        if self._player is not None:
+            self._player.join(timeout=5)
         self.scheduler.stop()
         self.server.stop()

@@ -220,6 +220,11 @@ class Session:
             return is_keys(node.get(path[-1]))
 
     # ------------------------------------------------------------------ camera
+    def camera_keyed(self) -> bool:
+        """Whether the scene's camera has keys (playback moves the page's camera then)."""
+        with self._lock:
+            return self._camera_keyed(self.doc)
+
     @staticmethod
     def _camera_keyed(doc: dict) -> bool:
         return any(is_keys(v) for v in doc.get("camera", {}).values())
