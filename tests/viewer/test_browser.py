@@ -298,3 +298,18 @@ def test_play_advances_time_and_stops_on_a_full_frame(page, viewer):
     n = _wait_frame(page, 0, full=True)
     assert s.t != t_before and 0.0 <= s.t <= s.duration()
     assert f"t = {s.t:.2f} s" in page.inner_text("body") and n > 0
+
+
+def test_jump_to_an_acquisition_view(page, viewer):
+    """"Jump to view" puts the camera at that acquisition camera, looking along its axis."""
+    page.get_by_role("tab", name="View").click()
+    n = _idle(page, viewer)
+    _type(_row_inputs(page, None, "acquisition view").first, 5)
+    page.get_by_role("button", name="Jump to view").click()
+    _wait_frame(page, n)
+    assert viewer.scheduler.wait_idle(60)
+    cam = viewer.renderer.rig.camera(5)
+    eye, target, up, fov = viewer.session.camera_pose()
+    assert np.allclose(eye, cam.center, atol=1e-6)
+    d = np.asarray(target) - np.asarray(eye)
+    assert np.allclose(d / np.linalg.norm(d), cam.forward, atol=1e-6)
