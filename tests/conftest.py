@@ -1,11 +1,10 @@
-"""Shared fixtures. Numba's cache goes to a project folder so reruns skip compilation."""
+"""Shared fixtures. Numba's cache is srf's (srf/__init__.py: ~/.cache/srf/numba), so reruns skip compilation."""
 
 import os
 import shutil
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("NUMBA_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".cache" / "numba"))
 
 import pytest
 
