@@ -754,5 +754,6 @@ def write_contact_sheet(anim: Animation, out_dir: Path, count: int = 8, cols: in
     return path
 
 
-__all__ = ["SceneFile", "Animation", "AnimateResult", "load_scene", "validate_scene", "ldr_frame", "render_at", "median_exposure", "animate", "render_frame",
+__all__ = ["SceneFile", "Animation", "AnimateResult", "load_scene", "validate_scene", "ldr_frame", "render_at",
+           "median_exposure", "animate", "render_frame",
            "write_frame", "encode_video", "write_contact_sheet", "line_of", "SrfError"]

@@ -70,7 +70,6 @@ class Renderer:
         self._keep_all = None  # (N,) all-True keep mask of the cull, made on first use
         self._light_cand = ulr.LightCandidates()  # kept across frames
         self._dense_buf = None  # the buffer of the dense light weights (_dense_out)
-        self._unsampled = None  # the frame's surfels with no captured sample (render)
         self.reconfigure(options if options is not None else RenderOptions())
 
     def reconfigure(self, options: RenderOptions) -> None:
@@ -308,13 +307,13 @@ class Renderer:
         L, v_obj, v_acq = self._lookup_view(camera, a, pa, ua, va, J, deformed is not None)
         stats["ms_lookup"] = 1e3 * (time.perf_counter() - t0)
 
-        self._unsampled = None  # set by the reflectance field's execution
+        unsampled = None  # surfels with no captured sample (the reflectance field's execution)
         if opt.viz == "anisotropy":
             radiance = viz.anisotropy_colors(ua, va)
         elif opt.lookup == "fitted-brdf" and opt.viz is None:
             radiance = self._shade_fitted(a, pa, ua, va, v_obj, lights, env, stats)
         else:
-            radiance = self._shade_ulr(a, pa, L, v_acq, lights, env, deformed is not None, stats)
+            radiance, unsampled = self._shade_ulr(a, pa, L, v_acq, lights, env, deformed is not None, stats)
 
         if not np.all(np.isfinite(radiance)):
             bad = int(np.count_nonzero(~np.isfinite(radiance).all(axis=1)))
@@ -323,11 +322,11 @@ class Renderer:
         # radiance cannot
         np.maximum(radiance, 0.0, out=radiance)
         t0 = time.perf_counter()
-        if self._unsampled is not None and len(self._unsampled):
+        if unsampled is not None and len(unsampled):
             # no captured pixel under any of their samples (outside every chosen camera's
             # mask): not drawn, so that their neighbours cover them (they would be black)
             drawn = np.ones(len(pa), bool)
-            drawn[self._unsampled] = False
+            drawn[unsampled] = False
             pa, ua, va, radiance = pa[drawn], ua[drawn], va[drawn], radiance[drawn]
         if splat_scale != 1.0:
             ua, va = ua * np.float32(splat_scale), va * np.float32(splat_scale)
@@ -336,9 +335,10 @@ class Renderer:
         stats["ms_total"] = 1e3 * (time.perf_counter() - t_all)
         return Frame(rgb=img.rgb, alpha=img.alpha, depth=img.depth, stats=stats)
 
-    def _shade_ulr(self, a, pa, L, v_acq, lights, env, deformed: bool, stats) -> np.ndarray:
+    def _shade_ulr(self, a, pa, L, v_acq, lights, env, deformed: bool, stats):
         """Per-surfel radiance (n, 3) f32 from the reflectance field: ULR over cameras and
-        lights, deferred shading against the chunk cache (or a blending-field visualization)."""
+        lights, deferred shading against the chunk cache (or a blending-field visualization),
+        and the surfels (k,) i8 with no captured sample (None for a visualization)."""
         opt = self.options
         cb = self._camera_blend(a, v_acq, stats)
         stats["sampling"] = self.sampling
@@ -348,9 +348,9 @@ class Renderer:
         stats["surfels_fallback"] = cb.n_fallback
         stats["surfels_no_camera"] = cb.n_empty
         if opt.viz == "blend-cameras":
-            return viz.blend_colors(cb.cam, cb.w, viz.palette(self.rig.n_views, opt.seed))
+            return viz.blend_colors(cb.cam, cb.w, viz.palette(self.rig.n_views, opt.seed)), None
         if opt.viz == "blend-lights":
-            return self._blend_lights(a, pa, L, lights, env, cb)
+            return self._blend_lights(a, pa, L, lights, env, cb), None
 
         env_dirs = env_rgb = None
         project_env = None
@@ -397,12 +397,11 @@ class Renderer:
         radiance, es = execute(frame_ops, self.source, len(a), order=opt.order, cache=self.cache,
                                simulate_naive=opt.naive_stats, renormalize=True)
         stats["surfels_unsampled"] = len(es.unsampled)
-        self._unsampled = es.unsampled
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
         for name in ("ops", "merged_ops", "chunks_needed", "chunk_reads", "bytes_read", "cache_hits",
                      "naive_chunk_reads", "naive_bytes_read"):
             stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))
-        return radiance
+        return radiance, es.unsampled
 
     def _camera_blend(self, a, v_acq, stats) -> ulr.CameraBlend:
         """The ULR camera blend of the active surfels a (n,) with view directions v_acq (n, 3)

@@ -227,7 +227,7 @@ class Viewer:
             self.scheduler.request(cid, interactive=interactive)
 
     def _render(self, job: Job):
-        from srf.animate import median_exposure, render_at
+        from srf.animate import ldr_frame, median_exposure, render_at
 
         anim, t, _ = self.session.snapshot()
         opts = anim.render_options()
@@ -269,8 +269,6 @@ class Viewer:
             except InputError:
                 ev = 0.0
             self._sync_gui()
-        from srf.animate import ldr_frame
-
         ldr = ldr_frame(anim, frame.rgb, frame.alpha, float(ev))
         return frame, ldr, ms, t, size
 
