@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,7 @@ class AcquireResult:
     seconds: float
     rays: int
     resumed: bool
+    warnings: list[str] = field(default_factory=list)
 
 
 def acquire(
@@ -49,8 +50,18 @@ def acquire(
     encode: bool = True,
     codec_psnr_db: float | None = None,
     force: bool = False,
+    mesh: str | Path | None = None,
+    up: str = "y",
+    scale: str | float = "auto",
+    warn: Callable[[str], None] | None = None,
 ) -> AcquireResult:
     """Acquire ``scene`` with ``rig`` (or the preset's rig) into the store ``out``.
+
+    ``mesh``: capture the user's model in that file instead of a builtin scene, with ``up``
+    and ``scale`` as :func:`srf.capture.mesh.load_mesh` takes them; the store records the
+    placed model (:meth:`SrfStore.write_scene`) so its ground truth needs only the store.
+    ``warn`` hears the model's warnings (missing textures, features not rendered) before the
+    capture starts; the result lists them too.
 
     ``encode=False`` (needs ``keep_raw``) leaves compression to ``srf build``.
     ``codec_psnr_db``: the codec's PSNR target (default :data:`srf.codec.TARGET_PSNR_DB`; higher keeps more detail and
@@ -74,7 +85,18 @@ def acquire(
                                            codec_psnr_db=codec_psnr_db)
     if rig.height % settings.tile or rig.width % settings.tile:
         raise StoreError(f"image size {rig.width}x{rig.height} must be a multiple of {settings.tile}")
-    the_scene = builtin_scene(scene)  # SceneError for unknown names, before touching the disk
+    warnings: list[str] = []
+    if mesh is not None:  # InputError for a bad model, before touching the disk
+        from srf.capture.mesh import load_mesh
+
+        loaded = load_mesh(mesh, up=up, scale=scale)
+        the_scene, warnings = loaded.scene, loaded.warnings
+        for w in warnings if warn else ():
+            warn(w)
+        scene_attrs = {"name": the_scene.name, "builtin": False, "mesh": loaded.info}
+    else:
+        the_scene = builtin_scene(scene)  # SceneError for unknown names, before touching the disk
+        scene_attrs = {"name": scene, "builtin": True}
     # a camera that cannot see the object would carve nothing and image nothing
     rig.check_sees(np.zeros(3), float(np.linalg.norm(the_scene.vertices, axis=1).max()))
     budget.check_memory(f"acquiring {rig.n_lights} lights of {rig.width}x{rig.height} pixels a view",
@@ -87,7 +109,6 @@ def acquire(
         if not is_srf_store(out):
             raise StoreError(f"refusing to replace {out}: it is not an SRF store")
     part = partial_path(out)
-    scene_attrs = {"name": scene, "builtin": True}
     resumed = False
     if part.exists() and not overwrite:
         try:
@@ -115,6 +136,8 @@ def acquire(
         store = SrfStore.create(part, rig, scene=scene_attrs, preset=preset,
                                 settings={**settings.as_attrs(), "encode": encode}, keep_raw=keep_raw,
                                 tile=settings.tile)
+        if mesh is not None:
+            store.write_scene(the_scene)
 
     done = store.views_done()
     todo = np.flatnonzero(~done)
@@ -148,7 +171,7 @@ def acquire(
     total_rays = int(prev.get("rays", 0)) + rays
     if not store.views_done().all():
         store.set_stage("acquire", {"complete": False, "seconds": total_seconds, "rays": total_rays})
-        return AcquireResult(part, rig.n_views, rendered, seconds, rays, resumed)
+        return AcquireResult(part, rig.n_views, rendered, seconds, rays, resumed, warnings)
     store.set_stage("acquire", {
         "complete": True, "seconds": total_seconds, "rays": total_rays,
         "rays_per_second": total_rays / total_seconds if total_seconds > 0 else 0.0,
@@ -159,4 +182,4 @@ def acquire(
     if out.exists():  # --overwrite: the old store goes only once the new one is complete
         remove(out)
     commit(part, out)
-    return AcquireResult(out, rig.n_views, rendered, seconds, rays, resumed)
+    return AcquireResult(out, rig.n_views, rendered, seconds, rays, resumed, warnings)

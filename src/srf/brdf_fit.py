@@ -793,12 +793,11 @@ def surfel_material_classes(store) -> tuple[list[str], np.ndarray]:
     surfel spacings of the true surface). StoreError for an imported (non-builtin) scene."""
     from scipy.spatial import cKDTree
 
-    from srf.capture.scenes import builtin_scene
+    from srf.capture.scenes import is_stage_scene, stage_scene
 
-    scene_attr = store.attrs.get("scene", {})
-    if not scene_attr.get("builtin"):
-        raise StoreError(f"{store.path}: not a builtin scene, its material classes are unknown")
-    scene = builtin_scene(scene_attr["name"])
+    if not is_stage_scene(store.attrs):
+        raise StoreError(f"{store.path}: not a stage scene (builtin or user mesh), its material classes are unknown")
+    scene = stage_scene(store)[1]
     v = scene.rest_vertices
     f = scene.faces
     # face centroids plus the vertices (tagged with any face using them) approximate the

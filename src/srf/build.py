@@ -171,8 +171,9 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         info["seconds"] = time.perf_counter() - t0
         if progress:
             progress("impostor", 1, 1)
-        scene = store.attrs.get("scene", {})
-        if evaluate and scene.get("builtin"):
+        from srf.capture.scenes import is_stage_scene
+
+        if evaluate and is_stage_scene(store.attrs):
             info.update(evaluate_impostor(store, surfels))
         store.set_stage("impostor", info)
         secs["impostor"] = info["seconds"]
@@ -202,12 +203,13 @@ def _encode_stored_view(path: str, v: int, tile: int, k_max: int, target_psnr_db
 
 
 def evaluate_impostor(store: SrfStore, surfels) -> dict:
-    """Hull error and visibility agreement against the builtin scene's true mesh."""
-    from srf.capture.scenes import builtin_scene
+    """Hull error and visibility agreement against the stage scene's true mesh (a builtin
+    scene or the recorded user mesh)."""
+    from srf.capture.scenes import stage_scene
     from srf.eval.impostor import hull_error, visibility_agreement
 
     t0 = time.perf_counter()
-    scene = builtin_scene(store.attrs["scene"]["name"])
+    scene = stage_scene(store)[1]
     err = hull_error(surfels.p0, scene.vertices, scene.faces)
     agree = visibility_agreement(surfels, store.rig, scene.vertices, scene.faces)
     return {
@@ -244,6 +246,9 @@ def store_info(store: SrfStore) -> dict:
         "rays_per_second": acq.get("rays_per_second"),
         "stages": {k: bool(v.get("complete")) for k, v in stages.items()},
     }
+    mesh = (a.get("scene") or {}).get("mesh")
+    if isinstance(mesh, dict):  # srf acquire --mesh: where the model came from and how it was placed
+        d["mesh"] = {k: mesh.get(k) for k in ("source", "format", "up", "center", "scale", "vertices", "faces")}
     src = a.get("import")
     if src:
         d.update({"import_format": src.get("format"), "import_source": src.get("source"),

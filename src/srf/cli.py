@@ -166,6 +166,7 @@ class _LazyProgress:
 @app.command()
 @user_errors
 def acquire(
+    ctx: typer.Context,
     output: Path = typer.Option(..., "-o", "--output", help="Store to write (a directory, e.g. doll.srf)."),
     scene: str = typer.Option("doll", "--scene", help="Builtin scene: doll, materials or bunny."),
     preset: str = typer.Option("demo", "--preset", help="Rig and settings preset: tiny, demo or doll."),
@@ -174,21 +175,38 @@ def acquire(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store or partial acquisition."),
     codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help=f"Codec PSNR target in dB (default {TARGET_PSNR_DB:g}; higher: more detail, more bytes)."),
     force: bool = typer.Option(False, "--force", help="Run even an acquisition estimated to take more than a day."),
+    mesh: Optional[Path] = typer.Option(None, "--mesh", help="Capture your own model instead of a builtin scene: glTF/GLB, OBJ+MTL or PLY (see docs/meshes.md)."),
+    up: str = typer.Option("y", "--up", help="The model's up axis, y or z (with --mesh; glTF is y)."),
+    scale: str = typer.Option("auto", "--scale", help="auto (fit the stage's sphere) or model units to stage units (with --mesh)."),
 ):
-    """Render a builtin scene in the virtual light stage into a new SRF store (resumable)."""
+    """Render a builtin scene or your own model in the virtual light stage into a new SRF store (resumable)."""
     from srf.acquire import acquire as run
+    from srf.errors import InputError
     from srf.rig import Rig, get_preset
 
+    def given(name):  # (by name: typer may carry its own copy of click's ParameterSource)
+        return getattr(ctx.get_parameter_source(name), "name", "DEFAULT") != "DEFAULT"
+
+    if mesh is not None and given("scene"):
+        raise InputError("--scene conflicts with --mesh (the model is the scene)")
+    if mesh is None and (given("up") or given("scale")):
+        raise InputError(f"{'--up' if given('up') else '--scale'} needs --mesh")
     get_preset(preset)
     _output(output, folder=True)
     the_rig = Rig.from_json(rig) if rig is not None else None
+    what = mesh.name if mesh is not None else scene
+
+    def warn(m: str) -> None:
+        err.print(f"[yellow]warning:[/] {escape(one_line(m))}", highlight=False, soft_wrap=True)
+
     with _LazyProgress() as prog:
 
         def cb(done: int, total: int) -> None:
-            prog.update(f"acquire {scene}/{preset}", done, total)
+            prog.update(f"acquire {what}/{preset}", done, total)
 
         res = run(output, scene=scene, preset=preset, rig=the_rig, keep_raw=keep_raw,
-                  overwrite=overwrite, progress=cb, codec_psnr_db=codec_psnr, force=force)
+                  overwrite=overwrite, progress=cb, codec_psnr_db=codec_psnr, force=force,
+                  mesh=mesh, up=up, scale=scale, warn=warn)
     rate = ""
     if res.seconds > 0 and res.rays:
         rate = f", {res.rays / res.seconds / 1e6:.1f} Mrays/s"

@@ -82,12 +82,24 @@ class _Stages(_Attrs):
     impostor: _ImpostorStage | None = None
 
 
+Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+
+
+class _Mesh(_Attrs):
+    """What ``srf acquire --mesh`` records of a user's model (srf.capture.mesh)."""
+
+    source: StrictStr
+    sha256: StrictStr
+    format: StrictStr
+    up: StrictStr
+    center: Vec3
+    scale: Annotated[Finite, Field(gt=0)]
+
+
 class _Scene(_Attrs):
     name: StrictStr | None = None
     builtin: StrictBool = False
-
-
-Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+    mesh: _Mesh | None = None
 
 
 class _Frame(_Attrs):

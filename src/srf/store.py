@@ -117,7 +117,7 @@ class SrfStore:
                 "settings": {**settings, "tile": tile, "keep_raw": keep_raw},
                 "bounds": [[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]],
                 "stages": {},
-                "provenance": "virtual light stage" if scene.get("builtin") else "imported",
+                "provenance": "virtual light stage" if scene.get("builtin") or scene.get("mesh") else "imported",
             }
         )
         rg = g.create_group("rig")
@@ -639,6 +639,85 @@ class SrfStore:
         integrity.check_finite(self.path, "impostor/hull_vertices", hv, row="vertex")
         integrity.check_finite(self.path, "impostor/hull_faces", hf, 0, len(hv) - 1, row="face")
         return hv, hf
+
+    # ---------------------------------------------------------------- user scene
+    def write_scene(self, scene) -> None:
+        """Write (replacing) the group ``scene``: a user mesh's stage Scene, so that its ground
+        truth (srf eval, srf export --truth) needs nothing but the store. Arrays: rest
+        vertices, faces, face material and part ids, vertex tangents, and where the mesh has
+        them uv, color, tangent_sign and the materials' 8-bit image maps ``maps/m{id}_{kind}``;
+        the attributes hold the name, part names, materials and ``normals_carried``. The
+        vertex normals are stored as the mesh had them (its own, not recomputed)."""
+        with zarr.config.set(integrity.WRITE_EMPTY):
+            if self.has("scene"):
+                del self.group["scene"]
+            sg = self.group.create_group("scene")
+            arrays = {"vertices": scene.rest_vertices, "faces": scene.faces, "face_material": scene.face_material,
+                      "face_part": scene.face_part, "vertex_normals": scene.vertex_normals,
+                      "vertex_tangents": scene.vertex_tangents}
+            mp = scene.maps
+            maps_attrs = {}
+            if mp is not None:
+                arrays["tangent_sign"] = mp.tangent_sign.astype(np.int8)
+                if mp.uv is not None:
+                    arrays["uv"] = mp.uv
+                if mp.color is not None:
+                    arrays["color"] = mp.color
+                for mid, mm in mp.materials.items():
+                    maps_attrs[str(mid)] = {"normal_scale": float(mm.normal_scale),
+                                            "kinds": [k for k, _ in mm.items()]}
+                    for kind, img in mm.items():
+                        arrays[f"maps/m{mid}_{kind}"] = img
+            for name, a in arrays.items():
+                a = np.ascontiguousarray(a)
+                arr = sg.create_array(name, shape=a.shape, dtype=a.dtype, chunks=a.shape, compressors=_COMPRESSORS)
+                if a.size:
+                    arr[...] = a
+            from dataclasses import asdict
+
+            sg.attrs.update({"name": scene.name, "part_names": list(scene.part_names),
+                             "normals_carried": bool(scene.normals_carried),
+                             "materials": [asdict(m) for m in scene.materials], "maps": maps_attrs})
+
+    def read_scene(self):
+        """The user scene the store records (:meth:`write_scene`) as a stage Scene; StoreError
+        when the store has none or it does not hold together."""
+        from srf.capture.maps import MaterialMaps, SurfaceMaps
+        from srf.capture.materials import Material
+        from srf.capture.scenes import Scene
+        from srf.errors import SceneError
+
+        if not self.has("scene"):
+            raise StoreError(f"{self.path}: the store records no scene mesh (group 'scene')")
+        sg = self._require_group("scene")
+        at = dict(sg.attrs)
+        try:
+            v = self.read("scene/vertices").astype(np.float64)
+            f = self.read("scene/faces").astype(np.int32)
+            mats = [Material(**{k: tuple(x) if isinstance(x, list) else x for k, x in m.items()})
+                    for m in at["materials"]]
+            maps = None
+            if self.has("scene/tangent_sign"):
+                mm = {}
+                for mid, d in (at.get("maps") or {}).items():
+                    m = MaterialMaps(normal_scale=float(d["normal_scale"]))
+                    for kind in d["kinds"]:
+                        setattr(m, kind, self.read(f"scene/maps/m{mid}_{kind}"))
+                    mm[int(mid)] = m
+                maps = SurfaceMaps(uv=self.read("scene/uv") if self.has("scene/uv") else None,
+                                   color=self.read("scene/color") if self.has("scene/color") else None,
+                                   tangent_sign=self.read("scene/tangent_sign").astype(np.float64), materials=mm)
+            scene = Scene(name=str(at["name"]), vertices=v, rest_vertices=v.copy(), faces=f,
+                          face_material=self.read("scene/face_material").astype(np.int32),
+                          face_part=self.read("scene/face_part").astype(np.int32),
+                          part_names=[str(x) for x in at["part_names"]], materials=mats,
+                          vertex_normals=self.read("scene/vertex_normals").astype(np.float64),
+                          vertex_tangents=self.read("scene/vertex_tangents").astype(np.float64), maps=maps,
+                          normals_carried=bool(at.get("normals_carried", False)))
+            scene.validate()
+        except (KeyError, TypeError, ValueError, InputError, SceneError) as e:
+            raise StoreError(f"{self.path}: the recorded scene mesh is invalid ({summary(e, 160)})") from None
+        return scene
 
     @property
     def n_surfels(self) -> int:

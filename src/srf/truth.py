@@ -177,14 +177,15 @@ def pose_rig(rig: Rig) -> tuple[Rig, dict]:
 
 
 def check_truth_store(store) -> str:
-    """The builtin scene of a store the truth can be rendered for; InputError otherwise."""
-    from srf.capture.scenes import SCENES
+    """The stage scene's name of a store the truth can be rendered for (a builtin scene or a
+    recorded user mesh); InputError otherwise."""
+    from srf.capture.scenes import is_stage_scene
 
     sc = store.attrs.get("scene") or {}
     imp = store.attrs.get("import") or {}
-    if not sc.get("builtin") or sc.get("name") not in SCENES:
-        raise InputError("--truth needs a store of a builtin scene (made by srf acquire); this one holds "
-                         f"{sc.get('name')!r}")
+    if not is_stage_scene(store.attrs):
+        raise InputError("--truth needs a store of a builtin scene or a user mesh (made by srf acquire); this one "
+                         f"holds {sc.get('name')!r}")
     if imp and IDENTITY.to_attrs() != imp.get("frame", IDENTITY.to_attrs()):
         raise InputError("--truth needs a store in the stage's frame; this import was rescaled")
     return str(sc["name"])
@@ -195,12 +196,12 @@ def write_truth(store, out: Path, writer, progress=None) -> dict:
     ``writer(src, folder)`` (the export's layout); returns the description written to
     ``truth.json``."""
     from srf import warps as W
-    from srf.capture.scenes import builtin_scene
+    from srf.capture.scenes import stage_scene
     from srf.eval.deform import WARPS
     from srf.settings import AcquireSettings
 
     name = check_truth_store(store)
-    scene = builtin_scene(name)
+    scene = stage_scene(store)[1]
     spp = int(AcquireSettings.from_attrs(store.settings).spp)
     rig = store.rig
     jobs = []

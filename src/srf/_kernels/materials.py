@@ -21,6 +21,11 @@ BRDFs (``f_r``, per RGB channel):
   diffuse term ``28 / (23 pi) albedo (1 - F0) (1 - (1 - cos_i / 2)^5) (1 - (1 - cos_o / 2)^5)``,
   which takes away from the diffuse part the energy the Fresnel-weighted coat reflects, is
   symmetric in ``wi`` and ``wo`` and keeps the sum's directional albedo at most 1.
+- glTF metallic-roughness (``PBR``, user meshes): the mix ``(1 - m) plastic + m metal`` with the
+  plastic's ``F0 = 0.04`` and the metal's ``F0 = albedo`` (the base colour), i.e. one GGX lobe
+  on ``F0 = mix(0.04, albedo, m)`` plus ``(1 - m)`` of the coupled diffuse term. Its metallic
+  ``m`` and alphas ``(alpha_t, alpha_b)`` vary per sample (textures): they come in a per-sample
+  array ``pbr (N, 3)``; ``alpha_t != alpha_b`` is anisotropic about the sample's tangent.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ import math
 import numba
 import numpy as np
 
-LAMBERT, PLASTIC, METAL, ANISO_METAL = 0, 1, 2, 3
+LAMBERT, PLASTIC, METAL, ANISO_METAL, PBR = 0, 1, 2, 3, 4
 TEX_NONE, TEX_WOOD, TEX_FABRIC = 0, 1, 2
 
 # Column layout of the parameter table.
@@ -50,6 +55,7 @@ N_PARAMS = 24
 
 _INV_PI = 1.0 / math.pi
 _AS_NORM = 28.0 / (23.0 * math.pi)  # Ashikhmin-Shirley diffuse normalization
+_F0_DIELECTRIC = 0.04  # the glTF metallic-roughness model's dielectric F0
 _MASK32 = 0xFFFFFFFF
 
 
@@ -65,8 +71,9 @@ def _lambda_ggx(wx, wy, wz, au, av):
 
 
 @numba.njit(cache=True, fastmath=False)
-def _brdf_one(k, prm, alb, n, tg, wi, wo, out, with_cos):
-    """f_r (times cos_i when with_cos) of one sample into out[0:3]."""
+def _brdf_one(k, prm, alb, n, tg, wi, wo, out, with_cos, metal, au, av):
+    """f_r (times cos_i when with_cos) of one sample into out[0:3]; ``metal``, ``au``, ``av``:
+    the PBR kind's per-sample metallic and alphas (the other kinds read theirs from prm)."""
     nx, ny, nz = float(n[0]), float(n[1]), float(n[2])
     # Re-normalize: float32 "unit" normals are off by ~1e-7, which the anisotropic frame would
     # amplify by 1 / alpha^2.
@@ -98,6 +105,10 @@ def _brdf_one(k, prm, alb, n, tg, wi, wo, out, with_cos):
     if k == ANISO_METAL:
         au = float(prm[P_ALPHA_U])
         av = float(prm[P_ALPHA_V])
+    elif k != PBR:
+        au = float(prm[P_ALPHA])
+        av = au
+    if au != av:
         # Tangent frame: Gram-Schmidt, with a fallback where the tangent is (nearly) parallel
         # to n.
         tx, ty, tz = float(tg[0]), float(tg[1]), float(tg[2])
@@ -125,8 +136,6 @@ def _brdf_one(k, prm, alb, n, tg, wi, wo, out, with_cos):
         lam_o = _lambda_ggx(ox * tx + oy * ty + oz * tz, ox * bx + oy * by + oz * bz, co, au, av)
     else:
         # Isotropic: only the polar angles matter, so no tangent frame is needed.
-        au = float(prm[P_ALPHA])
-        av = au
         a2 = au * au
         e = max(1.0 - hn * hn, 0.0) / a2 + hn * hn
         si = max(ix * ix + iy * iy + iz * iz - ci * ci, 0.0)
@@ -143,6 +152,12 @@ def _brdf_one(k, prm, alb, n, tg, wi, wo, out, with_cos):
         for c in range(3):
             f0 = float(prm[P_F0 + c])
             out[c] = (f0 + (1.0 - f0) * fw) * spec + alb[c] * (1.0 - f0) * dcoup
+    elif k == PBR:
+        dcoup = _AS_NORM * (1.0 - (1.0 - 0.5 * ci) ** 5) * (1.0 - (1.0 - 0.5 * co) ** 5) * cosf
+        for c in range(3):
+            f0 = _F0_DIELECTRIC + (alb[c] - _F0_DIELECTRIC) * metal
+            out[c] = ((f0 + (1.0 - f0) * fw) * spec
+                      + (1.0 - metal) * alb[c] * (1.0 - _F0_DIELECTRIC) * dcoup)
     else:
         for c in range(3):
             f0 = float(prm[P_F0 + c])
@@ -150,11 +165,18 @@ def _brdf_one(k, prm, alb, n, tg, wi, wo, out, with_cos):
 
 
 @numba.njit(cache=True, parallel=True, fastmath=False)
-def brdf_kernel(kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos, out):
-    """Fill out (N, 3) float32 with f_r(wi, wo) [* max(0, n.wi) when with_cos]."""
+def brdf_kernel(kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos, pbr, out):
+    """Fill out (N, 3) float32 with f_r(wi, wo) [* max(0, n.wi) when with_cos]. ``pbr`` (N, 3)
+    per-sample (metallic, alpha_t, alpha_b), read only for samples of the PBR kind (a (0, 3)
+    array when there are none)."""
     for i in numba.prange(mat_id.shape[0]):
         m = mat_id[i]
-        _brdf_one(kind[m], params[m], albedo[i], n[i], tangent[i], wi[i], wo[i], out[i], with_cos)
+        k = kind[m]
+        if k == PBR:
+            metal, au, av = float(pbr[i, 0]), float(pbr[i, 1]), float(pbr[i, 2])
+        else:
+            metal, au, av = 0.0, 0.0, 0.0
+        _brdf_one(k, params[m], albedo[i], n[i], tangent[i], wi[i], wo[i], out[i], with_cos, metal, au, av)
 
 
 # --------------------------------------------------------------------------------------------
@@ -165,7 +187,7 @@ def _dot(a, b):
     return np.einsum("ij,ij->i", a, b)
 
 
-def brdf_ref(kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos):
+def brdf_ref(kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos, pbr):
     """NumPy twin of :func:`brdf_kernel`; returns (N, 3) float64. It evaluates every specular
     kind in the tangent frame (the kernel skips the frame for the isotropic kinds)."""
     n = n.astype(np.float64)
@@ -199,8 +221,13 @@ def brdf_ref(kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos):
     h = h / np.where(hl > 0, hl, 1.0)[:, None]
 
     aniso = k == ANISO_METAL
-    au = np.where(aniso, prm[:, P_ALPHA_U], prm[:, P_ALPHA])
-    av = np.where(aniso, prm[:, P_ALPHA_V], prm[:, P_ALPHA])
+    is_pbr = k == PBR
+    sp = np.zeros((len(k), 3))
+    if np.any(is_pbr):
+        sp[is_pbr] = pbr[is_pbr].astype(np.float64)
+    metal = sp[:, 0:1]
+    au = np.where(aniso, prm[:, P_ALPHA_U], np.where(is_pbr, sp[:, 1], prm[:, P_ALPHA]))
+    av = np.where(aniso, prm[:, P_ALPHA_V], np.where(is_pbr, sp[:, 2], prm[:, P_ALPHA]))
     e = (_dot(h, t) / au) ** 2 + (_dot(h, b) / av) ** 2 + _dot(h, n) ** 2
     dist = 1.0 / (np.pi * au * av * e * e)
 
@@ -209,13 +236,15 @@ def brdf_ref(kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos):
         return 0.5 * (np.sqrt(1.0 + s) - 1.0)
 
     g = 1.0 / (1.0 + lam(wi, ci_s) + lam(wo, co_s))
-    f0 = prm[:, P_F0 : P_F0 + 3]
+    f0 = np.where(is_pbr[:, None], _F0_DIELECTRIC + (alb - _F0_DIELECTRIC) * metal, prm[:, P_F0 : P_F0 + 3])
     fres = f0 + (1.0 - f0) * ((1.0 - _dot(wi, h)) ** 5)[:, None]
     spec = fres * (dist * g / (4.0 * ci_s * co_s) * cosf)[:, None]
     dcoup = _AS_NORM * (1.0 - (1.0 - 0.5 * ci_s) ** 5) * (1.0 - (1.0 - 0.5 * co_s) ** 5) * cosf
     plastic = spec + alb * (1.0 - f0) * dcoup[:, None]
     lamb = alb * (_INV_PI * cosf)[:, None]
-    out = np.where((k == LAMBERT)[:, None], lamb, np.where((k == PLASTIC)[:, None], plastic, spec))
+    gltf = spec + (1.0 - metal) * alb * (1.0 - _F0_DIELECTRIC) * dcoup[:, None]
+    out = np.where((k == LAMBERT)[:, None], lamb, np.where((k == PLASTIC)[:, None], plastic,
+                                                           np.where(is_pbr[:, None], gltf, spec)))
     return np.where(valid[:, None], out, 0.0)
 
 

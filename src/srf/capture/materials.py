@@ -8,6 +8,12 @@ BRDF kinds (see :mod:`srf._kernels.materials` for the formulas):
 - ``METAL``: isotropic GGX with Schlick Fresnel on an RGB ``F0`` (the metal's color).
 - ``ANISO_METAL``: anisotropic GGX, ``roughness_u`` along the tangent, ``roughness_v`` along the
   bitangent ``n x t``, with the anisotropic height-correlated Smith masking.
+- ``PBR``: glTF 2.0 metallic-roughness (user meshes, :mod:`srf.capture.mesh`): ``albedo`` is the
+  base colour, ``metallic`` mixes the glossy plastic (``F0`` 0.04) into a metal of the base
+  colour, ``roughness`` is the GGX alpha (the square of glTF's perceptual roughness), and
+  ``anisotropy`` / ``anisotropy_rotation`` are KHR_materials_anisotropy's strength and angle:
+  ``alpha_t = mix(alpha, 1, strength^2)`` along the tangent rotated by the angle, ``alpha_b =
+  alpha``. Texture maps scale these per sample (:mod:`srf.capture.maps`).
 
 Textures are solid (3D) procedural patterns evaluated at rest-space positions, so they stay
 attached to the object under deformation: ``TEX_WOOD`` (rings about ``texture_axis`` through
@@ -29,10 +35,10 @@ from srf._kernels import materials as _k
 from srf.errors import InputError
 
 MATERIAL_CLASSES = ("wood", "fabric", "specular", "anisotropic", "plastic")
-LAMBERT, PLASTIC, METAL, ANISO_METAL = _k.LAMBERT, _k.PLASTIC, _k.METAL, _k.ANISO_METAL
+LAMBERT, PLASTIC, METAL, ANISO_METAL, PBR = _k.LAMBERT, _k.PLASTIC, _k.METAL, _k.ANISO_METAL, _k.PBR
 TEX_NONE, TEX_WOOD, TEX_FABRIC = _k.TEX_NONE, _k.TEX_WOOD, _k.TEX_FABRIC
 
-_KIND_NAMES = {LAMBERT: "lambert", PLASTIC: "plastic", METAL: "metal", ANISO_METAL: "aniso_metal"}
+_KIND_NAMES = {LAMBERT: "lambert", PLASTIC: "plastic", METAL: "metal", ANISO_METAL: "aniso_metal", PBR: "pbr"}
 _TEX_NAMES = {TEX_NONE: "none", TEX_WOOD: "wood", TEX_FABRIC: "fabric"}
 # GGX alphas below this make pin-point, aliasing highlights and ill-conditioned D values.
 _MIN_ALPHA = 1e-3
@@ -60,6 +66,9 @@ class Material:
     f0: tuple[float, float, float] = (0.04, 0.04, 0.04)
     texture_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     texture_seed: int = 0
+    metallic: float = 0.0
+    anisotropy: float = 0.0
+    anisotropy_rotation: float = 0.0
 
     def __post_init__(self):
         def bad(msg):
@@ -69,7 +78,7 @@ class Material:
             bad(f"unknown material class {self.material_class!r} "
                 f"(expected one of {MATERIAL_CLASSES})")
         if self.kind not in _KIND_NAMES:
-            bad(f"unknown BRDF kind {self.kind!r} (expected 0..3)")
+            bad(f"unknown BRDF kind {self.kind!r} (expected 0..4)")
         if self.texture not in _TEX_NAMES:
             bad(f"unknown texture {self.texture!r} (expected 0..2)")
         for nm in ("albedo", "albedo2", "f0"):
@@ -85,6 +94,12 @@ class Material:
         ax = np.asarray(self.texture_axis, dtype=np.float64)
         if ax.shape != (3,) or not np.all(np.isfinite(ax)) or np.linalg.norm(ax) < 1e-9:
             bad(f"texture_axis must be a nonzero 3-vector, got {self.texture_axis!r}")
+        for nm in ("metallic", "anisotropy"):
+            v = getattr(self, nm)
+            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                bad(f"{nm} must be in [0, 1], got {v!r}")
+        if not math.isfinite(self.anisotropy_rotation):
+            bad(f"anisotropy_rotation must be finite, got {self.anisotropy_rotation!r}")
         if not (0 <= int(self.texture_seed) < 2**31):
             bad(f"texture_seed must be in [0, 2**31), got {self.texture_seed!r}")
 
@@ -114,6 +129,10 @@ class MaterialTable:
         self.kind = np.ascontiguousarray(kind, dtype=np.int32)
         self.params = np.ascontiguousarray(params, dtype=np.float32)
         self.materials = list(materials)
+        #: (M, 3) f4 each material's (metallic, alpha_t, alpha_b) without texture maps: the
+        #: per-sample ``pbr`` values of PBR samples when none are given
+        self.pbr = np.array([pbr_factors(m) for m in self.materials], np.float32).reshape(-1, 3)
+        self.has_pbr = bool(np.any(self.kind == PBR))
 
     @classmethod
     def from_materials(cls, materials: list[Material]) -> "MaterialTable":
@@ -157,6 +176,21 @@ class MaterialTable:
         raise InputError(f"no material named {name!r} (have {', '.join(self.names)})")
 
 
+def pbr_alphas(alpha, strength):
+    """KHR_materials_anisotropy's alphas from the GGX alpha and the strength (arrays or floats):
+    ``(alpha_t, alpha_b) = (mix(alpha, 1, strength^2), alpha)``, each at least the smallest
+    alpha."""
+    a = np.maximum(np.asarray(alpha, np.float64), _MIN_ALPHA)
+    s2 = np.asarray(strength, np.float64) ** 2
+    return a + (1.0 - a) * s2, a
+
+
+def pbr_factors(m: Material) -> tuple[float, float, float]:
+    """(metallic, alpha_t, alpha_b) of a material without texture maps."""
+    at, ab = pbr_alphas(m.roughness, m.anisotropy)
+    return float(m.metallic), float(at), float(ab)
+
+
 # ------------------------------------------------------------------------------------------------
 # Input checks
 
@@ -172,15 +206,27 @@ def _check_ids(table: MaterialTable, mat_id) -> np.ndarray:
     return np.ascontiguousarray(mid, dtype=np.int32)
 
 
-def _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo):
+def _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo, pbr):
     if not isinstance(table, MaterialTable):
         raise InputError(f"expected a MaterialTable, got {type(table).__name__}")
     mid = _check_ids(table, mat_id)
     N = mid.shape[0]
-    return (mid,) + tuple(
+    args = (mid,) + tuple(
         validate.points(a, nm, N, dtype=np.float32, finite=False)
         for nm, a in (("albedo", albedo), ("n", n), ("tangent", tangent), ("wi", wi), ("wo", wo))
     )
+    if pbr is not None:
+        pbr = validate.points(pbr, "pbr", N, dtype=np.float32, finite=False)
+    elif table.has_pbr:
+        pbr = table.pbr[mid]
+    else:
+        pbr = np.zeros((0, 3), np.float32)
+    return args + (pbr,)
+
+
+def _kernel_args(args, with_cos):
+    # the kernel's argument order: ..., wo, with_cos, pbr
+    return args[:6] + (with_cos, args[6])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -208,41 +254,43 @@ def albedo_at_ref(table: MaterialTable, mat_id, p_rest) -> np.ndarray:
     return _k.albedo_ref(table.params, mid, p).astype(np.float32)
 
 
-def brdf_cos(table, mat_id, albedo, n, tangent, wi, wo) -> np.ndarray:
+def brdf_cos(table, mat_id, albedo, n, tangent, wi, wo, pbr=None) -> np.ndarray:
     """f_r(wi, wo) * max(0, n.wi) per sample, (N, 3) float32.
 
-    mat_id (N,) int; albedo (N, 3) diffuse albedo (e.g. from :func:`albedo_at`); n (N, 3) unit
-    shading normal; tangent (N, 3) any vector not parallel to n (Gram-Schmidt'ed against n
-    here; it gives the direction of ``roughness_u``); wi (N, 3) unit toward the light; wo (N, 3)
-    unit toward the viewer; all in one common frame. Zero where n.wi <= 0 or n.wo <= 0.
+    mat_id (N,) int; albedo (N, 3) diffuse albedo (e.g. from :func:`albedo_at`; the base colour
+    of PBR materials); n (N, 3) unit shading normal; tangent (N, 3) any vector not parallel to
+    n (Gram-Schmidt'ed against n here; it gives the direction of ``roughness_u`` / ``alpha_t``);
+    wi (N, 3) unit toward the light; wo (N, 3) unit toward the viewer; all in one common frame;
+    pbr (N, 3) optional per-sample (metallic, alpha_t, alpha_b) of PBR samples (default: their
+    materials' factors, :func:`pbr_factors`). Zero where n.wi <= 0 or n.wo <= 0.
     Numba parallel kernel (twin: :func:`brdf_cos_ref`).
     """
-    args = _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo)
+    args = _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo, pbr)
     out = np.empty((args[0].shape[0], 3), dtype=np.float32)
     if out.shape[0]:
-        _k.brdf_kernel(table.kind, table.params, *args, True, out)
+        _k.brdf_kernel(table.kind, table.params, *_kernel_args(args, True), out)
     return out
 
 
-def brdf_cos_ref(table, mat_id, albedo, n, tangent, wi, wo) -> np.ndarray:
+def brdf_cos_ref(table, mat_id, albedo, n, tangent, wi, wo, pbr=None) -> np.ndarray:
     """Plain-NumPy twin of :func:`brdf_cos` (same arguments and result)."""
-    args = _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo)
-    return _k.brdf_ref(table.kind, table.params, *args, True).astype(np.float32)
+    args = _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo, pbr)
+    return _k.brdf_ref(table.kind, table.params, *_kernel_args(args, True)).astype(np.float32)
 
 
-def brdf(table, mat_id, albedo, n, tangent, wi, wo) -> np.ndarray:
+def brdf(table, mat_id, albedo, n, tangent, wi, wo, pbr=None) -> np.ndarray:
     """f_r(wi, wo) without the cosine, (N, 3) float32; arguments as :func:`brdf_cos`."""
-    args = _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo)
+    args = _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo, pbr)
     out = np.empty((args[0].shape[0], 3), dtype=np.float32)
     if out.shape[0]:
-        _k.brdf_kernel(table.kind, table.params, *args, False, out)
+        _k.brdf_kernel(table.kind, table.params, *_kernel_args(args, False), out)
     return out
 
 
-def brdf_ref(table, mat_id, albedo, n, tangent, wi, wo) -> np.ndarray:
+def brdf_ref(table, mat_id, albedo, n, tangent, wi, wo, pbr=None) -> np.ndarray:
     """Plain-NumPy twin of :func:`brdf`."""
-    args = _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo)
-    return _k.brdf_ref(table.kind, table.params, *args, False).astype(np.float32)
+    args = _check_brdf_args(table, mat_id, albedo, n, tangent, wi, wo, pbr)
+    return _k.brdf_ref(table.kind, table.params, *_kernel_args(args, False)).astype(np.float32)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -36,6 +36,7 @@ import numpy as np
 import trimesh
 
 from srf.capture import SCENES, doll  # SCENES re-exported: the builtin names
+from srf.capture.maps import SurfaceMaps
 from srf.capture.materials import MATERIAL_CLASSES, Material, builtin_materials
 from srf.errors import InputError, SceneError
 
@@ -59,7 +60,12 @@ class Scene:
     faces (F, 3) i4, counter-clockwise seen from outside (outward normals);
     face_material (F,) i4 index into ``materials``; face_part (F,) i4 index into ``part_names``;
     vertex_normals (Nv, 3) f8 unit smooth normals (area-weighted face normals of ``vertices``);
-    vertex_tangents (Nv, 3) f8 unit, orthogonal to the normals (anisotropy direction).
+    vertex_tangents (Nv, 3) f8 unit, orthogonal to the normals (anisotropy direction; the UV
+    tangent of a textured user mesh);
+    maps: UVs, vertex colours and image maps of a user mesh (:mod:`srf.capture.maps`), or None;
+    normals_carried: a deformed pose carries ``vertex_normals`` by the warp's Jacobian (``J^-T
+    n``: a user mesh's own normals, whose split vertices at UV seams and hard edges a
+    recomputation would not keep) instead of recomputing them from the warped mesh.
     Parts share no vertices, so every vertex belongs to exactly one part.
     """
 
@@ -73,6 +79,8 @@ class Scene:
     materials: list[Material]
     vertex_normals: np.ndarray
     vertex_tangents: np.ndarray
+    maps: SurfaceMaps | None = None
+    normals_carried: bool = False
 
     # -- geometry ---------------------------------------------------------------------------
     @property
@@ -124,8 +132,9 @@ class Scene:
 
         ``warp(points (N, 3) f8, t) -> (N, 3)``; if it has ``warp.jacobian(points, t) ->
         (N, 3, 3)`` the tangents are carried by it, otherwise by central differences along each
-        tangent with eps = 1e-4 * diagonal. Normals are recomputed from the warped mesh, tangents
-        become ``J t`` Gram-Schmidt'ed against the new normal. ``rest_vertices``, faces, materials
+        tangent with eps = 1e-4 * diagonal. Normals are recomputed from the warped mesh (carried
+        as ``J^-T n`` when ``normals_carried``), tangents become ``J t`` Gram-Schmidt'ed against
+        the new normal. ``rest_vertices``, faces, materials
         and parts are unchanged (so textures stay attached). Warps compose: deforming a deformed
         scene applies the new warp to its current vertices.
         """
@@ -136,7 +145,14 @@ class Scene:
         new = _check_points(warp(p.copy(), t), n, "warp")
         jac = getattr(warp, "jacobian", None)
         tan = self.vertex_tangents
-        if callable(jac):
+        if self.normals_carried:
+            J = self._jacobian(warp, t)
+            Jt = np.einsum("nij,nj->ni", J, tan)
+            normals = carried_normals(J, self.vertex_normals)
+            bad = ~np.all(np.isfinite(normals), axis=1)
+            if bad.any():  # a degenerate Jacobian: the warped mesh's own normal there
+                normals[bad] = vertex_normals(new, self.faces)[bad]
+        elif callable(jac):
             J = np.asarray(jac(p.copy(), t), np.float64)
             if J.shape != (n, 3, 3):
                 raise InputError(f"warp.jacobian must return shape ({n}, 3, 3), got {J.shape}")
@@ -148,7 +164,8 @@ class Scene:
             plus = _check_points(warp(p + eps * tan, t), n, "warp")
             minus = _check_points(warp(p - eps * tan, t), n, "warp")
             Jt = (plus - minus) / (2.0 * eps)
-        normals = vertex_normals(new, self.faces)
+        if not self.normals_carried:
+            normals = vertex_normals(new, self.faces)
         tangents = orthogonal_tangents(Jt, normals)
         return replace(
             self,
@@ -161,7 +178,29 @@ class Scene:
             materials=list(self.materials),
             vertex_normals=normals,
             vertex_tangents=tangents,
+            maps=None if self.maps is None else self.maps.copy(),
         )
+
+    def _jacobian(self, warp, t: float) -> np.ndarray:
+        """(Nv, 3, 3) the warp's Jacobian at the current vertices (central differences, eps =
+        1e-4 * diagonal, where the warp has no ``jacobian``)."""
+        p = self.vertices
+        n = len(p)
+        jac = getattr(warp, "jacobian", None)
+        if callable(jac):
+            J = np.asarray(jac(p.copy(), t), np.float64)
+            if J.shape != (n, 3, 3):
+                raise InputError(f"warp.jacobian must return shape ({n}, 3, 3), got {J.shape}")
+            if not np.all(np.isfinite(J)):
+                raise InputError("warp.jacobian returned non-finite values")
+            return J
+        eps = 1e-4 * self.diagonal
+        cols = []
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = eps
+            cols.append((_check_points(warp(p + e, t), n, "warp") - _check_points(warp(p - e, t), n, "warp")) / (2 * eps))
+        return np.stack(cols, axis=2)
 
     def copy(self) -> "Scene":
         return replace(
@@ -175,6 +214,7 @@ class Scene:
             materials=list(self.materials),
             vertex_normals=self.vertex_normals.copy(),
             vertex_tangents=self.vertex_tangents.copy(),
+            maps=None if self.maps is None else self.maps.copy(),
         )
 
     # -- checks -----------------------------------------------------------------------------
@@ -202,6 +242,8 @@ class Scene:
             raise SceneError(f"scene {self.name!r}: face_material out of range")
         if self.face_part.min() < 0 or self.face_part.max() >= len(self.part_names):
             raise SceneError(f"scene {self.name!r}: face_part out of range")
+        if self.maps is not None:
+            self.maps.validate(nv, len(self.materials), self.name)
 
 
 def _check_points(a, n: int, what: str) -> np.ndarray:
@@ -237,6 +279,19 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     out[bad] = (0.0, 0.0, 1.0)
     nrm[bad] = 1.0
     return out / nrm[:, None]
+
+
+def carried_normals(J: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Normals (N, 3) carried by Jacobians J (N, 3, 3): unit ``J^-T n`` (the normal of the warped
+    tangent plane), oriented as ``n`` where the warp mirrors; NaN rows where J is singular."""
+    det = np.linalg.det(J)
+    ok = np.abs(det) > 1e-12 * np.maximum(1.0, np.abs(J).max(axis=(1, 2)) ** 3)
+    out = np.full_like(normals, np.nan)
+    if ok.any():
+        m = np.linalg.solve(np.transpose(J[ok], (0, 2, 1)), normals[ok][:, :, None])[:, :, 0]
+        m *= np.sign(det[ok])[:, None]
+        out[ok] = m / np.linalg.norm(m, axis=1, keepdims=True)
+    return out
 
 
 def any_tangents(normals: np.ndarray) -> np.ndarray:
@@ -605,6 +660,28 @@ _BUILDERS = {"doll": _build_doll, "materials": _build_materials, "bunny": _build
 @functools.lru_cache(maxsize=None)
 def _cached(name: str) -> Scene:
     return _BUILDERS[name]()
+
+
+def is_stage_scene(attrs: dict) -> bool:
+    """True when a store's attributes name a scene the light stage can render: a builtin scene
+    or a user mesh the store records (``srf acquire --mesh``)."""
+    sc = attrs.get("scene") or {}
+    if not isinstance(sc, dict):
+        return False
+    return bool(sc.get("builtin") and sc.get("name") in SCENES) or isinstance(sc.get("mesh"), dict)
+
+
+def stage_scene(store) -> tuple[str, Scene]:
+    """(name, Scene) of the scene a store was captured from: a builtin scene, or the user mesh
+    recorded in the store. SceneError for a store of neither (an import of a real capture)."""
+    sc = store.attrs.get("scene") or {}
+    if not is_stage_scene(store.attrs):
+        name = sc.get("name") if isinstance(sc, dict) else sc
+        raise SceneError(f"{store.path}: the ground truth needs a store of a builtin scene ({', '.join(SCENES)}) "
+                         f"or of a user mesh (srf acquire --mesh); this one holds {name!r}")
+    if isinstance(sc.get("mesh"), dict):
+        return str(sc["name"]), store.read_scene()
+    return str(sc["name"]), builtin_scene(sc["name"])
 
 
 def builtin_scene(name: str) -> Scene:

@@ -29,8 +29,9 @@ import numpy as np
 
 from srf import validate
 from srf._kernels import stage as _k
+from srf.capture.maps import shade_inputs
 from srf.capture.materials import MaterialTable, albedo_at, brdf_cos
-from srf.capture.scenes import Scene, any_tangents
+from srf.capture.scenes import Scene, any_tangents, orthogonal_tangents
 from srf.errors import InputError
 from srf.raycast import RayCaster
 from srf.rig import Camera, Rig
@@ -159,6 +160,7 @@ class _Surface:
     wo: np.ndarray  # (N, 3) f4 toward the camera
     mat: np.ndarray  # (N,) i4
     albedo: np.ndarray  # (N, 3) f4
+    pbr: np.ndarray | None = None  # (N, 3) f4 (metallic, alpha_t, alpha_b) of PBR samples
 
 
 class LightStage:
@@ -291,6 +293,13 @@ class LightStage:
         ng[back] *= -1.0
         n[back] *= -1.0
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        mat = sc.face_material[face].astype(np.int32)
+        albedo = albedo_at(self.table, mat, p_rest)
+        pbr = None
+        if self.table.has_pbr:  # a user mesh: texture maps, normal maps, anisotropy directions
+            tg = orthogonal_tangents(tg, n)
+            albedo, pbr, n, tg = shade_inputs(sc.maps, self.table, mat, face, np.hstack([b0, b1, b2]),
+                                              self._f, n, tg, albedo)
         # bend shading normals that face away from the viewer (smooth-normal silhouettes)
         cv = np.sum(n * wo, axis=1)
         bend = cv < _MIN_COS_VIEW
@@ -303,12 +312,10 @@ class LightStage:
         tg[~bad] /= tl[~bad, None]
         if bad.any():
             tg[bad] = any_tangents(n[bad])
-        mat = sc.face_material[face].astype(np.int32)
-        albedo = albedo_at(self.table, mat, p_rest)
         # the BRDF inputs in float32 (what brdf_cos takes): cheaper gathers per light
         f32 = np.float32
         return _Surface(p=p, ng=ng, n=n, n32=n.astype(f32), tangent=tg.astype(f32), wo=wo.astype(f32),
-                        mat=mat, albedo=albedo)
+                        mat=mat, albedo=albedo, pbr=pbr)
 
     def _occluded(self, org, dirs, tfar) -> np.ndarray:
         P = len(org)
@@ -333,7 +340,7 @@ class LightStage:
         ps, pl, att, wi = ps[keep], pl[keep], att[keep], dirs[keep]
         start = np.searchsorted(pl, np.arange(len(light) + 1)).astype(np.int64)
         f = brdf_cos(self.table, surf.mat[ps], surf.albedo[ps], surf.n32[ps], surf.tangent[ps], wi,
-                     surf.wo[ps])
+                     surf.wo[ps], None if surf.pbr is None else surf.pbr[ps])
         _k.accumulate(f, att, ps, start, sample_pixel, np.ascontiguousarray(rgb, np.float64), scale, planes)
         return len(org)
 

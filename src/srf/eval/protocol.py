@@ -70,14 +70,15 @@ def jsonable(x):
 
 
 def scene_of(store):
-    from srf.capture.scenes import SCENES, builtin_scene
+    """(name, Scene) of the stage scene a store shows (a builtin scene or a recorded user
+    mesh); StoreError for an import of a real capture, which has no ground truth."""
+    from srf.capture.scenes import stage_scene
+    from srf.errors import SceneError
 
-    sc = store.attrs.get("scene") or {}
-    name = sc.get("name") if isinstance(sc, dict) else sc
-    if not name or (isinstance(sc, dict) and sc.get("builtin") is False) or name not in SCENES:
-        raise StoreError(f"{store.path}: the static suite needs a store of a builtin scene "
-                         f"(one of {', '.join(SCENES)}) for its ground truth; this one holds {name!r}")
-    return name, builtin_scene(name)
+    try:
+        return stage_scene(store)
+    except SceneError as e:
+        raise StoreError(str(e)) from None
 
 
 def stage_lights(lights):
