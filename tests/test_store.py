@@ -269,3 +269,18 @@ def test_every_chunk_file_written_exists_even_for_an_empty_view(tmp_path):
     # and a deleted one is named
     (root / "masks" / "c" / "0" / "0" / "0").unlink()
     assert "masks/c/0/0/0 of view 0 is missing" in integrity.missing_chunks(str(root), st._written())
+
+
+def test_verify_a_view_without_wide_rows(store_copy):
+    """A view whose codes have no 8-bit rows at all (a low codec target, e.g. a Mitsuba capture's
+    noise floor) writes every inner chunk of codes/wide, while codes/rank's shard omits its
+    all-zero tiles: verify reads those as zeros (it used to raise a shape error)."""
+    import numpy as np
+
+    from srf.store import SrfStore
+
+    s = SrfStore.open(store_copy, mode="r+", require=("codes",))
+    rank = s.read("codes/rank", 0)
+    assert (rank == 0).any() and rank.any()  # some tiles outside the object: absent from the shard
+    s._put_view("codes/wide", 0, np.zeros_like(s.read("codes/wide", 0)))
+    SrfStore.open(store_copy, require=("codes",)).verify()

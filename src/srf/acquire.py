@@ -54,6 +54,11 @@ def acquire(
     up: str = "y",
     scale: str | float = "auto",
     warn: Callable[[str], None] | None = None,
+    backend: str = "stage",
+    mitsuba_spp: int | None = None,
+    max_depth: int | None = None,
+    mitsuba_variant: str = "auto",
+    mitsuba_scene: str | Path | None = None,
 ) -> AcquireResult:
     """Acquire ``scene`` with ``rig`` (or the preset's rig) into the store ``out``.
 
@@ -62,6 +67,12 @@ def acquire(
     placed model (:meth:`SrfStore.write_scene`) so its ground truth needs only the store.
     ``warn`` hears the model's warnings (missing textures, features not rendered) before the
     capture starts; the result lists them too.
+
+    ``backend="mitsuba"`` renders with Mitsuba 3's path tracer (:mod:`srf.capture.mitsuba`):
+    ``mitsuba_spp`` samples per pixel (default 64), ``max_depth`` (default 8; 2 = direct light
+    only), ``mitsuba_variant``; ``mitsuba_scene`` captures a Mitsuba XML scene file as it is
+    (its sensors, emitters and integrator replaced by the rig's). Each view's codec target is
+    lowered to its Monte Carlo noise floor (:func:`noise_psnr_db`) so the codes do not fit noise.
 
     ``encode=False`` (needs ``keep_raw``) leaves compression to ``srf build``.
     ``codec_psnr_db``: the codec's PSNR target (default :data:`srf.codec.TARGET_PSNR_DB`; higher keeps more detail and
@@ -86,7 +97,22 @@ def acquire(
     if rig.height % settings.tile or rig.width % settings.tile:
         raise StoreError(f"image size {rig.width}x{rig.height} must be a multiple of {settings.tile}")
     warnings: list[str] = []
-    if mesh is not None:  # InputError for a bad model, before touching the disk
+    if backend not in ("stage", "mitsuba"):
+        raise StoreError(f"unknown backend {backend!r} (choose stage or mitsuba)")
+    if backend != "mitsuba" and (mitsuba_scene is not None or mitsuba_spp is not None or max_depth is not None):
+        raise StoreError("--mitsuba-scene, --spp and --max-depth need --backend mitsuba")
+    if mitsuba_scene is not None and mesh is not None:
+        raise StoreError("--mitsuba-scene conflicts with --mesh (the Mitsuba scene is the scene)")
+    if mitsuba_scene is not None:
+        mitsuba_scene = Path(mitsuba_scene)
+        if not mitsuba_scene.is_file():
+            raise StoreError(f"{mitsuba_scene}: no such Mitsuba scene file")
+        from srf.capture.mesh import file_digest
+
+        the_scene = None
+        scene_attrs = {"name": mitsuba_scene.stem, "builtin": False,
+                       "mitsuba_scene": {"source": str(mitsuba_scene.resolve()), "sha256": file_digest(mitsuba_scene)}}
+    elif mesh is not None:  # InputError for a bad model, before touching the disk
         from srf.capture.mesh import load_mesh
 
         loaded = load_mesh(mesh, up=up, scale=scale)
@@ -97,8 +123,19 @@ def acquire(
     else:
         the_scene = builtin_scene(scene)  # SceneError for unknown names, before touching the disk
         scene_attrs = {"name": scene, "builtin": True}
+    backend_attrs = {}
+    if backend == "mitsuba":  # built here: a bad setting or scene file is refused before the disk is touched
+        from srf.capture.mitsuba import DEFAULT_MAX_DEPTH, DEFAULT_SPP, MitsubaStage, choose_variant
+
+        m = {"spp": int(mitsuba_spp if mitsuba_spp is not None else DEFAULT_SPP),
+             "max_depth": int(max_depth if max_depth is not None else DEFAULT_MAX_DEPTH),
+             "variant": choose_variant(mitsuba_variant)}
+        mstage = MitsubaStage(the_scene if the_scene is not None else mitsuba_scene, spp=m["spp"],
+                              max_depth=m["max_depth"], variant=m["variant"])
+        backend_attrs = {"backend": "mitsuba", "mitsuba": m}
     # a camera that cannot see the object would carve nothing and image nothing
-    rig.check_sees(np.zeros(3), float(np.linalg.norm(the_scene.vertices, axis=1).max()))
+    radius = float(np.linalg.norm(the_scene.vertices, axis=1).max()) if the_scene is not None else 1.0
+    rig.check_sees(np.zeros(3), radius)
     budget.check_memory(f"acquiring {rig.n_lights} lights of {rig.width}x{rig.height} pixels a view",
                         budget.acquire_bytes(rig.n_lights, rig.width, rig.height, settings.spp))
     budget.check_work(f"acquiring {rig.n_views} views of {rig.width}x{rig.height} pixels",
@@ -121,6 +158,7 @@ def acquire(
             and store.attrs.get("preset") == preset
             and store.rig.same_as(rig)
             and {k: store.settings.get(k) for k in settings.as_attrs()} == settings.as_attrs()
+            and {k: store.settings.get(k) for k in backend_attrs} == backend_attrs
             and bool(store.settings.get("keep_raw")) == keep_raw
             and bool(store.settings.get("encode", True)) == encode
         )
@@ -134,14 +172,16 @@ def acquire(
         remove(part)
         out.parent.mkdir(parents=True, exist_ok=True)
         store = SrfStore.create(part, rig, scene=scene_attrs, preset=preset,
-                                settings={**settings.as_attrs(), "encode": encode}, keep_raw=keep_raw,
+                                settings={**settings.as_attrs(), "encode": encode, **backend_attrs}, keep_raw=keep_raw,
                                 tile=settings.tile)
         if mesh is not None:
             store.write_scene(the_scene)
 
     done = store.views_done()
     todo = np.flatnonzero(~done)
-    stage = LightStage(the_scene, spp=settings.spp)
+    stage = mstage if backend == "mitsuba" else LightStage(the_scene, spp=settings.spp)
+    prev_noise = (store.stage("acquire") or {}).get("noise_psnr_db") or {}
+    noise = {str(k): v for k, v in prev_noise.items()} if isinstance(prev_noise, dict) else {}
     t0 = time.perf_counter()
     rays = 0
     rendered = 0
@@ -156,11 +196,17 @@ def acquire(
         lights = (PointLights(rig.light_pos[v], np.ones_like(rig.light_rgb[v])) if rig.near
                   else DirectionalLights(rig.light_dir[v], np.ones_like(rig.light_rgb[v])))
         img = stage.render(cam, lights)
-        rays += int(img.stats.get("primary_rays", 0)) + int(img.stats.get("shadow_rays", 0))
+        rays += int(img.stats.get("primary_rays", 0)) + int(img.stats.get("shadow_rays", 0)) + int(img.stats.get("samples", 0))
         # the codes are made from the float16 raw a store keeps, so `srf build` reproduces them
         raw = img.images.astype(np.float16)
+        target = settings.target_psnr_db
+        if "noise_mse" in img.stats:  # Monte Carlo noise: the codec stops at its floor
+            n_db = noise_psnr_db(raw.astype(np.float32), img.mask, img.stats["noise_mse"])
+            noise[str(int(v))] = n_db if np.isfinite(n_db) else None
+            if np.isfinite(n_db):
+                target = min(target, n_db)
         code = codec.encode_view(raw.astype(np.float32), img.mask, tile=settings.codec_tile,
-                                 k_max=settings.k_max, target_psnr_db=settings.target_psnr_db) if encode else None
+                                 k_max=settings.k_max, target_psnr_db=target) if encode else None
         store.write_view(int(v), img.mask, raw if keep_raw else None, code)
         rendered += 1
         if progress:
@@ -169,12 +215,13 @@ def acquire(
     prev = store.stage("acquire") or {}
     total_seconds = float(prev.get("seconds", 0.0)) + seconds
     total_rays = int(prev.get("rays", 0)) + rays
+    extra = {"noise_psnr_db": noise} if backend == "mitsuba" else {}
     if not store.views_done().all():
-        store.set_stage("acquire", {"complete": False, "seconds": total_seconds, "rays": total_rays})
+        store.set_stage("acquire", {"complete": False, "seconds": total_seconds, "rays": total_rays, **extra})
         return AcquireResult(part, rig.n_views, rendered, seconds, rays, resumed, warnings)
     store.set_stage("acquire", {
         "complete": True, "seconds": total_seconds, "rays": total_rays,
-        "rays_per_second": total_rays / total_seconds if total_seconds > 0 else 0.0,
+        "rays_per_second": total_rays / total_seconds if total_seconds > 0 else 0.0, **extra,
     })
     if encode:
         store.set_stage("codes", {"complete": True, "target_psnr_db": settings.target_psnr_db,
@@ -183,3 +230,14 @@ def acquire(
         remove(out)
     commit(part, out)
     return AcquireResult(out, rig.n_views, rendered, seconds, rays, resumed, warnings)
+
+
+def noise_psnr_db(images: np.ndarray, mask: np.ndarray, noise_mse: float) -> float:
+    """A view's Monte Carlo noise as a PSNR in the codec's definition (:func:`srf.codec.psnr_db`:
+    the peak is the 99.5th percentile of the object's values): images (L, H, W, 3), mask (H, W),
+    noise_mse the per-value noise variance over the object. inf without noise."""
+    obj = np.asarray(mask) > 0
+    if noise_mse <= 0 or not obj.any():
+        return float("inf")
+    peak = float(np.percentile(images[:, obj], codec.PSNR_PEAK_PERCENTILE))
+    return 10.0 * np.log10(peak * peak / noise_mse) if peak > 0 else float("inf")

@@ -178,6 +178,11 @@ def acquire(
     mesh: Optional[Path] = typer.Option(None, "--mesh", help="Capture your own model instead of a builtin scene: glTF/GLB, OBJ+MTL or PLY (see docs/meshes.md)."),
     up: str = typer.Option("y", "--up", help="The model's up axis, y or z (with --mesh; glTF is y)."),
     scale: str = typer.Option("auto", "--scale", help="auto (fit the stage's sphere) or model units to stage units (with --mesh)."),
+    backend: str = typer.Option("stage", "--backend", help="stage (direct light, Embree) or mitsuba (Mitsuba 3's path tracer: pip install 'srf[mitsuba]')."),
+    spp: Optional[int] = typer.Option(None, "--spp", help="Mitsuba samples per pixel (default 64; with --backend mitsuba)."),
+    max_depth: Optional[int] = typer.Option(None, "--max-depth", help="Mitsuba path length (default 8; 2 = direct light only)."),
+    mitsuba_variant: str = typer.Option("auto", "--mitsuba-variant", help="auto, scalar_rgb or llvm_ad_rgb (needs LLVM 19)."),
+    mitsuba_scene: Optional[Path] = typer.Option(None, "--mitsuba-scene", help="Capture a Mitsuba XML scene as it is (its sensors, emitters and integrator replaced by the rig's)."),
 ):
     """Render a builtin scene or your own model in the virtual light stage into a new SRF store (resumable)."""
     from srf.acquire import acquire as run
@@ -189,12 +194,17 @@ def acquire(
 
     if mesh is not None and given("scene"):
         raise InputError("--scene conflicts with --mesh (the model is the scene)")
+    if mitsuba_scene is not None and given("scene"):
+        raise InputError("--scene conflicts with --mitsuba-scene (the Mitsuba scene is the scene)")
+    if backend != "mitsuba" and (given("mitsuba_variant") or mitsuba_scene is not None or spp is not None
+                                 or max_depth is not None):
+        raise InputError("--spp, --max-depth, --mitsuba-variant and --mitsuba-scene need --backend mitsuba")
     if mesh is None and (given("up") or given("scale")):
         raise InputError(f"{'--up' if given('up') else '--scale'} needs --mesh")
     get_preset(preset)
     _output(output, folder=True)
     the_rig = Rig.from_json(rig) if rig is not None else None
-    what = mesh.name if mesh is not None else scene
+    what = mesh.name if mesh is not None else mitsuba_scene.name if mitsuba_scene is not None else scene
 
     def warn(m: str) -> None:
         err.print(f"[yellow]warning:[/] {escape(one_line(m))}", highlight=False, soft_wrap=True)
@@ -206,10 +216,11 @@ def acquire(
 
         res = run(output, scene=scene, preset=preset, rig=the_rig, keep_raw=keep_raw,
                   overwrite=overwrite, progress=cb, codec_psnr_db=codec_psnr, force=force,
-                  mesh=mesh, up=up, scale=scale, warn=warn)
+                  mesh=mesh, up=up, scale=scale, warn=warn, backend=backend, mitsuba_spp=spp,
+                  max_depth=max_depth, mitsuba_variant=mitsuba_variant, mitsuba_scene=mitsuba_scene)
     rate = ""
     if res.seconds > 0 and res.rays:
-        rate = f", {res.rays / res.seconds / 1e6:.1f} Mrays/s"
+        rate = f", {res.rays / res.seconds / 1e6:.1f} M{'samples' if backend == 'mitsuba' else 'rays'}/s"
     out.print(f"acquired {res.views_rendered} views{' (resumed)' if res.resumed else ''} "
               f"in {res.seconds:.1f} s{rate} -> {res.path}", highlight=False)
 

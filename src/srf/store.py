@@ -357,7 +357,8 @@ class SrfStore:
                         for i, a in arrays:
                             if name == "codes/rank":
                                 rank_blocks[(outer, i)] = a
-                            self._check_values(name, a, s0, rank=rank_blocks.get((outer, i))
+                            # a rank chunk missing from its shard holds only zeros (the fill value)
+                            self._check_values(name, a, s0, rank=rank_blocks.get((outer, i), np.zeros_like(a))
                                                if name == "codes/wide" else None)
                         if progress is not None:
                             progress(name, s0, n0)

@@ -86,13 +86,13 @@ class _StageSource:
         self._stage = None
 
     def _render(self, v: int):
-        from srf.capture.stage import DirectionalLights, LightStage, PointLights
+        from srf.capture.stage import DirectionalLights, PointLights, stage_for
 
         rig = self.rig
         ones = np.ones((rig.n_lights, 3))
         lights = (PointLights(rig.light_pos[v], ones) if rig.near else DirectionalLights(rig.light_dir[v], ones))
         if self._stage is None:
-            self._stage = LightStage(self.scene_, spp=self.spp)
+            self._stage = stage_for(self.scene_, self.store.settings, self.spp)
         img = self._stage.render(rig.camera(v), lights)
         rad = img.images * rig.light_rgb[v][:, None, None, :].astype(np.float32)
         return np.maximum(rad, 0.0).astype(np.float32), img.mask.astype(np.float32)

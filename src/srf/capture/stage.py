@@ -355,3 +355,19 @@ def render_view(scene: Scene, camera: Camera, lights, spp: int = 2, warp=None, t
     if warp is not None:
         scene = scene.deformed(warp, t)
     return LightStage(scene, spp).render(camera, lights, combine=combine)
+
+
+def stage_for(scene, settings: dict | None = None, spp: int | None = None):
+    """The capture backend a store's ``settings`` name (``backend``: ``stage``, the default, or
+    ``mitsuba`` with its ``mitsuba`` settings: spp, max_depth, variant) for ``scene``: a
+    :class:`LightStage` of ``spp`` samples per pixel side (default the settings' ``spp``) or a
+    :class:`srf.capture.mitsuba.MitsubaStage`. The truth of a store comes from the backend that
+    captured it."""
+    settings = settings or {}
+    if settings.get("backend", "stage") == "mitsuba":
+        from srf.capture.mitsuba import MitsubaStage
+
+        m = settings.get("mitsuba") or {}
+        return MitsubaStage(scene, spp=int(m.get("spp", 64)), max_depth=int(m.get("max_depth", 8)),
+                            variant=str(m.get("variant", "auto")))
+    return LightStage(scene, spp=int(spp if spp is not None else settings.get("spp", 2)))

@@ -163,7 +163,7 @@ def run_deform_suite(store_paths, size: tuple[int, int] | None = None, warps=Non
         cam, lights = _view(case.cam, case.lights, c1, max(1.0, r1 / r0))
 
         t0 = time.perf_counter()
-        g = GroundTruth(dscene, gt_spp).render(cam, lights)
+        g = GroundTruth(dscene, gt_spp, store.settings).render(cam, lights)
         gt_s = time.perf_counter() - t0
         mask, k = g.mask, exposure_of(g.images, g.mask)
         regions = class_regions(scene, g.material)
@@ -199,7 +199,7 @@ def run_deform_suite(store_paths, size: tuple[int, int] | None = None, warps=Non
             cam0, lights0 = _moved_back(cam, lights, Q, tr)
         else:
             cam0, lights0 = cam, lights
-        g0 = GroundTruth(scene, gt_spp).render(cam0, lights0)
+        g0 = GroundTruth(scene, gt_spp, store.settings).render(cam0, lights0)
         f0 = rr.render(cam0, lights0)
         k0 = exposure_of(g0.images, g0.mask)
         score(REFERENCE, f0.rgb, f0.stats, {}, mask=g0.mask, k=k0, regions=class_regions(scene, g0.material),

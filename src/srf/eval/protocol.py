@@ -102,10 +102,10 @@ class GroundTruth:
     """Light-stage renders of the scene; remembers each camera's coverage and material ids (the
     reference of ``env_paths`` is a render, but its mask comes from the stage)."""
 
-    def __init__(self, scene, spp: int):
-        from srf.capture.stage import LightStage
+    def __init__(self, scene, spp: int, settings: dict | None = None):
+        from srf.capture.stage import stage_for
 
-        self.stage = LightStage(scene, spp=spp)
+        self.stage = stage_for(scene, settings, spp)  # the backend that captured the store
         self._masks: dict[bytes, np.ndarray] = {}
 
     def render(self, cam: Camera, lights):

@@ -333,7 +333,7 @@ def run_static_suite(store_path, size: tuple[int, int] | None = None, cases=None
     all_cases = {c.name: c for c in static_cases(store.rig, size, seed, env_gt_lights)}
     todo = [all_cases[n] for n in names]
     gt_spp = int(spp if spp is not None else AcquireSettings.from_attrs(store.settings).spp)
-    gt = GroundTruth(scene, gt_spp)
+    gt = GroundTruth(scene, gt_spp, store.settings)
     if figure_dir is not None:
         figure_dir = Path(figure_dir)
         figure_dir.mkdir(parents=True, exist_ok=True)
