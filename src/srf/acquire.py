@@ -59,6 +59,8 @@ def acquire(
     max_depth: int | None = None,
     mitsuba_variant: str = "auto",
     mitsuba_scene: str | Path | None = None,
+    scheduler: str | None = None,
+    workers: int | None = None,
 ) -> AcquireResult:
     """Acquire ``scene`` with ``rig`` (or the preset's rig) into the store ``out``.
 
@@ -81,6 +83,10 @@ def acquire(
     ``force``: run even when the acquisition is estimated to take longer than
     :data:`srf.budget.MAX_WORK_HOURS`.
 
+    ``scheduler`` / ``workers``: render and encode views on a Dask cluster (an address, or a
+    local cluster of that many processes); each task opens the partial store and renders from
+    what it records, this process writes every view.
+
     ``max_views`` stops after rendering that many views (leaving a resumable partial store);
     tests use it to simulate an interruption.
     """
@@ -97,6 +103,9 @@ def acquire(
     if rig.height % settings.tile or rig.width % settings.tile:
         raise StoreError(f"image size {rig.width}x{rig.height} must be a multiple of {settings.tile}")
     warnings: list[str] = []
+    from srf.cluster import check_cluster_args
+
+    check_cluster_args(scheduler, workers)
     if backend not in ("stage", "mitsuba"):
         raise StoreError(f"unknown backend {backend!r} (choose stage or mitsuba)")
     if backend != "mitsuba" and (mitsuba_scene is not None or mitsuba_spp is not None or max_depth is not None):
@@ -187,30 +196,34 @@ def acquire(
     rendered = 0
     if progress:
         progress(int(done.sum()), rig.n_views)
-    for v in todo:
-        if max_views is not None and rendered >= max_views:
-            break
-        cam = rig.camera(int(v))
-        # a reflectance image is the radiance per unit light intensity (docs/rig.md): the rig's
-        # light_rgb describes the scanner's lamps, the renderer applies the new lights' own
-        lights = (PointLights(rig.light_pos[v], np.ones_like(rig.light_rgb[v])) if rig.near
-                  else DirectionalLights(rig.light_dir[v], np.ones_like(rig.light_rgb[v])))
-        img = stage.render(cam, lights)
-        rays += int(img.stats.get("primary_rays", 0)) + int(img.stats.get("shadow_rays", 0)) + int(img.stats.get("samples", 0))
-        # the codes are made from the float16 raw a store keeps, so `srf build` reproduces them
-        raw = img.images.astype(np.float16)
-        target = settings.target_psnr_db
-        if "noise_mse" in img.stats:  # Monte Carlo noise: the codec stops at its floor
-            n_db = noise_psnr_db(raw.astype(np.float32), img.mask, img.stats["noise_mse"])
-            noise[str(int(v))] = n_db if np.isfinite(n_db) else None
-            if np.isfinite(n_db):
-                target = min(target, n_db)
-        code = codec.encode_view(raw.astype(np.float32), img.mask, tile=settings.codec_tile,
-                                 k_max=settings.k_max, target_psnr_db=target) if encode else None
-        store.write_view(int(v), img.mask, raw if keep_raw else None, code)
+    if max_views is not None:
+        todo = todo[:max_views]
+
+    def wrote(v: int, view: "CapturedView") -> None:
+        nonlocal rays, rendered
+        rays += view.rays
+        if view.noise_db is not None or backend == "mitsuba":
+            noise[str(v)] = view.noise_db
+        store.write_view(v, view.mask, view.raw if keep_raw else None, view.code)
         rendered += 1
         if progress:
             progress(int(done.sum()) + rendered, rig.n_views)
+
+    if scheduler is None and workers is None:
+        for v in todo:
+            wrote(int(v), capture_view(stage, rig, int(v), settings, encode))
+    elif len(todo):
+        from distributed import as_completed
+
+        from srf.cluster import close, dask_client
+
+        client, cluster = dask_client(scheduler, workers)
+        try:
+            futs = {client.submit(_capture_stored_view, str(part), int(v), encode, pure=False): int(v) for v in todo}
+            for fut in as_completed(futs):
+                wrote(futs[fut], fut.result())
+        finally:
+            close(client, cluster)
     seconds = time.perf_counter() - t0
     prev = store.stage("acquire") or {}
     total_seconds = float(prev.get("seconds", 0.0)) + seconds
@@ -241,3 +254,61 @@ def noise_psnr_db(images: np.ndarray, mask: np.ndarray, noise_mse: float) -> flo
         return float("inf")
     peak = float(np.percentile(images[:, obj], codec.PSNR_PEAK_PERCENTILE))
     return 10.0 * np.log10(peak * peak / noise_mse) if peak > 0 else float("inf")
+
+
+@dataclass
+class CapturedView:
+    """One view rendered and encoded: mask (H, W) f4, raw (L, H, W, 3) f2, code (a ViewCode or
+    None), rays (or path samples) spent, noise_db (the Monte Carlo noise PSNR, or None)."""
+
+    mask: np.ndarray
+    raw: np.ndarray
+    code: object
+    rays: int
+    noise_db: float | None
+
+
+def capture_view(stage, rig: Rig, v: int, settings: AcquireSettings, encode: bool) -> CapturedView:
+    """Render view v of ``rig`` under its lights at unit intensity with ``stage`` (either
+    backend) and encode it; the codec target drops to the view's noise floor (a Mitsuba capture)."""
+    cam = rig.camera(v)
+    # a reflectance image is the radiance per unit light intensity (docs/rig.md): the rig's
+    # light_rgb describes the scanner's lamps, the renderer applies the new lights' own
+    lights = (PointLights(rig.light_pos[v], np.ones_like(rig.light_rgb[v])) if rig.near
+              else DirectionalLights(rig.light_dir[v], np.ones_like(rig.light_rgb[v])))
+    img = stage.render(cam, lights)
+    rays = int(img.stats.get("primary_rays", 0)) + int(img.stats.get("shadow_rays", 0)) + int(img.stats.get("samples", 0))
+    # the codes are made from the float16 raw a store keeps, so `srf build` reproduces them
+    raw = img.images.astype(np.float16)
+    target, n_db = settings.target_psnr_db, None
+    if "noise_mse" in img.stats:  # Monte Carlo noise: the codec stops at its floor
+        n = noise_psnr_db(raw.astype(np.float32), img.mask, img.stats["noise_mse"])
+        if np.isfinite(n):
+            n_db, target = float(n), min(target, float(n))
+    code = codec.encode_view(raw.astype(np.float32), img.mask, tile=settings.codec_tile,
+                             k_max=settings.k_max, target_psnr_db=target) if encode else None
+    return CapturedView(img.mask, raw, code, rays, n_db)
+
+
+_WORKER_STAGES: dict = {}
+
+
+def _capture_stored_view(path: str, v: int, encode: bool) -> CapturedView:
+    """A Dask worker's task: view v of the (partial) store at ``path``, from what the store
+    records (rig, settings, backend, scene); the stage is built once per worker process."""
+    store = SrfStore.open(path, require=())
+    settings = AcquireSettings.from_attrs(store.settings)
+    key = (path, store.attrs.get("created"))
+    if key not in _WORKER_STAGES:
+        from srf.capture.stage import stage_for
+
+        sc = store.attrs.get("scene") or {}
+        if isinstance(sc.get("mitsuba_scene"), dict):
+            scene = Path(sc["mitsuba_scene"]["source"])
+        else:
+            from srf.capture.scenes import stage_scene
+
+            scene = stage_scene(store)[1]
+        _WORKER_STAGES.clear()
+        _WORKER_STAGES[key] = stage_for(scene, store.settings)
+    return capture_view(_WORKER_STAGES[key], store.rig, v, settings, encode)

@@ -193,6 +193,10 @@ def _check_carve_tolerance(t) -> float:
 
 
 def _encode_view(store: SrfStore, v: int, tile: int, k_max: int, target_psnr_db: float):
+    # a path-traced view's codes stop at its recorded Monte Carlo noise floor, as at acquisition
+    noise = ((store.stage("acquire") or {}).get("noise_psnr_db") or {}).get(str(v))
+    if noise is not None:
+        target_psnr_db = min(target_psnr_db, float(noise))
     return codec.encode_view(store.images(v), store.mask(v), tile=tile, k_max=k_max,
                              target_psnr_db=target_psnr_db)
 
@@ -246,6 +250,13 @@ def store_info(store: SrfStore) -> dict:
         "rays_per_second": acq.get("rays_per_second"),
         "stages": {k: bool(v.get("complete")) for k, v in stages.items()},
     }
+    st = a.get("settings") or {}
+    d["backend"] = st.get("backend", "stage")
+    if d["backend"] == "mitsuba":  # the path tracer's settings and the noise it left per view
+        d["mitsuba"] = st.get("mitsuba")
+        noise = [x for x in (acq.get("noise_psnr_db") or {}).values() if x is not None]
+        if noise:
+            d["noise_psnr_db_mean"], d["noise_psnr_db_min"] = float(np.mean(noise)), float(np.min(noise))
     mesh = (a.get("scene") or {}).get("mesh")
     if isinstance(mesh, dict):  # srf acquire --mesh: where the model came from and how it was placed
         d["mesh"] = {k: mesh.get(k) for k in ("source", "format", "up", "center", "scale", "vertices", "faces")}

@@ -183,6 +183,8 @@ def acquire(
     max_depth: Optional[int] = typer.Option(None, "--max-depth", help="Mitsuba path length (default 8; 2 = direct light only)."),
     mitsuba_variant: str = typer.Option("auto", "--mitsuba-variant", help="auto, scalar_rgb or llvm_ad_rgb (needs LLVM 19)."),
     mitsuba_scene: Optional[Path] = typer.Option(None, "--mitsuba-scene", help="Capture a Mitsuba XML scene as it is (its sensors, emitters and integrator replaced by the rig's)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://host:8786): render views on that cluster."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Render views on a local Dask cluster of N processes."),
 ):
     """Render a builtin scene or your own model in the virtual light stage into a new SRF store (resumable)."""
     from srf.acquire import acquire as run
@@ -217,7 +219,8 @@ def acquire(
         res = run(output, scene=scene, preset=preset, rig=the_rig, keep_raw=keep_raw,
                   overwrite=overwrite, progress=cb, codec_psnr_db=codec_psnr, force=force,
                   mesh=mesh, up=up, scale=scale, warn=warn, backend=backend, mitsuba_spp=spp,
-                  max_depth=max_depth, mitsuba_variant=mitsuba_variant, mitsuba_scene=mitsuba_scene)
+                  max_depth=max_depth, mitsuba_variant=mitsuba_variant, mitsuba_scene=mitsuba_scene,
+                  scheduler=scheduler, workers=workers)
     rate = ""
     if res.seconds > 0 and res.rays:
         rate = f", {res.rays / res.seconds / 1e6:.1f} M{'samples' if backend == 'mitsuba' else 'rays'}/s"

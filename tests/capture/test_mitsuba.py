@@ -139,6 +139,11 @@ def test_acquisition_records_the_backend_and_its_noise(mitsuba_store):
     for v, x in noise.items():
         assert psnr[int(v)] >= min(40.5, x) - 0.5
     assert s.stage("impostor")["hull_error_mean"] < 0.05  # the bunny's truth, as for stage captures
+    from srf.build import store_info
+
+    info = store_info(s)
+    assert info["backend"] == "mitsuba" and info["mitsuba"]["spp"] == 16
+    assert min(noise.values()) == pytest.approx(info["noise_psnr_db_min"])
 
 
 def test_truth_comes_from_the_capturing_backend(mitsuba_store):
@@ -189,7 +194,8 @@ def test_cli_backend_errors_are_one_line(tmp_path):
     for args in (["--backend", "nope"], ["--spp", "8"], ["--max-depth", "3"],
                  ["--backend", "mitsuba", "--mitsuba-scene", str(tmp_path / "none.xml")],
                  ["--backend", "mitsuba", "--spp", "1"], ["--backend", "mitsuba", "--mitsuba-variant", "cuda"],
-                 ["--backend", "mitsuba", "--mitsuba-scene", str(tmp_path / "none.xml"), "--scene", "bunny"]):
+                 ["--backend", "mitsuba", "--mitsuba-scene", str(tmp_path / "none.xml"), "--scene", "bunny"],
+                 ["--workers", "0"], ["--workers", "2", "--scheduler", "tcp://localhost:1"]):
         r = runner.invoke(app, ["acquire", "--preset", "tiny", "-o", str(tmp_path / "s.srf"), *args])
         assert r.exit_code == 2, (args, r.output)
         assert "Traceback" not in r.output and r.output.strip().count("\n") == 0, (args, r.output)
@@ -207,3 +213,39 @@ def test_combined_lights_render_once_and_match_the_sum(lambert_scene):
     one = ms.render(cam, lights, combine=True)
     assert one.images.shape == per.shape
     assert abs(10 * math.log10(one.images.sum() / per.sum())) < 0.1
+
+
+def test_acquisition_on_a_dask_cluster_equals_the_local_one(tmp_path):
+    """Views rendered on worker processes (each opens the partial store and renders from what it
+    records) are the views a local acquisition writes: the stage bit for bit; Mitsuba's with the
+    same seeds too."""
+    from srf.acquire import acquire
+    from srf.store import SrfStore
+
+    for backend, kw in (("stage", {}), ("mitsuba", {"mitsuba_spp": 4, "max_depth": 2})):
+        a, b = tmp_path / f"{backend}_a.srf", tmp_path / f"{backend}_b.srf"
+        acquire(a, scene="bunny", preset="tiny", backend=backend, **kw)
+        res = acquire(b, scene="bunny", preset="tiny", backend=backend, workers=2, **kw)
+        assert res.views_rendered == 24
+        sa, sb = SrfStore.open(a, require=("codes",)), SrfStore.open(b, require=("codes",))
+        np.testing.assert_array_equal(sa.masks(), sb.masks())
+        for v in (0, 11, 23):
+            np.testing.assert_array_equal(sa.read("codes/coef", v), sb.read("codes/coef", v))
+        if backend == "mitsuba":
+            assert sa.stage("acquire")["noise_psnr_db"] == sb.stage("acquire")["noise_psnr_db"]
+
+
+def test_rebuilt_codes_keep_the_noise_floor(tmp_path):
+    """srf build --force re-encodes a Mitsuba capture's raw images at each view's recorded noise
+    floor, reproducing the acquisition's codes."""
+    from srf.acquire import acquire
+    from srf.build import build
+    from srf.store import SrfStore
+
+    p = tmp_path / "k.srf"
+    acquire(p, scene="bunny", preset="tiny", backend="mitsuba", mitsuba_spp=4, max_depth=2, keep_raw=True)
+    before = SrfStore.open(p, require=("codes",)).read("codes/psnr_db").copy()
+    build(p, force=True)
+    after = SrfStore.open(p, require=("codes",)).read("codes/psnr_db")
+    np.testing.assert_allclose(after, before, atol=1e-4)
+    assert before.max() < 40.0  # 4 spp: every view's codes stopped below the 40.5 dB default
