@@ -346,13 +346,15 @@ def _brute_query(C32, P, p, v, eye, res_w, visrow, width, height, margin, mask, 
     """Brute-force selection of one query over all cameras (passes 1 and 2, then the
     view-extrapolation fallback): the (up to len(sk)) valid cameras of smallest (key, index)
     into sk, sc, sx, sy. Returns (count, fallback)."""
-    _camera_keys(C32, p, v, eye, res_w, visrow, True, mask, key)
+    # runtime flags, not literals: one compiled specialization of _camera_keys, not two
+    vis_on = key.shape[0] >= 0
+    _camera_keys(C32, p, v, eye, res_w, visrow, vis_on, mask, key)
     _chunk_min(key, cm)
     m = _select_valid(key, cm, kbuf, P, p, width, height, margin, sk, sc, sx, sy)
     if m > 0:
         return m, False
     # view extrapolation: rank without the visibility test
-    _camera_keys(C32, p, v, eye, res_w, visrow, False, mask, key)
+    _camera_keys(C32, p, v, eye, res_w, visrow, not vis_on, mask, key)
     _chunk_min(key, cm)
     m = _select_valid(key, cm, kbuf, P, p, width, height, margin, sk, sc, sx, sy)
     return m, True
@@ -1187,13 +1189,15 @@ def camera_select_fast(p, v, C, P, width, height, margin, vis, k, eye, res_w, n_
             if r < R_FAR * r_min and vv > VV_MIN and vv < VV_MAX:
                 delta = asin_upper(r / r_min) + ANGLE_MARGIN
                 g = cube_cell(vx64, vy64, vz64, n_face)
+                # runtime flag and count, not literals: one compiled _fast_query / _walk_cell
+                vis_on = N >= 0
                 m, done, nbad = _fast_query(C32, P, p[n], vx, vy, vz, vv, rw, e, use_res, vis[n],
-                                            True, cell_cams[g], cell_lb[g], delta, full, width,
-                                            height, margin, isbad, bad, 0, sk, sc, sx, sy)
+                                            vis_on, cell_cams[g], cell_lb[g], delta, full, width,
+                                            height, margin, isbad, bad, n - n, sk, sc, sx, sy)
                 if done and m == 0:  # a complete search found no visible camera
                     fb[n] = True
                     m, done, nbad = _fast_query(C32, P, p[n], vx, vy, vz, vv, rw, e, use_res,
-                                                vis[n], False, cell_cams[g], cell_lb[g], delta,
+                                                vis[n], not vis_on, cell_cams[g], cell_lb[g], delta,
                                                 full, width, height, margin, isbad, bad, nbad,
                                                 sk, sc, sx, sy)
                 for i in range(nbad):
