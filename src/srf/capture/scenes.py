@@ -143,29 +143,20 @@ class Scene:
         p = self.vertices
         n = len(p)
         new = _check_points(warp(p.copy(), t), n, "warp")
-        jac = getattr(warp, "jacobian", None)
         tan = self.vertex_tangents
-        if self.normals_carried:
+        if self.normals_carried or callable(getattr(warp, "jacobian", None)):
             J = self._jacobian(warp, t)
             Jt = np.einsum("nij,nj->ni", J, tan)
-            normals = carried_normals(J, self.vertex_normals)
-            bad = ~np.all(np.isfinite(normals), axis=1)
-            if bad.any():  # a degenerate Jacobian: the warped mesh's own normal there
-                normals[bad] = vertex_normals(new, self.faces)[bad]
-        elif callable(jac):
-            J = np.asarray(jac(p.copy(), t), np.float64)
-            if J.shape != (n, 3, 3):
-                raise InputError(f"warp.jacobian must return shape ({n}, 3, 3), got {J.shape}")
-            if not np.all(np.isfinite(J)):
-                raise InputError("warp.jacobian returned non-finite values")
-            Jt = np.einsum("nij,nj->ni", J, tan)
-        else:
+        else:  # only the tangents are carried: differences along them (2 warp calls, not 6)
             eps = 1e-4 * self.diagonal
             plus = _check_points(warp(p + eps * tan, t), n, "warp")
             minus = _check_points(warp(p - eps * tan, t), n, "warp")
             Jt = (plus - minus) / (2.0 * eps)
-        if not self.normals_carried:
-            normals = vertex_normals(new, self.faces)
+        normals = vertex_normals(new, self.faces)
+        if self.normals_carried:
+            carried = carried_normals(J, self.vertex_normals)
+            ok = np.all(np.isfinite(carried), axis=1)  # a degenerate Jacobian: the warped mesh's own normal there
+            normals[ok] = carried[ok]
         tangents = orthogonal_tangents(Jt, normals)
         return replace(
             self,
