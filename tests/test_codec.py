@@ -252,6 +252,59 @@ def test_rank_r_input_is_reproduced_with_r_rows():
     assert two.rank.max() == 2 and two.psnr_db < 35.0
 
 
+def test_first_argmin_upto_is_the_first_running_minimizer():
+    rng = np.random.default_rng(3)
+    f = rng.integers(0, 5, size=(7, 3, 12)).astype(np.float64)  # ties on purpose
+    fmin = np.minimum.accumulate(f, axis=2)
+    got = codec._first_argmin_upto(f, fmin)
+    for i, c, r in np.ndindex(7, 3, 12):
+        assert got[i, c, r] == int(np.argmin(f[i, c, : r + 1]))
+
+
+def _noisy_view(seed=5):
+    """A clean rank-3 view with heavy white noise on a quarter of it: (clean, noisy, mask, noise map)."""
+    rng = np.random.default_rng(seed)
+    L, H, W, r = 24, 64, 64, 3
+    basis = np.abs(rng.normal(size=(r, L)))
+    a = rng.uniform(0.2, 1.0, (H, W, 3, r))
+    clean = np.einsum("hwck,kl->lhwc", a, basis).astype(np.float32) / 4.0
+    sigma = np.zeros((H, W), np.float32)
+    sigma[:32, :32] = 0.25  # the noisy quarter (glints behind glass, say)
+    noisy = clean + sigma[None, :, :, None] * rng.normal(size=clean.shape).astype(np.float32)
+    noise_map = (sigma ** 2 * L * 3).astype(np.float32)  # variance summed over lights and channels
+    return clean, noisy, np.ones((H, W), np.float32), noise_map
+
+
+def test_noise_floor_spends_no_bytes_on_noise_and_keeps_clean_tiles():
+    """A per-pixel noise floor: the noisy tiles are coded down to their noise (not fitted), the
+    clean tiles keep the target; a global target lowered to the noise level (the old floor)
+    ruins the clean tiles, and no floor fits the noise at many times the bytes."""
+    clean, noisy, mask, noise_map = _noisy_view()
+    quiet = np.zeros_like(mask)
+    quiet[32:, :] = 1.0
+    quiet[:32, 32:] = 1.0
+    target = 40.0
+    floor = codec.encode_view(noisy, mask, tile=16, target_psnr_db=target, noise=noise_map)
+    none = codec.encode_view(noisy, mask, tile=16, target_psnr_db=target)
+    noise_db = 10 * np.log10(codec._peak(noisy[:, mask > 0]) ** 2 / float(noise_map.mean() / 72.0))
+    lowered = codec.encode_view(noisy, mask, tile=16, target_psnr_db=float(noise_db))
+    dec = {k: codec.decode_view(c) for k, c in (("floor", floor), ("none", none), ("lowered", lowered))}
+    q = {k: codec.psnr_db(noisy * quiet[None, :, :, None], d * quiet[None, :, :, None], quiet) for k, d in dec.items()}
+    # clean tiles near the target: the view's budget is theirs alone (3/4 of the pixels: -1.25 dB)
+    assert q["floor"] >= target - 2.0, q
+    assert q["lowered"] < target - 6.0, q  # a global floor spends the noise's budget on them
+    assert floor.code_bytes < 0.5 * none.code_bytes, (floor.code_bytes, none.code_bytes)
+    # against the noise-free signal the floor's code is no worse than the noisy data itself
+    noisy_q = (slice(None), slice(0, 32), slice(0, 32))
+    err_code = np.mean((dec["floor"][noisy_q] - clean[noisy_q]) ** 2)
+    err_data = np.mean((noisy[noisy_q] - clean[noisy_q]) ** 2)
+    assert err_code < err_data, (err_code, err_data)
+    # the reported PSNR is the plain one (noise included) and matches the decode
+    assert codec.psnr_db(noisy, dec["floor"], mask) == pytest.approx(floor.psnr_db, abs=0.01)
+    with pytest.raises(InputError, match="noise"):
+        codec.encode_view(noisy, mask, tile=16, noise=noise_map[:10])
+
+
 def test_image_size_not_a_multiple_of_the_tile(views):
     images, mask = views[2]
     images, mask = images[:, 3:61, 5:55], mask[3:61, 5:55]  # 58 x 50

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from srf import budget, codec
+from srf.capture import MITSUBA_SCENES
 from srf.capture.scenes import builtin_scene
 from srf.capture.stage import DirectionalLights, LightStage, PointLights
 from srf.errors import StoreError
@@ -38,6 +39,18 @@ class AcquireResult:
     warnings: list[str] = field(default_factory=list)
 
 
+#: Mitsuba settings of builtin scenes that need other defaults: the mug's refraction needs
+#: longer paths, and finite lights, which a path tracer can reach through glass and beer
+#: (ideal lights are seen through refraction never: docs/mitsuba.md).
+SCENE_MITSUBA = {"mug": {"max_depth": 16, "light_size_deg": 8.0}}
+
+
+def default_backend(scene: str | None) -> str:
+    """The backend a capture of the builtin ``scene`` (None: a user's model) gets by default:
+    ``mitsuba`` for :data:`srf.capture.MITSUBA_SCENES`, else the light stage."""
+    return "mitsuba" if scene in MITSUBA_SCENES else "stage"
+
+
 def acquire(
     out: str | Path,
     scene: str = "doll",
@@ -54,11 +67,12 @@ def acquire(
     up: str = "y",
     scale: str | float = "auto",
     warn: Callable[[str], None] | None = None,
-    backend: str = "stage",
+    backend: str | None = None,
     mitsuba_spp: int | None = None,
     max_depth: int | None = None,
     mitsuba_variant: str = "auto",
     mitsuba_scene: str | Path | None = None,
+    light_size_deg: float | None = None,
     scheduler: str | None = None,
     workers: int | None = None,
 ) -> AcquireResult:
@@ -72,9 +86,13 @@ def acquire(
 
     ``backend="mitsuba"`` renders with Mitsuba 3's path tracer (:mod:`srf.capture.mitsuba`):
     ``mitsuba_spp`` samples per pixel (default 64), ``max_depth`` (default 8; 2 = direct light
-    only), ``mitsuba_variant``; ``mitsuba_scene`` captures a Mitsuba XML scene file as it is
-    (its sensors, emitters and integrator replaced by the rig's). Each view's codec target is
-    lowered to its Monte Carlo noise floor (:func:`noise_psnr_db`) so the codes do not fit noise.
+    only), ``mitsuba_variant``, ``light_size_deg`` the acquisition lights' angular diameter
+    (default 0: ideal lights); the builtin scenes of :data:`srf.capture.MITSUBA_SCENES` (the
+    mug) default to this backend and to their own :data:`SCENE_MITSUBA` settings.
+    ``mitsuba_scene`` captures a Mitsuba XML scene file as it is
+    (its sensors, emitters and integrator replaced by the rig's). Each view's Monte Carlo noise
+    per pixel is the codec's floor (``codec.encode_view(noise=)``, kept in the store's ``noise``
+    array) so the codes do not fit noise; its level is recorded (:func:`noise_psnr_db`).
 
     ``encode=False`` (needs ``keep_raw``) leaves compression to ``srf build``.
     ``codec_psnr_db``: the codec's PSNR target (default :data:`srf.codec.TARGET_PSNR_DB`; higher keeps more detail and
@@ -106,10 +124,16 @@ def acquire(
     from srf.cluster import check_cluster_args
 
     check_cluster_args(scheduler, workers)
+    builtin = scene if mesh is None and mitsuba_scene is None else None
+    if backend is None:
+        backend = default_backend(builtin)
     if backend not in ("stage", "mitsuba"):
         raise StoreError(f"unknown backend {backend!r} (choose stage or mitsuba)")
-    if backend != "mitsuba" and (mitsuba_scene is not None or mitsuba_spp is not None or max_depth is not None):
-        raise StoreError("--mitsuba-scene, --spp and --max-depth need --backend mitsuba")
+    if backend != "mitsuba" and (mitsuba_scene is not None or mitsuba_spp is not None or max_depth is not None
+                                 or light_size_deg is not None):
+        raise StoreError("--mitsuba-scene, --spp, --max-depth and --light-size need --backend mitsuba")
+    if backend != "mitsuba" and builtin in MITSUBA_SCENES:
+        raise StoreError(f"the {builtin} needs the Mitsuba backend (its glass and beer refract): --backend mitsuba")
     if mitsuba_scene is not None and mesh is not None:
         raise StoreError("--mitsuba-scene conflicts with --mesh (the Mitsuba scene is the scene)")
     if mitsuba_scene is not None:
@@ -136,11 +160,15 @@ def acquire(
     if backend == "mitsuba":  # built here: a bad setting or scene file is refused before the disk is touched
         from srf.capture.mitsuba import DEFAULT_MAX_DEPTH, DEFAULT_SPP, MitsubaStage, choose_variant
 
+        own = SCENE_MITSUBA.get(builtin, {})
         m = {"spp": int(mitsuba_spp if mitsuba_spp is not None else DEFAULT_SPP),
-             "max_depth": int(max_depth if max_depth is not None else DEFAULT_MAX_DEPTH),
+             "max_depth": int(max_depth if max_depth is not None else own.get("max_depth", DEFAULT_MAX_DEPTH)),
              "variant": choose_variant(mitsuba_variant)}
+        size = light_size_deg if light_size_deg is not None else own.get("light_size_deg", 0.0)
+        if size:  # recorded only when finite (stores of ideal lights stay as they were)
+            m["light_size_deg"] = float(size)
         mstage = MitsubaStage(the_scene if the_scene is not None else mitsuba_scene, spp=m["spp"],
-                              max_depth=m["max_depth"], variant=m["variant"])
+                              max_depth=m["max_depth"], variant=m["variant"], light_size_deg=float(size))
         backend_attrs = {"backend": "mitsuba", "mitsuba": m}
     # a camera that cannot see the object would carve nothing and image nothing
     radius = float(np.linalg.norm(the_scene.vertices, axis=1).max()) if the_scene is not None else 1.0
@@ -204,7 +232,7 @@ def acquire(
         rays += view.rays
         if view.noise_db is not None or backend == "mitsuba":
             noise[str(v)] = view.noise_db
-        store.write_view(v, view.mask, view.raw if keep_raw else None, view.code)
+        store.write_view(v, view.mask, view.raw if keep_raw else None, view.code, view.noise)
         rendered += 1
         if progress:
             progress(int(done.sum()) + rendered, rig.n_views)
@@ -259,13 +287,15 @@ def noise_psnr_db(images: np.ndarray, mask: np.ndarray, noise_mse: float) -> flo
 @dataclass
 class CapturedView:
     """One view rendered and encoded: mask (H, W) f4, raw (L, H, W, 3) f2, code (a ViewCode or
-    None), rays (or path samples) spent, noise_db (the Monte Carlo noise PSNR, or None)."""
+    None), rays (or path samples) spent, noise_db (the Monte Carlo noise PSNR, or None), noise
+    (H, W) f4 the per-pixel noise energy (a path-traced view; the codec's floor), or None."""
 
     mask: np.ndarray
     raw: np.ndarray
     code: object
     rays: int
     noise_db: float | None
+    noise: np.ndarray | None = None
 
 
 def capture_view(stage, rig: Rig, v: int, settings: AcquireSettings, encode: bool) -> CapturedView:
@@ -280,14 +310,16 @@ def capture_view(stage, rig: Rig, v: int, settings: AcquireSettings, encode: boo
     rays = int(img.stats.get("primary_rays", 0)) + int(img.stats.get("shadow_rays", 0)) + int(img.stats.get("samples", 0))
     # the codes are made from the float16 raw a store keeps, so `srf build` reproduces them
     raw = img.images.astype(np.float16)
-    target, n_db = settings.target_psnr_db, None
-    if "noise_mse" in img.stats:  # Monte Carlo noise: the codec stops at its floor
+    target, n_db, noise = settings.target_psnr_db, None, img.stats.get("noise_map")
+    if "noise_mse" in img.stats:  # Monte Carlo noise: the codec spends no bytes below its floor
         n = noise_psnr_db(raw.astype(np.float32), img.mask, img.stats["noise_mse"])
         if np.isfinite(n):
-            n_db, target = float(n), min(target, float(n))
+            n_db = float(n)
+            if noise is None:  # no per-pixel floor: the view's target drops to its noise level
+                target = min(target, n_db)
     code = codec.encode_view(raw.astype(np.float32), img.mask, tile=settings.codec_tile,
-                             k_max=settings.k_max, target_psnr_db=target) if encode else None
-    return CapturedView(img.mask, raw, code, rays, n_db)
+                             k_max=settings.k_max, target_psnr_db=target, noise=noise) if encode else None
+    return CapturedView(img.mask, raw, code, rays, n_db, noise)
 
 
 _WORKER_STAGES: dict = {}

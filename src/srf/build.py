@@ -193,12 +193,14 @@ def _check_carve_tolerance(t) -> float:
 
 
 def _encode_view(store: SrfStore, v: int, tile: int, k_max: int, target_psnr_db: float):
-    # a path-traced view's codes stop at its recorded Monte Carlo noise floor, as at acquisition
-    noise = ((store.stage("acquire") or {}).get("noise_psnr_db") or {}).get(str(v))
-    if noise is not None:
-        target_psnr_db = min(target_psnr_db, float(noise))
+    # a path-traced view's codes keep its recorded Monte Carlo noise floor, as at acquisition:
+    # per pixel (stores since the noise array), else the view's noise level as the target
+    noise = store.noise(v)
+    level = ((store.stage("acquire") or {}).get("noise_psnr_db") or {}).get(str(v))
+    if noise is None and level is not None:
+        target_psnr_db = min(target_psnr_db, float(level))
     return codec.encode_view(store.images(v), store.mask(v), tile=tile, k_max=k_max,
-                             target_psnr_db=target_psnr_db)
+                             target_psnr_db=target_psnr_db, noise=noise)
 
 
 def _encode_stored_view(path: str, v: int, tile: int, k_max: int, target_psnr_db: float):

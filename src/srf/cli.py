@@ -168,8 +168,8 @@ class _LazyProgress:
 def acquire(
     ctx: typer.Context,
     output: Path = typer.Option(..., "-o", "--output", help="Store to write (a directory, e.g. doll.srf)."),
-    scene: str = typer.Option("doll", "--scene", help="Builtin scene: doll, materials or bunny."),
-    preset: str = typer.Option("demo", "--preset", help="Rig and settings preset: tiny, demo or doll."),
+    scene: str = typer.Option("doll", "--scene", help="Builtin scene: doll, materials, bunny or mug (the mug: Mitsuba backend)."),
+    preset: str = typer.Option("demo", "--preset", help="Rig and settings preset: tiny, demo, doll or mug."),
     rig: Optional[Path] = typer.Option(None, "--rig", help="Rig JSON replacing the preset's rig (see docs/rig.md)."),
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Also store the raw float16 images."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store or partial acquisition."),
@@ -178,9 +178,10 @@ def acquire(
     mesh: Optional[Path] = typer.Option(None, "--mesh", help="Capture your own model instead of a builtin scene: glTF/GLB, OBJ+MTL or PLY (see docs/meshes.md)."),
     up: str = typer.Option("y", "--up", help="The model's up axis, y or z (with --mesh; glTF is y)."),
     scale: str = typer.Option("auto", "--scale", help="auto (fit the stage's sphere) or model units to stage units (with --mesh)."),
-    backend: str = typer.Option("stage", "--backend", help="stage (direct light, Embree) or mitsuba (Mitsuba 3's path tracer: pip install 'srf[mitsuba]')."),
+    backend: Optional[str] = typer.Option(None, "--backend", help="stage (direct light, Embree) or mitsuba (Mitsuba 3's path tracer: pip install 'srf[mitsuba]'); default stage, mitsuba for the mug."),
     spp: Optional[int] = typer.Option(None, "--spp", help="Mitsuba samples per pixel (default 64; with --backend mitsuba)."),
-    max_depth: Optional[int] = typer.Option(None, "--max-depth", help="Mitsuba path length (default 8; 2 = direct light only)."),
+    max_depth: Optional[int] = typer.Option(None, "--max-depth", help="Mitsuba path length (default 8, the mug 16; 2 = direct light only)."),
+    light_size: Optional[float] = typer.Option(None, "--light-size", help="Mitsuba: the acquisition lights' angular diameter in degrees (default 0: ideal lights; the mug 8)."),
     mitsuba_variant: str = typer.Option("auto", "--mitsuba-variant", help="auto, scalar_rgb or llvm_ad_rgb (needs LLVM 19)."),
     mitsuba_scene: Optional[Path] = typer.Option(None, "--mitsuba-scene", help="Capture a Mitsuba XML scene as it is (its sensors, emitters and integrator replaced by the rig's)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://host:8786): render views on that cluster."),
@@ -198,9 +199,12 @@ def acquire(
         raise InputError("--scene conflicts with --mesh (the model is the scene)")
     if mitsuba_scene is not None and given("scene"):
         raise InputError("--scene conflicts with --mitsuba-scene (the Mitsuba scene is the scene)")
+    from srf.acquire import default_backend
+
+    backend = backend if backend is not None else default_backend(scene if mesh is None and mitsuba_scene is None else None)
     if backend != "mitsuba" and (given("mitsuba_variant") or mitsuba_scene is not None or spp is not None
-                                 or max_depth is not None):
-        raise InputError("--spp, --max-depth, --mitsuba-variant and --mitsuba-scene need --backend mitsuba")
+                                 or max_depth is not None or light_size is not None):
+        raise InputError("--spp, --max-depth, --light-size, --mitsuba-variant and --mitsuba-scene need --backend mitsuba")
     if mesh is None and (given("up") or given("scale")):
         raise InputError(f"{'--up' if given('up') else '--scale'} needs --mesh")
     get_preset(preset)
@@ -220,7 +224,7 @@ def acquire(
                   overwrite=overwrite, progress=cb, codec_psnr_db=codec_psnr, force=force,
                   mesh=mesh, up=up, scale=scale, warn=warn, backend=backend, mitsuba_spp=spp,
                   max_depth=max_depth, mitsuba_variant=mitsuba_variant, mitsuba_scene=mitsuba_scene,
-                  scheduler=scheduler, workers=workers)
+                  light_size_deg=light_size, scheduler=scheduler, workers=workers)
     rate = ""
     if res.seconds > 0 and res.rays:
         rate = f", {res.rays / res.seconds / 1e6:.1f} M{'samples' if backend == 'mitsuba' else 'rays'}/s"

@@ -272,7 +272,14 @@ def _check_inputs(images, mask, tile, k_max, target_psnr_db):
     return images, mask, int(tile), int(k_max)
 
 
-def _allocate(total, g8, g4, n_pix, row_cost, tile_cost, budget):
+def _first_argmin_upto(f, fmin):
+    """(n, 3, K + 1) int: for each r, the first w <= r where f reaches its running minimum."""
+    # the running minimum drops exactly where f first reaches a new minimum: carry that index
+    new = np.concatenate([np.ones(f.shape[:2] + (1,), bool), fmin[:, :, 1:] < fmin[:, :, :-1]], axis=2)
+    return np.maximum.accumulate(np.where(new, np.arange(f.shape[2])[None, None, :], 0), axis=2)
+
+
+def _allocate(total, g8, g4, n_pix, row_cost, tile_cost, budget, floor=None):
     """Rate allocation over the tiles of a view (Lagrangian rate-distortion search).
 
     total (n, 3) f8: energy of each tile's color components; g8, g4 (n, 3, K) f8: error removed
@@ -283,7 +290,10 @@ def _allocate(total, g8, g4, n_pix, row_cost, tile_cost, budget):
     For a price lam per byte every tile minimizes error + lam * bytes exactly over (R, r, w) (the
     best w <= r is a running minimum, so this is O(K) per color component); lam is bisected to
     the largest price whose total error is within ``budget`` (all useful rows if even lam = 0
-    misses it). Returns R (n,), r (n, 3), w (n, 3) ints and the model's total error.
+    misses it). ``floor`` (n, 3) f8: error each color component may keep for free (its share of
+    the tile's Monte Carlo noise energy): only the error above it counts, so no bytes go into
+    fitting noise, and a noisy tile does not use up the budget of the clean ones. Returns R
+    (n,), r (n, 3), w (n, 3) ints and the model's total (counted) error.
     """
     n, _, K = g8.shape
     if n == 0:
@@ -295,11 +305,18 @@ def _allocate(total, g8, g4, n_pix, row_cost, tile_cost, budget):
     k = np.arange(K + 1)
     npx = n_pix[:, None, None].astype(np.float64)
 
+    fl = None if floor is None else np.asarray(floor, np.float64)[:, :, None]
+
     def solve(lam):
         # bytes of (r, w): npx (w + (r - w) / 2) + scale bytes r; error: total - c8[w] - (c4[r] - c4[w])
         f = c4 - c8 + lam * 0.5 * npx * k  # the part that depends on w alone
         fmin = np.minimum.accumulate(f, axis=2)
-        J = total[:, :, None] - c4 + lam * (0.5 * npx + _SCALE_BYTES) * k + fmin  # best w <= r
+        if fl is None:
+            J = total[:, :, None] - c4 + lam * (0.5 * npx + _SCALE_BYTES) * k + fmin  # best w <= r
+        else:  # the counted error is the part above the floor (w chosen as without it)
+            ws = _first_argmin_upto(f, fmin)
+            e_r = total[:, :, None] - c4 + fmin - lam * 0.5 * npx * ws
+            J = np.maximum(e_r - fl, 0.0) + lam * ((0.5 * npx + _SCALE_BYTES) * k + 0.5 * npx * ws)
         Jb = np.minimum.accumulate(J, axis=2)  # best r <= R per color component
         R = np.argmin(Jb.sum(axis=1) + lam * (row_cost[:, None] * k + tile_cost[:, None] * (k > 0)), axis=1)
         r = np.argmin(np.where(k[None, None, :] <= R[:, None, None], J, np.inf), axis=2)
@@ -308,6 +325,8 @@ def _allocate(total, g8, g4, n_pix, row_cost, tile_cost, budget):
         w = np.argmax((f <= fm_r) & (k[None, None, :] <= r[:, :, None]), axis=2)
         tk = lambda c, i: np.take_along_axis(c, i[:, :, None], axis=2)[:, :, 0]  # noqa: E731
         err = total - tk(c8, w) - (tk(c4, r) - tk(c4, w))
+        if fl is not None:
+            err = err - fl[:, :, 0]
         return r.max(axis=1), r, w, float(np.maximum(err, 0.0).sum())
 
     sol = solve(0.0)
@@ -331,6 +350,7 @@ def encode_view(
     tile: int = DEFAULT_TILE,
     k_max: int = 32,
     target_psnr_db: float = TARGET_PSNR_DB,
+    noise: np.ndarray | None = None,
 ) -> ViewCode:
     """Compress one view's reflectance images.
 
@@ -340,6 +360,10 @@ def encode_view(
     used); target_psnr_db: the error budget, with :func:`psnr_db`'s definition, quantization
     included. Returns a :class:`ViewCode`; its ``psnr_db`` is measured on the actual decode and
     meets the target unless the target is out of reach of int8 codes with k_max rows.
+    noise (H, W): the images' Monte Carlo noise energy per pixel (the variance of each value,
+    summed over lights and channels; a path-traced capture): each tile's error up to its noise
+    energy is free, the target applies to the error above it (the psnr_db reported is the
+    plain one, noise included).
     """
     images, mask, T, k_max = _check_inputs(images, mask, tile, k_max, target_psnr_db)
     L, H, W, _ = images.shape
@@ -364,6 +388,12 @@ def encode_view(
     # which are not stored: a tile keeps a bit mask of its lit lights and those entries only
     lit = np.any(Xs != 0, axis=(1, 2))  # (n, L)
     n_lit = lit.sum(axis=1)
+    tile_noise = None
+    if noise is not None:
+        nz = np.asarray(noise, np.float64)
+        if nz.shape != (H, W) or not np.all(np.isfinite(nz)) or nz.min() < 0:
+            raise InputError(f"noise must be a finite non-negative (H, W) = ({H}, {W}) array, got {nz.shape}")
+        tile_noise = _to_tiles(np.where(obj, nz, 0.0), T).sum(axis=1)[live]  # (n,)
 
     # 1. color rotation: rows of D are the tile's principal colors (float16, as stored)
     cm = np.einsum("bpcl,bpdl->bcd", Xs, Xs, dtype=np.float64)
@@ -402,8 +432,10 @@ def encode_view(
     s8 = s8.reshape(n, 3, Kc)
     s4 = s4.reshape(n, 3, Kc)
 
+    floor = None if tile_noise is None else np.repeat(tile_noise[:, None] / 3.0, 3, axis=1)
+
     def assemble(bud):
-        R, r, w, model = _allocate(total, g8, g4, n_pix, row_cost, tile_cost, bud)
+        R, r, w, model = _allocate(total, g8, g4, n_pix, row_cost, tile_cost, bud, floor)
         is8 = rows[None, None, :] < w[:, :, None]  # (n, 3, Kc)
         is4 = ~is8 & (rows[None, None, :] < r[:, :, None])
         q = np.where(is8[:, :, None, :], q8, np.where(is4[:, :, None, :], q4, 0))  # (n, 3, P, Kc)
@@ -412,20 +444,21 @@ def encode_view(
         # measured error of exactly what a decoder computes
         Yh = np.matmul(q.astype(np.float32) * scale[:, :, None, :], basis[:, None].astype(np.float32))
         Xh = np.einsum("bdpl,bdc->bpcl", Yh, D.astype(np.float32))
-        e = float(np.einsum("bpcl,bpcl->", Xs - Xh, Xs - Xh, dtype=np.float64))
-        return R, r, w, q, scale, basis, model, e
+        e_t = np.einsum("bpcl,bpcl->b", Xs - Xh, Xs - Xh, dtype=np.float64)
+        e = float(e_t.sum() if tile_noise is None else np.maximum(e_t - tile_noise, 0.0).sum())
+        return R, r, w, q, scale, basis, model, e, float(e_t.sum())
 
     best = assemble(budget)
     bud = budget
     for _ in range(6):  # the error model is first order in the basis error: close any gap
-        model, e = best[-2:]
+        model, e = best[-3:-1]
         if e <= budget * 1.0005 or budget <= 0:
             break
         bud = min(bud, model) * budget / e * 0.999  # below the last model error: a new solution
         trial = assemble(bud)
-        if trial[-1] < e:
+        if trial[-2] < e:
             best = trial
-    R, r, w, q, scale, basis, _, e = best
+    R, r, w, q, scale, basis, _, _, e = best
     mse = e / (n_obj * L * 3) if n_obj else 0.0
 
     # scatter the coded tiles into the view's arrays

@@ -666,6 +666,16 @@ PRESETS: dict[str, Preset] = {
         ),
         spp=2, hull_resolution=256, surfel_spacing_px=1.0, tile=32,
     ),
+    # the paper's mug set (216 views over 180 degrees, 44 lights) scaled down so a Mitsuba
+    # capture takes minutes on two cores: 36 views all around, 18 lights
+    "mug": Preset(
+        "mug",
+        TurntableSpec(
+            name="mug", camera_elevations_deg=(5.0, 30.0), steps=18, width=128, height=128,
+            light_elevations_deg=(-15.0, 20.0, 55.0), light_rotations=6,
+        ),
+        spp=2, hull_resolution=128, surfel_spacing_px=0.3, tile=16,
+    ),
 }
 
 

@@ -256,6 +256,8 @@ class SrfStore:
             out.append(("masks", self.group["masks"], done))
             if self.has("images"):
                 out.append(("images", self.group["images"], done))
+            if self.has("noise"):
+                out.append(("noise", self.group["noise"], done))
         if self.has("codes/coef"):
             from srf.codec import CODE_ARRAYS
 
@@ -479,6 +481,15 @@ class SrfStore:
         integrity.check_finite(self.path, "masks (coverage)", m, 0.0, 1.0, row="of view")
         return m
 
+    def noise(self, v: int) -> np.ndarray | None:
+        """(H, W) float32 Monte Carlo noise energy per pixel of view v (the variance of each
+        value summed over lights and channels; a path-traced capture), or None."""
+        if not self.has("noise"):
+            return None
+        n = self.read("noise", v).astype(np.float32)
+        integrity.check_finite(self.path, f"noise of view {v},", n, 0.0)
+        return n
+
     def mask(self, v: int) -> np.ndarray:
         """(H, W) float32 coverage of view v, in [0, 1]."""
         m = self.read("masks", v).astype(np.float32)
@@ -533,11 +544,21 @@ class SrfStore:
             cg["raw_bytes"][v] = code.raw_bytes
             cg["code_bytes"][v] = code.code_bytes
 
-    def write_view(self, v: int, mask: np.ndarray, images: np.ndarray | None, code) -> None:
-        """Write every array of view v, then mark the view done (the flag is written last)."""
+    def write_view(self, v: int, mask: np.ndarray, images: np.ndarray | None, code,
+                   noise: np.ndarray | None = None) -> None:
+        """Write every array of view v, then mark the view done (the flag is written last).
+        ``noise`` (H, W): a path-traced view's Monte Carlo noise energy per pixel (array
+        ``noise``, made with the first such view), the codec's floor when it is rebuilt."""
         self._put_view("masks", v, mask.astype(np.float16))
         if images is not None and self.has("images"):
             self._put_view("images", v, images.astype(np.float16))
+        if noise is not None:
+            if not self.has("noise"):
+                with zarr.config.set(integrity.WRITE_EMPTY):
+                    self.group.create_array("noise", shape=(self.n_views, self.rig.height, self.rig.width),
+                                            dtype="f4", chunks=(1, self.rig.height, self.rig.width),
+                                            compressors=_COMPRESSORS, fill_value=0)
+            self._put_view("noise", v, np.asarray(noise, np.float32))
         if code is not None:
             self.write_code(v, code)
         with zarr.config.set(integrity.WRITE_EMPTY):

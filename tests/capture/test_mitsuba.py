@@ -249,3 +249,85 @@ def test_rebuilt_codes_keep_the_noise_floor(tmp_path):
     after = SrfStore.open(p, require=("codes",)).read("codes/psnr_db")
     np.testing.assert_allclose(after, before, atol=1e-4)
     assert before.max() < 40.0  # 4 spp: every view's codes stopped below the 40.5 dB default
+
+
+def test_finite_lights_keep_the_ideal_lights_irradiance(lambert_scene):
+    """A finite light (a sphere of 6 degrees seen from the origin) gives a diffuse object the
+    ideal light's irradiance: directional and point lights, within 0.1 dB of radiance."""
+    rig = get_preset("tiny").rig()
+    ideal = MitsubaStage(lambert_scene, spp=64, max_depth=2, variant="scalar_rgb")
+    finite = MitsubaStage(lambert_scene, spp=64, max_depth=2, variant="scalar_rgb", light_size_deg=6.0)
+    cam = rig.camera(5)
+    for lights in (DirectionalLights(rig.light_dir[5][1:3]),
+                   PointLights(np.array([[1.5, -1.0, 1.2]]), np.array([[4.0, 3.0, 2.0]]))):
+        a, b = ideal.render(cam, lights), finite.render(cam, lights)
+        np.testing.assert_allclose(a.mask, b.mask, atol=1e-6)
+        assert b.stats["light_size_deg"] == 6.0
+        for j in range(len(a.images)):
+            ratio_db = 10 * math.log10(b.images[j].sum() / a.images[j].sum())
+            assert abs(ratio_db) < 0.1, (type(lights).__name__, j, ratio_db)
+    with pytest.raises(InputError, match="light size"):
+        MitsubaStage(lambert_scene, spp=4, light_size_deg=45.0)
+    with pytest.raises(InputError, match="away from the origin"):
+        finite.render(cam, PointLights(np.zeros((1, 3)), np.ones((1, 3))))
+
+
+def test_the_mug_refracts_and_needs_finite_lights():
+    """The builtin mug: its glass, beer and foam render through Mitsuba's own BSDFs (volpath);
+    ideal lights reach the beer behind the glass never (a path tracer cannot connect them
+    through refraction), finite lights do, and the backlit beer shows amber (red > blue)."""
+    from srf.capture.scenes import builtin_scene
+    from srf.rig import Camera
+
+    mug = builtin_scene("mug")
+    assert set(mug.material_classes) == {"glass", "liquid", "foam"}
+    cam = Camera.orbit(0.0, 10.0, 4.0, 32.0, 48, 48)
+    back = DirectionalLights(np.array([[-0.94, 0.0, 0.34]]))  # behind the mug, seen through it
+    ideal = MitsubaStage(mug, spp=16, max_depth=16, variant="scalar_rgb")
+    finite = MitsubaStage(mug, spp=16, max_depth=16, variant="scalar_rgb", light_size_deg=16.0)
+    assert finite.volumetric and finite.media
+    a, b = ideal.render(cam, back), finite.render(cam, back)
+    beer = (a.material == mug.materials.index(next(m for m in mug.materials if m.name == "glass"))) & (
+        np.arange(48)[:, None] > 28)  # the glass's lower half: the beer behind it
+    assert beer.sum() > 50
+    assert a.images[0][beer].max() < 1e-6
+    lit = b.images[0][beer]
+    assert lit.sum() > 0 and lit[:, 0].sum() > 1.5 * lit[:, 2].sum(), lit.sum(axis=0)
+    assert a.mask.sum() > 200 and np.abs(a.mask - b.mask).mean() < 0.01
+
+
+def test_the_mug_needs_the_mitsuba_backend(tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(app, ["acquire", "--scene", "mug", "--preset", "tiny", "--backend", "stage", "-o",
+                            str(tmp_path / "m.srf")])
+    assert r.exit_code == 2 and "Mitsuba backend" in r.output and "Traceback" not in r.output, r.output
+    r = runner.invoke(app, ["acquire", "--scene", "doll", "--preset", "tiny", "--light-size", "5", "-o",
+                            str(tmp_path / "m.srf")])
+    assert r.exit_code == 2 and "need --backend mitsuba" in r.output, r.output
+    assert not (tmp_path / "m.srf").exists() and not (tmp_path / "m.srf.partial").exists()
+
+
+def test_a_mug_store_captures_relights_and_deforms(tmp_path):
+    """The mug through the whole pipeline on a small rig: Mitsuba by default with its own
+    settings (depth 16, 8-degree lights, recorded), the per-pixel noise kept, the impostor
+    built, and the deform suite scored against Mitsuba's truth of the warped mug."""
+    from srf.acquire import acquire
+    from srf.build import build
+    from srf.eval.deform import run_deform_suite
+    from srf.rig import Rig, TurntableSpec
+    from srf.store import SrfStore
+
+    rig = Rig.turntable(TurntableSpec(name="mini", camera_elevations_deg=(5.0, 35.0), steps=4, width=32,
+                                      height=32, light_elevations_deg=(20.0, 60.0), light_rotations=2))
+    p = tmp_path / "mug.srf"
+    acquire(p, scene="mug", preset="tiny", rig=rig, mitsuba_spp=8, mitsuba_variant="scalar_rgb")
+    build(p)
+    st = SrfStore.open(p, require=("codes", "impostor"))
+    assert st.settings["backend"] == "mitsuba"
+    assert st.settings["mitsuba"] == {"spp": 8, "max_depth": 16, "variant": "scalar_rgb", "light_size_deg": 8.0}
+    noise = st.noise(3)
+    assert noise.shape == (32, 32) and noise.max() > 0 and np.all(noise[st.mask(3) == 0] == 0)
+    recs = run_deform_suite([p], warps=["rigid"], methods=("rotation", "none"), spp=8)
+    got = {(r["material"], r["lookup"]) for r in recs}
+    assert ("glass", "rotation") in got and ("all", "undeformed") in got
+    assert all(np.isfinite(r["psnr_db"]) for r in recs)

@@ -26,7 +26,7 @@ the builtin materials, so 128 x 128 renders with 2 x 2 supersampling do not alia
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,6 +35,9 @@ from srf._kernels import materials as _k
 from srf.errors import InputError
 
 MATERIAL_CLASSES = ("wood", "fabric", "specular", "anisotropic", "plastic")
+#: Classes of materials only the Mitsuba backend renders as they are (the mug's glass, beer and
+#: foam): their ``mitsuba`` BSDF replaces the translation of their kind.
+EXTRA_CLASSES = ("glass", "liquid", "foam")
 LAMBERT, PLASTIC, METAL, ANISO_METAL, PBR = _k.LAMBERT, _k.PLASTIC, _k.METAL, _k.ANISO_METAL, _k.PBR
 TEX_NONE, TEX_WOOD, TEX_FABRIC = _k.TEX_NONE, _k.TEX_WOOD, _k.TEX_FABRIC
 
@@ -69,14 +72,20 @@ class Material:
     metallic: float = 0.0
     anisotropy: float = 0.0
     anisotropy_rotation: float = 0.0
+    #: a Mitsuba 3 BSDF dictionary used instead of the translation of ``kind`` (glass, liquids),
+    #: with an optional ``"medium"`` entry: the homogeneous medium inside the part
+    #: (:mod:`srf.capture.mitsuba`); the builtin stage renders ``kind`` as a stand-in
+    mitsuba: dict | None = field(default=None, compare=False, hash=False)
 
     def __post_init__(self):
         def bad(msg):
             raise InputError(f"material {self.name!r}: {msg}")
 
-        if self.material_class not in MATERIAL_CLASSES:
+        if self.material_class not in MATERIAL_CLASSES + EXTRA_CLASSES:
             bad(f"unknown material class {self.material_class!r} "
-                f"(expected one of {MATERIAL_CLASSES})")
+                f"(expected one of {MATERIAL_CLASSES + EXTRA_CLASSES})")
+        if self.mitsuba is not None and not (isinstance(self.mitsuba, dict) and isinstance(self.mitsuba.get("type"), str)):
+            bad(f"mitsuba must be a Mitsuba BSDF dictionary with a 'type', got {self.mitsuba!r}")
         if self.kind not in _KIND_NAMES:
             bad(f"unknown BRDF kind {self.kind!r} (expected 0..4)")
         if self.texture not in _TEX_NAMES:

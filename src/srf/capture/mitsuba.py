@@ -19,9 +19,15 @@ Conventions (checked against the stage by the convention test in tests/capture/t
   ``intensity``. Each acquisition light is one render (the emitter's parameters updated in
   place), so images are per unit intensity like the stage's.
 - **Noise**: each image is the mean of two independent halves of the sample budget; their
-  difference estimates the Monte Carlo noise (``StageImage.stats["noise_mse"]``: the mean
-  image's per-value variance over the object's pixels), which the acquisition uses to keep the
-  codec from spending bytes below the noise floor (:func:`srf.acquire.noise_psnr_db`).
+  difference estimates the Monte Carlo noise: ``StageImage.stats["noise_mse"]`` (the mean
+  image's per-value variance over the object's pixels, reported as
+  :func:`srf.acquire.noise_psnr_db`) and ``stats["noise_map"]`` (H, W) (that variance summed
+  over lights and channels per pixel), which the codec takes as a per-tile floor so it spends
+  no bytes on noise (:func:`srf.codec.encode_view`'s ``noise``).
+- **Finite lights** (``light_size_deg`` > 0): each light is a sphere of that angular diameter
+  seen from the origin with a black surface (:meth:`MitsubaStage._sphere_light`), so paths
+  through glass and liquids, which never reach an ideal light, see it; irradiance at normal
+  incidence (directional) or intensity (point) as the ideal light's.
 
 Scene translation (srf Scene -> Mitsuba): one PLY mesh per material (positions, the scene's
 vertex normals, UVs, vertex colours), and per material kind:
@@ -62,6 +68,10 @@ from srf.rig import Camera
 VARIANTS = ("auto", "scalar_rgb", "llvm_ad_rgb")
 DEFAULT_SPP = 64
 DEFAULT_MAX_DEPTH = 8
+#: Distance of a finite directional light's sphere from the origin (scene units): far enough
+#: that its direction and irradiance vary by 0.1 % over the unit sphere.
+FAR_LIGHT = 1000.0
+MAX_LIGHT_SIZE_DEG = 30.0
 
 
 def import_mitsuba():
@@ -157,7 +167,7 @@ class MitsubaStage:
     :func:`choose_variant`, ``seed`` the sampler's."""
 
     def __init__(self, scene, spp: int = DEFAULT_SPP, max_depth: int = DEFAULT_MAX_DEPTH,
-                 variant: str = "auto", seed: int = 0):
+                 variant: str = "auto", seed: int = 0, light_size_deg: float = 0.0):
         from srf.capture.scenes import Scene
 
         validate.positive_int(spp, "Mitsuba samples per pixel")
@@ -169,8 +179,15 @@ class MitsubaStage:
         self.variant = choose_variant(variant)
         self.mi.set_variant(self.variant)
         self.spp, self.max_depth, self.seed = int(spp), int(max_depth), int(seed)
+        if not (isinstance(light_size_deg, (int, float, np.floating)) and np.isfinite(light_size_deg)
+                and 0.0 <= light_size_deg <= MAX_LIGHT_SIZE_DEG):
+            raise InputError(f"light size must be an angle in [0, {MAX_LIGHT_SIZE_DEG:g}] degrees, got {light_size_deg!r}")
+        self.light_size_deg = float(light_size_deg)
         self._tmp = tempfile.TemporaryDirectory(prefix="srf-mitsuba-")
         self.xml: Path | None = None
+        # set by the translation: a material brings its own Mitsuba BSDF / a medium; then the
+        # ``volpath`` integrator renders (its shadow rays pass null and thin-dielectric surfaces)
+        self.volumetric = self.media = False
         if isinstance(scene, Scene):
             self.scene = scene
             self._shapes = self._translate(scene, Path(self._tmp.name))
@@ -212,8 +229,17 @@ class MitsubaStage:
                 color = albedo_at(table, np.full(len(used), mid, np.int32), sc.rest_vertices[used])
             ply = tmp / f"m{mid}.ply"
             write_ply(ply, v, remap[fm], n, uv, color)
-            shapes[f"m{mid}"] = {"type": "ply", "filename": str(ply), "face_normals": False,
-                                 "bsdf": self._bsdf(m, kind, mid, color is not None, maps, tmp)}
+            shape = {"type": "ply", "filename": str(ply), "face_normals": False}
+            if m.mitsuba is not None:  # the material's own Mitsuba BSDF (glass, liquids), its medium inside
+                bsdf = {k: val for k, val in m.mitsuba.items() if k != "medium"}
+                if "medium" in m.mitsuba:
+                    shape["interior"] = dict(m.mitsuba["medium"])
+                    self.media = True
+                shape["bsdf"] = bsdf
+                self.volumetric = True
+            else:
+                shape["bsdf"] = self._bsdf(m, kind, mid, color is not None, maps, tmp)
+            shapes[f"m{mid}"] = shape
         return shapes
 
     def _bsdf(self, m, kind, mid, has_color, maps, tmp: Path) -> dict:
@@ -270,6 +296,11 @@ class MitsubaStage:
         def emitter(p, c):
             # many lights at once: sampled in proportion to their power
             w = {"sampling_weight": float(max(c))} if where is not None else {}
+            if self.light_size_deg > 0.0:
+                centre, radius, radiance = self._sphere_light(point, p, c)
+                return {"type": "sphere", "center": centre, "radius": radius,
+                        "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}},
+                        "emitter": {"type": "area", "radiance": {"type": "rgb", "value": radiance}, **w}}
             c = {"type": "rgb", "value": [float(x) for x in c]}
             if point:
                 return {"type": "point", "position": [float(x) for x in p], "intensity": c, **w}
@@ -279,8 +310,29 @@ class MitsubaStage:
             lights = {"srf_light": emitter([0.0, 0.0, 10.0] if point else [0.0, 0.0, 1.0], [1.0, 1.0, 1.0])}
         else:
             lights = {f"srf_light_{j}": emitter(p, c) for j, (p, c) in enumerate(zip(where, rgb)) if max(c) > 0}
-        integ = {"type": "path", "max_depth": self.max_depth, "hide_emitters": True}
+        integ = {"type": "volpath" if self.volumetric else "path", "max_depth": self.max_depth,
+                 "hide_emitters": True}
         return mi.load_dict({"type": "scene", "integrator": integ, "sensor": sensor, **lights, **self._shapes})
+
+    def _sphere_light(self, point: bool, p, c):
+        """(centre, radius, radiance) of a finite light of ``light_size_deg`` (its angular
+        diameter seen from the origin): a point light of intensity c at p becomes a sphere of
+        radius |p| sin(size / 2) and radiance c / (pi r^2) (the same intensity toward every
+        far point); a directional light of irradiance c a sphere at :data:`FAR_LIGHT` along
+        its direction with radiance c / (pi sin^2(size / 2)), which gives irradiance c at
+        normal incidence."""
+        sa = float(np.sin(np.radians(self.light_size_deg) / 2.0))
+        p = np.asarray(p, np.float64)
+        if point:
+            d = float(np.linalg.norm(p))
+            radius = d * sa
+            if radius <= 0.0:
+                raise InputError("a finite point light needs a position away from the origin")
+            centre, radiance = p, np.asarray(c, np.float64) / (np.pi * radius * radius)
+        else:
+            centre, radius = FAR_LIGHT * p, FAR_LIGHT * sa
+            radiance = np.asarray(c, np.float64) / (np.pi * sa * sa)
+        return [float(x) for x in centre], float(radius), [float(x) for x in radiance]
 
     def _xml_shapes(self) -> dict:
         """The shapes of the user's XML scene (its sensors, emitters and integrator dropped),
@@ -347,7 +399,11 @@ class MitsubaStage:
             rgb = [float(x) for x in lights.rgb[j]]
             if max(rgb) <= 0:
                 continue
-            if point:
+            if self.light_size_deg > 0.0:
+                centre, radius, radiance = self._sphere_light(point, where[j], rgb)
+                params["srf_light.to_world"] = mi.ScalarTransform4f().translate(centre).scale([radius] * 3)
+                params["srf_light.emitter.radiance.value"] = mi.Color3f(*radiance)
+            elif point:
                 params["srf_light.position"] = mi.ScalarPoint3f(*[float(x) for x in where[j]])
                 params["srf_light.intensity.value"] = mi.Color3f(*rgb)
             else:
@@ -364,6 +420,8 @@ class MitsubaStage:
         obj = mask > 0
         # the variance of the mean of two independent halves, over the object's pixels
         noise_mse = float(np.mean((a[:, obj, :3] - b[:, obj, :3]) ** 2) / 4.0) if obj.any() and L else 0.0
+        # per pixel: the variance of each mean value, summed over lights and channels (the codec's floor)
+        noise_map = (np.sum((a[..., :3] - b[..., :3]) ** 2, axis=(0, 3)) / 4.0).astype(np.float32)
         if self._ids is not None:
             ids = self._ids.render(camera, DirectionalLights(np.array([[0.0, 0.0, 1.0]]), np.zeros((1, 3))))
             depth, material, part = ids.depth, ids.material, ids.part
@@ -373,6 +431,7 @@ class MitsubaStage:
             part = material.copy()
         out = img[0] if combine else img
         stats = {"samples": int(H * W * self.spp * L), "spp": self.spp, "noise_mse": noise_mse,
-                 "seconds": time.perf_counter() - t0, "variant": self.variant}
+                 "seconds": time.perf_counter() - t0, "variant": self.variant,
+                 "light_size_deg": self.light_size_deg, "noise_map": noise_map}
         return StageImage(images=np.maximum(out, 0.0).astype(np.float32), mask=mask.astype(np.float32),
                           depth=depth, material=material, part=part, stats=stats)

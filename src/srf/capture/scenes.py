@@ -20,6 +20,11 @@ Builtin scenes (:data:`SCENES`):
   90 + 72 k degrees, the ring shifted so the bounding box is centered.
 - ``bunny``: the Stanford bunny (``srf/data/bunny.ply``, public domain), rotated +Y up to +Z
   up, centered, scaled to radius 0.9, Loop-subdivided once, glossy plastic.
+- ``mug``: the paper's second object, a glass beer mug about half full (:data:`MUG`): part
+  ``glass`` (a thin revolved wall with a rounded rim, a thick base, a D-shaped solid handle at
+  +Y), ``beer`` (an absorbing amber liquid) and ``foam``. Its materials carry Mitsuba BSDFs
+  (class glass, liquid, foam): only the Mitsuba backend captures it
+  (:data:`srf.capture.MITSUBA_SCENES`).
 
 Deformation: :meth:`Scene.deformed` warps the vertices, recomputes the normals from the warped
 mesh and carries the tangents by the warp's Jacobian. That is the ground truth for deformed
@@ -37,7 +42,7 @@ import trimesh
 
 from srf.capture import SCENES, doll  # SCENES re-exported: the builtin names
 from srf.capture.maps import SurfaceMaps
-from srf.capture.materials import MATERIAL_CLASSES, Material, builtin_materials
+from srf.capture.materials import LAMBERT, MATERIAL_CLASSES, PLASTIC, Material, builtin_materials
 from srf.errors import InputError, SceneError
 
 # Radius that every builtin scene stays inside (the rig presets assume the unit sphere).
@@ -329,9 +334,11 @@ class _Part:
     vertices: np.ndarray  # (n, 3) f8
     faces: np.ndarray  # (f, 3) i8
     tangents: np.ndarray  # (n, 3) f8
+    #: (f,) index into the part's tuple of material names (one closed part of several materials)
+    face_slot: np.ndarray | None = None
 
     def transformed(self, R: np.ndarray, c: np.ndarray) -> "_Part":
-        return _Part(self.vertices @ R.T + c, self.faces, self.tangents @ R.T)
+        return _Part(self.vertices @ R.T + c, self.faces, self.tangents @ R.T, self.face_slot)
 
 
 def _revolve(r: np.ndarray, z: np.ndarray, sections: int) -> _Part:
@@ -407,12 +414,13 @@ def _frame_from_z(axis: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(a, x), a], axis=1)
 
 
-def _tube(path: np.ndarray, radius: float, sides: int = BRAID_SIDES) -> _Part:
+def _tube(path: np.ndarray, radius: float, sides: int = BRAID_SIDES, up=(0.0, 0.0, 1.0)) -> _Part:
     """A closed tube of constant ``radius`` around the closed polyline ``path`` (M, 3).
 
     Vertices come in rings of ``sides``, one ring per path point. The cross-section frame uses
-    the component of +Z orthogonal to the path tangent, so the path must never run vertically
-    (fine for the horizontal cords here). Tangents follow the path (the anisotropy direction
+    the component of ``up`` (default +Z) orthogonal to the path tangent, so the path must never
+    run along ``up`` (fine for the horizontal cords here, and for the mug's handle, which lies
+    in a plane normal to its ``up``). Tangents follow the path (the anisotropy direction
     of a brushed strand). Raises ValueError where the path bends tighter than the radius (the
     tube would fold through itself).
     """
@@ -423,7 +431,7 @@ def _tube(path: np.ndarray, radius: float, sides: int = BRAID_SIDES) -> _Part:
     kappa = np.linalg.norm(np.roll(T, -1, axis=0) - T, axis=1) / seg
     if kappa.max() * radius >= 0.9:
         raise ValueError(f"tube folds: bend radius {1 / kappa.max():.4g} vs tube radius {radius:.4g}")
-    up = np.array([0.0, 0.0, 1.0])
+    up = np.asarray(up, np.float64)
     N = up - (T @ up)[:, None] * T
     N /= np.linalg.norm(N, axis=1, keepdims=True)
     B = np.cross(T, N)
@@ -507,7 +515,8 @@ def _rounded_cylinder(radius: float, z0: float, z1: float, fillet: float, sectio
 
 
 def _assemble(name: str, parts: list[tuple[str, str, _Part]], materials: list[Material]) -> Scene:
-    """parts: (part name, material name, mesh); parts with one name are merged into one part."""
+    """parts: (part name, material name, mesh); parts with one name are merged into one part. A
+    tuple of material names assigns them by the mesh's ``face_slot``."""
     mat_names = [m.name for m in materials]
     part_names: list[str] = []
     V, Fs, T, FM, FP = [], [], [], [], []
@@ -518,7 +527,10 @@ def _assemble(name: str, parts: list[tuple[str, str, _Part]], materials: list[Ma
         Fs.append(p.faces + off)
         V.append(p.vertices)
         T.append(p.tangents)
-        FM.append(np.full(len(p.faces), mat_names.index(mname), np.int32))
+        if isinstance(mname, tuple):  # several materials on one closed part, by face slot
+            FM.append(np.array([mat_names.index(n) for n in mname], np.int32)[p.face_slot])
+        else:
+            FM.append(np.full(len(p.faces), mat_names.index(mname), np.int32))
         FP.append(np.full(len(p.faces), part_names.index(pname), np.int32))
         off += len(p.vertices)
     verts = np.concatenate(V)
@@ -575,6 +587,104 @@ def _build_materials() -> Scene:
     parts = [(f"swatch_{m.material_class}", m.name, _sphere(0.29, c, rings=40, sections=80))
              for m, c in zip(mats, centers)]
     return _assemble("materials", parts, mats)
+
+
+#: The mug as modelled (scene units, before centring): the glass's outer radius at the foot and
+#: at the rim, its foot and rim heights, the wall and base thickness, the beer's level (the
+#: glass about half full) and the foam's height.
+MUG = {"r_foot": 0.33, "r_rim": 0.37, "z_foot": -0.58, "z_rim": 0.52, "wall": 0.025, "base": 0.10,
+       "z_beer": 0.0, "foam": 0.11, "gap": 0.004, "handle_radius": 0.035}
+
+
+def _mug_materials() -> list[Material]:
+    """The mug's materials: Mitsuba BSDFs (their stage kinds are stand-ins, never used to capture).
+
+    ``glass``: the outer and rim surfaces of the thin wall, Mitsuba's ``thindielectric`` (IOR
+    1.5; a glass sheet's reflection and transmission without the wall's sub-millimetre lateral
+    shift, which lets shadow rays reach the beer and the foam through the wall);
+    ``glass_inner``: the wall's inner surface, ``null`` (the sheet above is the whole wall);
+    ``glass_solid``: the handle, solid ``dielectric`` glass; ``beer``: a ``dielectric`` of IOR
+    1.33 around an absorbing amber medium; ``foam``: diffuse.
+    """
+    beer_medium = {"type": "homogeneous", "albedo": {"type": "rgb", "value": [0.0, 0.0, 0.0]},
+                   "sigma_t": {"type": "rgb", "value": [0.09, 0.32, 1.0]}, "scale": 5.0}
+    return [
+        Material("glass", "glass", PLASTIC, albedo=(0.02, 0.02, 0.02), roughness=0.02,
+                 mitsuba={"type": "thindielectric", "int_ior": 1.5, "ext_ior": 1.0}),
+        Material("glass_inner", "glass", PLASTIC, albedo=(0.02, 0.02, 0.02), roughness=0.02,
+                 mitsuba={"type": "null"}),
+        Material("glass_solid", "glass", PLASTIC, albedo=(0.02, 0.02, 0.02), roughness=0.02,
+                 mitsuba={"type": "dielectric", "int_ior": 1.5, "ext_ior": 1.0}),
+        Material("beer", "liquid", PLASTIC, albedo=(0.55, 0.30, 0.05), roughness=0.02,
+                 mitsuba={"type": "dielectric", "int_ior": 1.33, "ext_ior": 1.0, "medium": beer_medium}),
+        Material("foam", "foam", LAMBERT, albedo=(0.90, 0.86, 0.76)),
+    ]
+
+
+def _build_mug() -> Scene:
+    """A glass beer mug, about half full, with a foam head and a D-shaped handle at +Y."""
+    m = MUG
+    zf, zr, w, g = m["z_foot"], m["z_rim"], m["wall"], m["gap"]
+    z_in = zf + m["base"]  # the inner bottom
+
+    def r_out(z):
+        return m["r_foot"] + (m["r_rim"] - m["r_foot"]) * (np.asarray(z) - zf) / (zr - zf)
+
+    def fillet(rc, zc, rad, a0, a1, n=5):  # an arc of (r, z) points about (rc, zc)
+        a = np.linspace(a0, a1, n)
+        return rc + rad * np.cos(a), zc + rad * np.sin(a)
+
+    f = 0.02
+    # the glass: up the outside, over the rounded rim, down the inside to the inner bottom's centre
+    rs, zs = [], []
+    rs += list(np.linspace(0.0, r_out(zf) - f, 6)); zs += [zf] * 6
+    a, b = fillet(r_out(zf) - f, zf + f, f, -np.pi / 2, 0.0); rs += list(a[1:]); zs += list(b[1:])
+    zw = np.linspace(zf + f, zr - w / 2, 24)[1:]
+    rs += list(r_out(zw)); zs += list(zw)
+    a, b = fillet(r_out(zr) - w / 2, zr - w / 2, w / 2, 0.0, np.pi, 7); rs += list(a[1:]); zs += list(b[1:])
+    n_outer = len(rs)  # profile points up to the rim's top... and the inside from here on
+    zi = np.linspace(zr - w / 2, z_in + f, 24)[1:]
+    rs += list(r_out(zi) - w); zs += list(zi)
+    a, b = fillet(r_out(z_in + f) - w - f, z_in + f, f, 0.0, -np.pi / 2); rs += list(a[1:]); zs += list(b[1:])
+    rs += list(np.linspace(r_out(z_in) - w - f, 0.0, 6)[1:]); zs += [z_in] * 5
+    rs[0] = rs[-1] = 0.0
+    sections = 96
+    shell = _revolve(np.array(rs), np.array(zs), sections)
+    # faces by the profile segment they span: fan, then two per section per segment, then fan
+    seg = np.concatenate([np.zeros(sections, int), 1 + np.arange(2 * sections * (len(rs) - 3)) // (2 * sections),
+                          np.full(sections, len(rs) - 2)])
+    rim_top = n_outer - 4  # the rim's middle point: the outer sheet ends there
+    shell.face_slot = (seg >= rim_top).astype(np.int64)  # 0: the outer sheet, 1: the inner surface
+
+    def solid(z0, z1, top_dome=0.0):
+        # a rounded-bottom solid of revolution inside the wall, gap g from the glass
+        ff = f - g
+        rr, zz = list(np.linspace(0.0, r_out(z0) - w - g - ff, 5)), [z0] * 5
+        a, b = fillet(r_out(z0) - w - g - ff, z0 + ff, ff, -np.pi / 2, 0.0); rr += list(a[1:]); zz += list(b[1:])
+        zl = np.linspace(z0 + ff, z1, 12)[1:]
+        rr += list(r_out(zl) - w - g); zz += list(zl)
+        rt = np.linspace(r_out(z1) - w - g, 0.0, 6)[1:]
+        rr += list(rt); zz += list(z1 + top_dome * (1.0 - (rt / rt[0]) ** 2))
+        rr[0] = rr[-1] = 0.0
+        return _revolve(np.array(rr), np.array(zz), sections)
+
+    beer = solid(z_in + g, m["z_beer"])
+    foam = solid(m["z_beer"] + g, m["z_beer"] + m["foam"], top_dome=0.02)
+    # the handle: a rounded D in the y-z plane, its straight side against the wall
+    hr = m["handle_radius"]
+    t = 2.0 * np.pi * np.arange(160) / 160
+    c, s = np.cos(t), np.sin(t)
+    e = 2.0 / 3.0  # superellipse exponent 2 / 3: a rounded rectangle
+    ay, az, zc = 0.13, 0.27, 0.02
+    y0 = float(r_out(zc)) + hr * 0.8 + ay
+    path = np.stack([np.zeros_like(t), y0 + ay * np.sign(c) * np.abs(c) ** e, zc + az * np.sign(s) * np.abs(s) ** e], 1)
+    handle = _tube(path, hr, sides=16, up=(1.0, 0.0, 0.0))
+    parts = [("glass", ("glass", "glass_inner"), shell), ("glass", "glass_solid", handle),
+             ("beer", "beer", beer), ("foam", "foam", foam)]
+    allv = np.concatenate([p.vertices for _, _, p in parts])
+    shift = -0.5 * (allv.min(axis=0) + allv.max(axis=0))
+    parts = [(pn, mn, p.transformed(np.eye(3), shift)) for pn, mn, p in parts]
+    return _assemble("mug", parts, _mug_materials())
 
 
 def _data_path(name: str):
@@ -645,7 +755,7 @@ def scene_from_meshes(name: str, parts, tangents=None) -> Scene:
     return _assemble(name, built, mats)
 
 
-_BUILDERS = {"doll": _build_doll, "materials": _build_materials, "bunny": _build_bunny}
+_BUILDERS = {"doll": _build_doll, "materials": _build_materials, "bunny": _build_bunny, "mug": _build_mug}
 
 
 @functools.lru_cache(maxsize=None)

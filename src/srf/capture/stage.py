@@ -359,7 +359,7 @@ def render_view(scene: Scene, camera: Camera, lights, spp: int = 2, warp=None, t
 
 def stage_for(scene, settings: dict | None = None, spp: int | None = None):
     """The capture backend a store's ``settings`` name (``backend``: ``stage``, the default, or
-    ``mitsuba`` with its ``mitsuba`` settings: spp, max_depth, variant) for ``scene``: a
+    ``mitsuba`` with its ``mitsuba`` settings: spp, max_depth, variant, light_size_deg) for ``scene``: a
     :class:`LightStage` of ``spp`` samples per pixel side (default the settings' ``spp``) or a
     :class:`srf.capture.mitsuba.MitsubaStage`. The truth of a store comes from the backend that
     captured it."""
@@ -367,7 +367,12 @@ def stage_for(scene, settings: dict | None = None, spp: int | None = None):
     if settings.get("backend", "stage") == "mitsuba":
         from srf.capture.mitsuba import MitsubaStage
 
+        from srf.capture.mitsuba import llvm19_found
+
         m = settings.get("mitsuba") or {}
+        variant = str(m.get("variant", "auto"))
+        if variant == "llvm_ad_rgb" and not llvm19_found():  # the same images up to noise
+            variant = "scalar_rgb"
         return MitsubaStage(scene, spp=int(m.get("spp", 64)), max_depth=int(m.get("max_depth", 8)),
-                            variant=str(m.get("variant", "auto")))
+                            variant=variant, light_size_deg=float(m.get("light_size_deg", 0.0)))
     return LightStage(scene, spp=int(spp if spp is not None else settings.get("spp", 2)))
