@@ -231,6 +231,22 @@ def test_examples_load_and_never_fold_the_doll(name, demo_store):
         assert warps.check_degenerate(d, name).all()
 
 
+def test_mug_example_loads_and_never_folds_the_mug():
+    """examples/mug.toml validates, and its warps keep the builtin mug (its surface points with
+    their tangent frames) orientation-preserving at every 4th frame."""
+    from srf import warps
+    from srf.capture.scenes import builtin_scene
+
+    anim = load_scene(Path(__file__).resolve().parents[1] / "examples" / "mug.toml")
+    mug = builtin_scene("mug")
+    n, t = mug.vertex_normals, mug.vertex_tangents
+    u0 = 0.01 * t
+    v0 = 0.01 * np.cross(n, t)
+    for i in list(anim.frames)[::4]:
+        d = warps.deform_surfels(anim.warp, mug.vertices, u0, v0, anim.time_of(i))
+        assert warps.check_degenerate(d, "mug.toml").all()
+
+
 @pytest.mark.parametrize("sheet", [True, False])
 def test_exr_frames_alone(demo_store, tmp_path, sheet):
     # formats = ["exr"]: EXR frames, and PNG frames only where the contact sheet needs them
