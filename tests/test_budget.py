@@ -97,3 +97,24 @@ def test_build_beyond_the_limit_is_refused_and_changes_nothing(store_copy, monke
     assert res.exit_code == 2 and "building 24 views" in res.output, res.output
     assert digest() == before
     assert budget.build_bytes(432, 60, 512, 512, 128) > budget.build_bytes(150, 30, 128, 128, 128)
+
+
+def test_unbounded_cache_checks_its_growth(tiny_store, monkeypatch):
+    """An unbounded chunk cache is not charged the whole store up front (a frame touches a
+    fraction of it: 5.7 GB of the doll preset's 51 GB of decoded codes); each growth is checked
+    against the limit instead, and refused in one line beyond it."""
+    from srf.render.cache import ChunkCache
+    from srf.render.source import CodeChunkSource
+    from srf.store import SrfStore
+
+    g = CodeChunkSource(SrfStore.open(tiny_store)).geometry
+    c = ChunkCache(g, None)  # starts at 64 slots
+    assert g.n_chunks > 200
+    room = budget.render_bytes(0, 0) + 100 * g.slot_bytes
+    monkeypatch.setattr(budget, "memory_limit", lambda: int(room))
+    c.grow(90)
+    assert c.n_slots == 90  # doubling (128) would pass the limit: exactly what is needed
+    with pytest.raises(InputError, match="unbounded chunk cache") as ei:
+        c.grow(g.n_chunks)
+    assert "\n" not in str(ei.value)
+    assert c.n_slots == 90

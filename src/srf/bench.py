@@ -108,15 +108,17 @@ def _machine() -> dict:
 
 
 _STAGES = ("ms_deform", "ms_cull", "ms_lookup", "ms_camera_weights", "ms_light_weights", "ms_ops",
-           "ms_execute", "ms_splat")
+           "ms_gbuffer", "ms_execute", "ms_splat")
 
 
 def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), cache_mb: float | None = None,
-              views: tuple[int, ...] | None = None, cold: bool = True, progress=None) -> dict:
+              views: tuple[int, ...] | None = None, cold: bool = True, progress=None,
+              shade_at: str | None = None) -> dict:
     """Run the benchmark on the store at ``store_path``; returns the figures (JSON-ready).
 
     frames >= 1 frames of the orbit; size (W, H); cache_mb the cold runs' budget; views: blend
-    over these acquisition views only (the scaling table). ``progress(what, done, total)``.
+    over these acquisition views only (the scaling table); shade_at: where the field is looked
+    up (``RenderOptions.shade_at``; None: the default). ``progress(what, done, total)``.
     """
     from srf import warps
     from srf.render import Renderer, RenderOptions
@@ -128,6 +130,9 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
         raise InputError(f"frames must be at least 1, got {frames}")
     if cache_mb is None:  # the renderer's default budget
         cache_mb = RenderOptions().cache_mb
+    if shade_at is None:
+        shade_at = RenderOptions().shade_at
+    RenderOptions(shade_at=shade_at)  # an unknown value: InputError before any work
     store = SrfStore.open(store_path, require=("acquire", "codes", "impostor"))
     tt = (store.rig.meta or {}).get("turntable", {})
     dist, fov = float(tt.get("distance", 3.2)), float(tt.get("fov_deg", 32.0))
@@ -152,7 +157,7 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
 
     # compile (or load from Numba's cache) every kernel of the frame path on a tiny frame
     t0 = time.perf_counter()
-    r_small = Renderer(store, RenderOptions(cache_mb=16, views=views))
+    r_small = Renderer(store, RenderOptions(cache_mb=16, views=views, shade_at=shade_at))
     tiny = Camera.orbit(30.0, 20.0, dist, fov, 16, 16)
     r_small.render(tiny, lights, deformed=r_small.deform(warp, 0.0))
     compile_s = time.perf_counter() - t0
@@ -162,13 +167,13 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
                  "scene": (store.attrs.get("scene") or {}).get("name"), "preset": store.attrs.get("preset"),
                  "surfels": store.n_surfels, "views": store.n_views if views is None else len(views),
                  "store_views": store.n_views, "lights": store.n_lights, "size": [W, H],
-                 "frames": frames, "point_lights": LIGHTS, "warp": WARP, "compile_s": compile_s,
+                 "frames": frames, "point_lights": LIGHTS, "warp": WARP, "shade_at": shade_at, "compile_s": compile_s,
                  "codes_mb": codes_mb, "cache_budget_mb": float(cache_mb), "machine": _machine()}
 
     if cold:
         # cold: a fresh renderer and an empty cache of the budget, the first frame, then the orbit
         t0 = time.perf_counter()
-        rc = Renderer(store, RenderOptions(cache_mb=cache_mb, views=views))
+        rc = Renderer(store, RenderOptions(cache_mb=cache_mb, views=views, shade_at=shade_at))
         out["cold_setup_ms"] = 1e3 * (time.perf_counter() - t0)  # includes reserving the cache
         out["direct_reads"] = bool(getattr(rc.source, "direct", False))
         st = frame(rc, 0)
@@ -196,7 +201,7 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
     # warm: an unbounded cache (it grows to what the orbit touches), filled by one pass, then
     # measured
     # (the naive order's traffic is a what-if statistic of the cold runs, not simulated here)
-    rw = Renderer(store, RenderOptions(cache_mb=float("inf"), views=views, naive_stats=False))
+    rw = Renderer(store, RenderOptions(cache_mb=float("inf"), views=views, naive_stats=False, shade_at=shade_at))
     for i in range(frames):
         frame(rw, i)
         if progress:
@@ -228,7 +233,7 @@ def format_report(r: dict) -> str:
         f"store {r['store']}: {r['surfels']:,} surfels, {r['views']} views x {r['lights']} lights, "
         f"codes {r['codes_mb']:.0f} MB uncompressed",
         f"output {r['size'][0]}x{r['size'][1]}, {r['point_lights']} point lights, warp {r['warp']}, "
-        f"{r['frames']} orbit frames; {r['machine']['cpu']} ({r['machine']['cores']} cores)",
+        f"look-ups at {r.get('shade_at', 'surfel')}s, {r['frames']} orbit frames; {r['machine']['cpu']} ({r['machine']['cores']} cores)",
         f"compile (first tiny frame): {r['compile_s']:.2f} s",
         f"warm frame: median {r['frame_ms_median']:.0f} ms (p10 {r['frame_ms_p10']:.0f}, "
         f"p90 {r['frame_ms_p90']:.0f}); cache hit rate {100 * (r['warm_cache_hit_rate'] or 0):.1f} %",

@@ -423,6 +423,7 @@ def render(
     lowpass: float = typer.Option(RENDER.lowpass_px, "--lowpass", help=option_doc("lowpass_px").capitalize() + "."),
     cache_mb: float = typer.Option(RENDER.cache_mb, "--cache-mb", help=option_doc("cache_mb").capitalize() + "."),
     sampling: str = typer.Option(RENDER.sampling, "--sampling", help=f"auto | nearest | bilinear: {option_doc('sampling')}."),
+    shade_at: str = typer.Option(RENDER.shade_at, "--shade-at", help=f"surfel | pixel: {option_doc('shade_at')}."),
     k_cameras: int = typer.Option(RENDER.k_cameras, "--k-cameras", help=option_doc("k_cameras").capitalize() + "."),
     k_lights: int = typer.Option(RENDER.k_lights, "--k-lights", help=option_doc("k_lights").capitalize() + "."),
     stats: bool = typer.Option(False, "--stats", help="Print the frame statistics and stage times."),
@@ -476,7 +477,7 @@ def render(
         lights = [parse_light("dir:dir=0.5,-0.6,0.62:rgb=1,1,1")]
     warp_obj = _warp_stack(warp, warp_file)
     r = Renderer(s, RenderOptions(lowpass_px=lowpass, cache_mb=cache_mb, env_path=env_path,
-                                  env_samples=env_samples, sampling=sampling, k_cameras=k_cameras,
+                                  env_samples=env_samples, sampling=sampling, shade_at=shade_at, k_cameras=k_cameras,
                                   k_lights=k_lights, lookup=lookup, viz=viz))
     deformed = None
     if warp_obj is not None:
@@ -661,6 +662,7 @@ def bench(
     cache_mb: float = typer.Option(RENDER.cache_mb, "--cache-mb", help="Chunk cache budget of the cold runs (MB)."),
     views: Optional[int] = typer.Option(None, "--views", help="Blend over this many acquisition views (spread over the rig; the scaling table)."),
     cold: bool = typer.Option(True, "--cold/--no-cold", help="Also measure cold frames and the orbit's cache traffic at --cache-mb."),
+    shade_at: str = typer.Option(RENDER.shade_at, "--shade-at", help=f"surfel | pixel: {option_doc('shade_at')}."),
     viewer: bool = typer.Option(False, "--viewer", help="Measure `srf view` in headless Chromium instead: time to the first frame (Numba compile apart), latency from a changed field to the new image, frames per second while dragging (needs chromium and playwright)."),
 ):
     """Measure frame time per stage, compile time, memory and cache traffic (sorted vs naive)."""
@@ -701,7 +703,7 @@ def bench(
                 raise InputError(f"--views must be between 1 and {V}")
             sub = tuple(int(v) for v in np.unique(np.linspace(0, V - 1, views).round().astype(int)))
         res = run_bench(path, frames=frames, size=_parse_size(size), cache_mb=cache_mb, views=sub,
-                        cold=cold, progress=prog.update)
+                        cold=cold, progress=prog.update, shade_at=shade_at)
         # the process's peak memory then includes the acquisition: say so, not a figure
         res["store_made_in_this_run"] = made
     if json_out is not None:

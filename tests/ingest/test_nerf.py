@@ -46,7 +46,7 @@ def _law(store, truth, v, j):
 def test_round_trip(near):
     """Export to nerf and import back: the same cameras and point lights, images within codec
     tolerance, masks from the alpha channel, and renders under acquisition point lights that
-    score as the original's (within 0.5 dB: the layout carries no bounds, so the hull is carved
+    reproduce their images as the original's do (within 0.5 dB: the layout carries no bounds, so the hull is carved
     in a box found again)."""
     d = near
     doc = json.loads((d / "nerf" / "transforms_train.json").read_text())
@@ -68,8 +68,9 @@ def test_round_trip(near):
         np.testing.assert_allclose(b.mask(v), a.mask(v), atol=1e-3)
         x, y = codec.decode_view(a.code(v), a.mask(v)), codec.decode_view(b.code(v), b.mask(v))
         assert _psnr(x, y, np.ones(x.shape, bool)) > 38.0
+    # each against its own images (they differ by the second encoding, checked above)
     for v, j in ((7, 3), (13, 5)):
-        assert abs(_law(b, a, v, j) - _law(a, a, v, j)) < 0.5, (v, j)
+        assert abs(_law(b, b, v, j) - _law(a, a, v, j)) < 0.5, (v, j)
 
 
 def test_splits_and_intrinsics(near, tmp_path):

@@ -481,12 +481,29 @@ def test_decode_and_exec_twins(store, source):
     order = np.concatenate([pos, np.flatnonzero(~keep)]).astype(np.int64)
     pos_slot = pos_slot[order]
     outs = []
+    own = np.arange(n, dtype=np.int64)
     for f in (kern.exec_fragments, kern.exec_fragments_serial, kern.exec_fragments_ref):
         num = np.zeros((len(fchunk), 3))
         den = np.zeros(len(fchunk))
-        f(0, len(pos), 8, order, pos_slot, fop, fchunk, fmask, op_x, op_y, ent_start, ent_light, ent_w,
+        f(0, len(pos), 8, order, pos_slot, fop, fchunk, fmask, op_x, op_y, own, ent_start, ent_light, ent_w,
           cache.Z, cache.B, cache.M, cache.R, g.nty, g.ntx, num, den)
         outs.append((num, den))
+    # shared entry groups (per-pixel look-ups): op m with group h gives what op m gives with
+    # group h's entries copied as its own
+    grp = rng.integers(0, n, n).astype(np.int64)
+    cnt2 = cnt[grp]
+    st2 = np.concatenate([[0], np.cumsum(cnt2)]).astype(np.int64)
+    idx2 = np.concatenate([np.arange(ent_start[h], ent_start[h + 1]) for h in grp])
+    for f in (kern.exec_fragments, kern.exec_fragments_ref):
+        a_num, a_den = np.zeros((len(fchunk), 3)), np.zeros(len(fchunk))
+        b_num, b_den = np.zeros((len(fchunk), 3)), np.zeros(len(fchunk))
+        f(0, len(pos), 8, order, pos_slot, fop, fchunk, fmask, op_x, op_y, grp, ent_start, ent_light, ent_w,
+          cache.Z, cache.B, cache.M, cache.R, g.nty, g.ntx, a_num, a_den)
+        f(0, len(pos), 8, order, pos_slot, fop, fchunk, fmask, op_x, op_y, own, st2, ent_light[idx2],
+          ent_w[idx2], cache.Z, cache.B, cache.M, cache.R, g.nty, g.ntx, b_num, b_den)
+        np.testing.assert_array_equal(a_num, b_num)
+        np.testing.assert_array_equal(a_den, b_den)
+        assert np.abs(a_num - outs[0][0]).max() > 0  # the groups matter
     np.testing.assert_array_equal(outs[1][0], outs[0][0])  # serial: the same code on one thread
     np.testing.assert_array_equal(outs[1][1], outs[0][1])
     # the twin forms the light sum per entry in float64 (the kernel multiplies float32 inputs)

@@ -78,24 +78,26 @@ def test_kernel_twin(shared):
 def _law(store, v, j) -> tuple[float, float]:
     """PSNR (dB) of the render of acquisition view v under a point light equal to acquisition
     light j against image j, and the ratio of their means."""
-    m = store.mask(v) > 0
-    gt = codec.decode_view(store.code(v), store.mask(v))[j]
+    cov = store.mask(v)
+    m = cov > 0
+    gt = codec.decode_view(store.code(v), cov)[j]  # premultiplied by the capture's coverage
     got = Renderer(store).render(store.rig.camera(v), [PointLight(store.rig.light_pos[v, j])]).rgb
+    got = got * cov[..., None]  # the render's colours, at the capture's coverage
     return _psnr(gt, got, m), float(got[m].mean() / gt[m].mean())
 
 
 def test_point_light_law(stores):
     """A render from acquisition view v under a point light equal to acquisition light j
     reproduces image j as well as a directional capture's render reproduces its own under its
-    light (the tiny preset's 64 px renders reach about 19 dB on either); without the r^2 gains
-    the render would be about DIST^2 times too dark."""
+    light (the tiny preset's 64 px renders reach 46 to 50 dB on either, weighted by the
+    capture's coverage); without the r^2 gains the render would be about DIST^2 times too dark."""
     near, far = stores["near"], stores["far"]
     for v, j in ((7, 3), (0, 0), (13, 5)):
         db, ratio = _law(near, v, j)
         m = far.mask(v) > 0
         gtf = codec.decode_view(far.code(v), far.mask(v))[j]
         ref = Renderer(far).render(far.rig.camera(v), [DirectionalLight(far.rig.light_dir[v, j])]).rgb
-        assert db > _psnr(gtf, ref, m) - 1.5, (v, j)
+        assert db > 40.0 and db > _psnr(gtf, ref * far.mask(v)[..., None], m) - 2.5, (v, j)
         assert ratio == pytest.approx(1.0, abs=0.2), (v, j)
 
 
@@ -180,7 +182,10 @@ def test_near_import_round_trip(stores, tmp_path):
     for v, j in ((7, 3), (13, 5)):
         m = near.mask(v) > 0
         gt = codec.decode_view(near.code(v), near.mask(v))[j]
+        gt_mm = codec.decode_view(mm.code(v), mm.mask(v))[j] * mm.rig.light_rgb[v, j].astype(np.float32)
         a = Renderer(near).render(near.rig.camera(v), [PointLight(near.rig.light_pos[v, j])]).rgb
         b = Renderer(mm).render(mm.rig.camera(v), [PointLight(mm.rig.light_pos[v, j], mm.rig.light_rgb[v, j])]).rgb
-        # mm's light j, at its own intensity, is the captured lamp: the same image
-        assert abs(_psnr(gt, b, m) - _psnr(gt, a, m)) < 1.0, (v, j)
+        # mm's light j, at its own intensity, is the captured lamp: the same image, in the
+        # capture's units (its codes hold the original's images within the codec's error)
+        assert _psnr(gt, gt_mm, m) > 30.0, (v, j)
+        assert abs(_psnr(gt_mm, b, mm.mask(v) > 0) - _psnr(gt, a, m)) < 1.0, (v, j)

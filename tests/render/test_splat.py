@@ -423,15 +423,18 @@ def test_raster_matches_its_twin():
         inv_sig2 = 4.0
         lp_inv2 = 1.0 / (lowpass * 0.5) ** 2 if lowpass else 0.0
         qc = cutoff**2 * inv_sig2
-        off, _, trec, tbox = K_.bin_tiles(rec, box, TILE, -(-W // TILE), -(-H // TILE), 4)
+        off, ids, trec, tbox = K_.bin_tiles(rec, box, TILE, -(-W // TILE), -(-H // TILE), 4)
         rgb = np.empty((H, W, 3), np.float32)
         w = np.empty((H, W), np.float32)
         z = np.empty((H, W), np.float32)
-        K_.raster(trec, tbox, off, TILE, -(-W // TILE), -(-H // TILE), W, H, inv_sig2, lp_inv2,
-                  qc, rgb, w, z)
-        rgb_r, w_r, z_r = K_.raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc)
+        dom = np.empty((H, W), np.int32)
+        K_.raster(trec, tbox, off, ids, TILE, -(-W // TILE), -(-H // TILE), W, H, inv_sig2, lp_inv2,
+                  qc, rgb, w, z, dom)
+        rgb_r, w_r, z_r, dom_r = K_.raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc)
         assert (w > 0).sum() > 1000
         np.testing.assert_array_equal(z, z_r)
+        np.testing.assert_array_equal(dom, dom_r)
+        np.testing.assert_array_equal(dom >= 0, w > 0)
         np.testing.assert_allclose(w, w_r, rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(rgb, rgb_r, rtol=1e-5, atol=1e-6)
 
@@ -446,6 +449,32 @@ def test_splat_matches_splat_ref():
         np.testing.assert_allclose(a.weight, b.weight, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(a.alpha, b.alpha, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(a.rgb, b.rgb, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(a.id, b.id)
+
+
+def test_dominant_splat_is_the_nearest_center():
+    """On a regular grid of equal, camera-facing splats the splat of largest weight at a pixel is
+    the one whose center is nearest (the kernel falls off with distance): the G-buffer id."""
+    cam = Camera.look_at((0, 0, 4), (0, 0, 0), (0, 1, 0), fov_deg=30.0, width=96, height=96)
+    g = np.linspace(-0.6, 0.6, 9)
+    X, Y = np.meshgrid(g, g)
+    p = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    r = 0.1
+    u = np.tile([r, 0.0, 0.0], (len(p), 1))
+    v = np.tile([0.0, r, 0.0], (len(p), 1))
+    img = splat(cam, p, u, v, np.ones_like(p), lowpass_px=0.0)
+    iy, ix = np.nonzero(img.id >= 0)
+    assert len(iy) > 2000
+    P = np.stack(cam.rays_through(ix + 0.5, iy + 0.5), 0)  # origins, directions
+    o, d = P[0], P[1]
+    hit = o + d * (-o[:, 2] / d[:, 2])[:, None]  # the rays meet the plane z = 0
+    dist = np.linalg.norm(hit[:, None, :2] - p[None, :, :2], axis=2)
+    near = np.argmin(dist, axis=1)
+    # away from the ties (equidistant centers), the dominant splat is the nearest center
+    srt = np.sort(dist, axis=1)
+    clear = srt[:, 1] - srt[:, 0] > 1e-3
+    assert clear.mean() > 0.9
+    np.testing.assert_array_equal(img.id[iy, ix][clear], near[clear])
 
 
 # --------------------------------------------------------------------------------------------

@@ -20,7 +20,9 @@ which regroups ``srf.codec``'s decoder: pixel (i, j) of the chunk under light we
 
 Operations (after merging): op m looks up view cam[m] at continuous image position
 (x[m], y[m]) (pixel (i, j) has its center at (j + 0.5, i + 0.5)) with the light entries
-``ent_start[m] <= e < ent_start[m + 1]``: light ``ent_light[e]``, RGB weight ``ent_w[e]``.
+``ent_start[g] <= e < ent_start[g + 1]`` of its entry group g = op_ent[m] (g = m, except where
+per-pixel look-ups share one surfel's entries among its pixels): light ``ent_light[e]``, RGB
+weight ``ent_w[e]``.
 Its bilinear corners q = 0..3 are pixels (i0 + q // 2, j0 + q % 2); corners outside the image
 or of zero bilinear weight are dropped. A *fragment* is (op, chunk, corner bit mask): the corners
 of one op that fall into one chunk. A fragment f returns ``num[f, c] = sum_q b_q sum_e
@@ -587,12 +589,18 @@ def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp
 
 
 @numba.njit(cache=True, fastmath=True)
-def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
+def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent,
                 ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den, P):
     """Execute the fragments at sorted positions a0 <= p < a1; P (3, Ke) f8 is scratch."""
     T = Zp.shape[1]
     nc = Bp.shape[1]
     t = T // nc
+    # the key of the light sum in P: consecutive fragments of pixels that share a surfel's
+    # entries in one codec tile (per-pixel look-ups) reuse it
+    k_me = -1
+    k_s = -1
+    k_ty = -1
+    k_tx = -1
     for p in range(a0, a1):
         f = pos_frag[p]
         s = pos_slot[p]
@@ -621,20 +629,26 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
             if R == 0:
                 continue
             # the light sum of this codec tile, P[c, k] = sum_e B[l_e, k] w[e, c]
-            for k in range(R):
-                P[0, k] = np.float32(0.0)
-                P[1, k] = np.float32(0.0)
-                P[2, k] = np.float32(0.0)
-            for e in range(ent_start[m], ent_start[m + 1]):
-                lt = ent_light[e]
-                w0 = ent_w[e, 0]
-                w1 = ent_w[e, 1]
-                w2 = ent_w[e, 2]
+            me = op_ent[m]
+            if me != k_me or s != k_s or ty != k_ty or tx != k_tx:
+                k_me = me
+                k_s = s
+                k_ty = ty
+                k_tx = tx
                 for k in range(R):
-                    bl = Bp[s, ty, tx, lt, k]
-                    P[0, k] += bl * w0
-                    P[1, k] += bl * w1
-                    P[2, k] += bl * w2
+                    P[0, k] = np.float32(0.0)
+                    P[1, k] = np.float32(0.0)
+                    P[2, k] = np.float32(0.0)
+                for e in range(ent_start[me], ent_start[me + 1]):
+                    lt = ent_light[e]
+                    w0 = ent_w[e, 0]
+                    w1 = ent_w[e, 1]
+                    w2 = ent_w[e, 2]
+                    for k in range(R):
+                        bl = Bp[s, ty, tx, lt, k]
+                        P[0, k] += bl * w0
+                        P[1, k] += bl * w1
+                        P[2, k] += bl * w2
             # this corner and every later one of the fragment in the same codec tile use P
             for q2 in range(q, 4):
                 if not (msk >> q2) & 1 or (done >> q2) & 1:
@@ -665,12 +679,13 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
 
 @numba.njit(cache=True, parallel=True)
 def exec_fragments(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                   ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
+                   op_ent, ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
     """Execute the fragments at sorted positions p0 <= p < p1 (their chunks resident), in
     n_blocks parallel blocks.
 
     pos_frag (F,) fragment at each position, pos_slot (F,) the slot of its chunk; frag_op,
-    frag_chunk (F,), frag_mask (F,) u1; op_x, op_y (G,) f4; entries as in the module docstring.
+    frag_chunk (F,), frag_mask (F,) u1; op_x, op_y (G,) f4; op_ent (G,) i8 the entry group of
+    each op (ops may share one); entries as in the module docstring.
     Writes num[f] (F, 3) f8 and den[f] (F,) f8 of every executed fragment f. Corners of one
     fragment in one codec tile share the light sum ``P[c, k] = sum_e B[l_e, k] w[e, c]``.
     """
@@ -679,21 +694,21 @@ def exec_fragments(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, fr
     for blk in prange(n_blocks):
         P = np.empty((3, Ke), np.float32)
         _exec_range(p0 + total * blk // n_blocks, p0 + total * (blk + 1) // n_blocks, pos_frag, pos_slot,
-                    frag_op, frag_chunk, frag_mask, op_x, op_y, ent_start, ent_light, ent_w,
+                    frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent, ent_start, ent_light, ent_w,
                     Zp, Bp, Mp, Rp, nty, ntx, num, den, P)
 
 
 @numba.njit(cache=True)
 def exec_fragments_serial(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                          ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
+                          op_ent, ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
     """:func:`exec_fragments` on one thread (the same per-fragment code; n_blocks is ignored)."""
     P = np.empty((3, Zp.shape[4]), np.float32)
     _exec_range(p0, p1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den, P)
+                op_ent, ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den, P)
 
 
 def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                       ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
+                       op_ent, ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
     """NumPy twin of :func:`exec_fragments` (n_blocks is ignored)."""
     T = Zp.shape[1]
     t = T // Bp.shape[1]
@@ -714,7 +729,7 @@ def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk
     dd = np.zeros(len(f))
     np.add.at(dd, a, b * Mp[sa, li, lj])
     # (fragment, corner, light entry) triples
-    ma = m[a]
+    ma = np.asarray(op_ent, np.int64)[m[a]]
     ne = ent_start[ma + 1] - ent_start[ma]
     pair = np.repeat(np.arange(len(a)), ne)
     e = np.arange(len(pair)) - np.repeat(np.cumsum(ne) - ne, ne) + np.repeat(ent_start[ma], ne)

@@ -338,14 +338,17 @@ def _q_z(A, B, C, D, E, F, G, cz, dx, dy, inv_sig2, lp_inv2):
 
 
 @numba.njit(cache=True, parallel=True, fastmath=False)
-def raster(trec, tbox, off, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb, out_w, out_z):
+def raster(trec, tbox, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb, out_w, out_z,
+           out_id):
     """Two-pass fuzzy-depth splatting, one tile per task.
 
-    trec (P, 16) f4, tbox (P, 4) i4, off (ntiles + 1,): the records and boxes of the
-    (tile, splat) pairs in tile order, from :func:`bin_tiles`;
+    trec (P, 16) f4, tbox (P, 4) i4, off (ntiles + 1,), ids (P,) i4: the records, boxes and
+    splat ids of the (tile, splat) pairs in tile order, from :func:`bin_tiles`;
     inv_sig2 = 1 / sigma^2; lp_inv2 = 1 / (lowpass sigma)^2 (0: no low-pass); qc the cutoff of
     q. Writes out_rgb (H, W, 3) f4 = sum w c / sum w (0 where uncovered), out_w (H, W) f4 =
-    sum w, out_z (H, W) f4 front camera-z (inf where uncovered).
+    sum w, out_z (H, W) f4 front camera-z (inf where uncovered), out_id (H, W) i4 the splat of
+    largest weight among those accumulated (the smallest id of a tie; -1 where uncovered): the
+    G-buffer of deferred per-pixel look-ups.
 
     Pass 1 evaluates every (splat, pixel) of the tile once, keeps the fragments inside the
     support (pixel, q, z, splat) and the per-pixel front depth and threshold; pass 2 accumulates
@@ -420,6 +423,8 @@ def raster(trec, tbox, off, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb, o
                         nf += 1
         acc = np.zeros((th * tw, 3))
         ws = np.zeros(th * tw)
+        wbest = np.zeros(th * tw)
+        best = np.full(th * tw, -1, np.int32)
         for f in range(nf):
             a = fa[f]
             if fz[f] <= thr[a]:
@@ -429,12 +434,17 @@ def raster(trec, tbox, off, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb, o
                 acc[a, 0] += w * trec[n, 10]
                 acc[a, 1] += w * trec[n, 11]
                 acc[a, 2] += w * trec[n, 12]
+                # pairs come in ascending splat id within the tile: a tie keeps the first
+                if w > wbest[a]:
+                    wbest[a] = w
+                    best[a] = ids[n]
         for a in range(th):
             for b in range(tw):
                 idx = a * tw + b
                 wab = ws[idx]
                 out_w[ti0 + a, tj0 + b] = wab
                 out_z[ti0 + a, tj0 + b] = zmin[idx]
+                out_id[ti0 + a, tj0 + b] = best[idx] if wab > 0.0 else -1
                 for c in range(3):
                     out_rgb[ti0 + a, tj0 + b, c] = acc[idx, c] / wab if wab > 0.0 else 0.0
 
@@ -467,7 +477,7 @@ def q_z_ref(rec, n, dx, dy, inv_sig2, lp_inv2):
 def raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc):
     """NumPy twin of :func:`raster` over all (splat, pixel-in-box) pairs at once (no tiles),
     from the per-splat rec, box of :func:`setup`. Returns (rgb (H, W, 3) f4, weight (H, W) f4,
-    depth (H, W) f4)."""
+    depth (H, W) f4, id (H, W) i4)."""
     idx = np.flatnonzero(box[:, 0] <= box[:, 1])
     b = box[idx].astype(np.int64)
     nx = b[:, 1] - b[:, 0] + 1
@@ -495,5 +505,13 @@ def raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc):
     col = rec[n[acc], 10:13].astype(np.float64)
     rgb = np.stack([np.bincount(pa, weights=w * col[:, c], minlength=H * W) for c in range(3)], 1)
     rgb = np.where(ws[:, None] > 0, rgb / np.where(ws > 0, ws, 1.0)[:, None], 0.0)
+    # the dominant splat: largest weight, then smallest id
+    ids = np.full(H * W, -1, np.int32)
+    na = n[acc]
+    o = np.lexsort((na, -w, pa))
+    first = np.ones(len(o), bool)
+    first[1:] = pa[o][1:] != pa[o][:-1]
+    sel = o[first & (w[o] > 0)]
+    ids[pa[sel]] = na[sel]
     return (rgb.reshape(H, W, 3).astype(np.float32), ws.reshape(H, W).astype(np.float32),
-            zmin.reshape(H, W).astype(np.float32))
+            zmin.reshape(H, W).astype(np.float32), ids.reshape(H, W))

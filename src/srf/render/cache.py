@@ -65,7 +65,16 @@ class ChunkCache:
             return
         if not self.unlimited:
             raise InputError("ChunkCache.grow: a cache with a byte budget has a fixed size")
-        S2 = min(max(S2, 2 * S), self.geometry.n_chunks)
+        from srf import budget
+
+        def need(n):
+            return float(n) * self.geometry.slot_bytes + budget.render_bytes(0, 0)
+
+        # doubling keeps the copies amortized, unless that alone would pass the memory limit
+        doubled = min(max(S2, 2 * S), self.geometry.n_chunks)
+        if need(doubled) <= budget.memory_limit():
+            S2 = doubled
+        budget.check_memory(f"an unbounded chunk cache of {S2:,} chunks", need(S2))
         for name in ("Z", "B", "M", "R"):
             a = getattr(self, name)
             b = np.zeros((S2,) + a.shape[1:], a.dtype)

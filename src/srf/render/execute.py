@@ -154,7 +154,7 @@ def _runs(seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(seq[starts[:-1]]), starts
 
 
-def renormalize_empty(rad, ok, op_surfel, ent_start, ent_w) -> np.ndarray:
+def renormalize_empty(rad, ok, op_surfel, ent_start, ent_w, op_ent=None) -> np.ndarray:
     """Divide each surfel's radiance ``rad`` (n, 3) f8, in place, by the share of its weight
     carried by operations that sampled something (``ok`` (G,) bool, from the reduction): an
     operation's weight is the sum of its entries' RGB weights ``ent_w`` (its camera's ULR weight
@@ -167,9 +167,10 @@ def renormalize_empty(rad, ok, op_surfel, ent_start, ent_w) -> np.ndarray:
     flag = np.zeros(len(rad), bool)
     flag[hit] = True
     sel = np.flatnonzero(flag[op_surfel])  # every operation of those surfels
+    grp = sel if op_ent is None else np.asarray(op_ent, np.int64)[sel]
     # their weights: the sums of their entries (a few per op; not a pass over all entries)
-    n_ent = ent_start[sel + 1] - ent_start[sel]
-    ent = np.repeat(ent_start[sel] - np.cumsum(n_ent) + n_ent, n_ent) + np.arange(int(n_ent.sum()))
+    n_ent = ent_start[grp + 1] - ent_start[grp]
+    ent = np.repeat(ent_start[grp] - np.cumsum(n_ent) + n_ent, n_ent) + np.arange(int(n_ent.sum()))
     mass = np.zeros((len(sel), 3))
     np.add.at(mass, np.repeat(np.arange(len(sel)), n_ent), ent_w[ent].astype(np.float64))
     where = np.searchsorted(hit, op_surfel[sel])
@@ -228,9 +229,11 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     calls0 = getattr(getattr(source, "stats", None), "calls", 0)
 
     # 1. operations to execute: merged in code space, or as given
+    op_ent = None
     if premerged:
         op_surfel, op_cam, op_x, op_y = ops.surfel, ops.cam, ops.x, ops.y
         ent_start, ent_light, ent_w = ops.ent_start, ops.ent_light, ops.ent_w
+        op_ent = ops.op_ent
     elif order == "sorted" and merge and len(ops):
         first, ent_start, ent_light, ent_w = kern.merge_ops(
             ops.surfel, ops.cam, ops.x, ops.y, ops.light, ops.rgb, int(n_surfels), geom.n_views, geom.n_lights)
@@ -239,6 +242,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
         op_surfel, op_cam, op_x, op_y = ops.surfel, ops.cam, ops.x, ops.y
         ent_start, ent_light, ent_w = np.arange(len(ops) + 1, dtype=np.int64), ops.light, ops.rgb
     st.merged_ops = len(op_surfel)
+    if op_ent is None:
+        op_ent = np.arange(len(op_surfel), dtype=np.int64)
 
     # 2. fragments and their order
     frag_chunk, frag_mask, frag_op, frag_start = _fragments(kern, geom, op_cam, op_x, op_y)
@@ -307,7 +312,7 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
             p0, p1 = int(run_start[a0]), int(run_start[a1])
             run = kern.exec_fragments if p1 - p0 >= _SERIAL_FRAGMENTS else kern.exec_fragments_serial
             run(p0, p1, max(1, min(p1 - p0, 8 * nthreads)), pos_frag, pos_slot, frag_op, frag_chunk, frag_mask,
-                op_x, op_y, ent_start, ent_light, ent_w, cache.Z, cache.B, cache.M, cache.R, geom.nty,
+                op_x, op_y, op_ent, ent_start, ent_light, ent_w, cache.Z, cache.B, cache.M, cache.R, geom.nty,
                 geom.ntx, num, den)
             st.seconds_exec += time.perf_counter() - t2
     except BaseException:
@@ -318,7 +323,7 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     t0 = time.perf_counter()
     rad, st.empty_ops, op_ok = kern.reduce_ops(frag_start, num, den, op_surfel, int(n_surfels), float(min_coverage))
     if renormalize and st.empty_ops:
-        st.unsampled = renormalize_empty(rad, op_ok, op_surfel, ent_start, ent_w)
+        st.unsampled = renormalize_empty(rad, op_ok, op_surfel, ent_start, ent_w, op_ent)
     t1 = time.perf_counter()
     st.seconds_reduce = t1 - t0
     st.source_calls = getattr(getattr(source, "stats", None), "calls", 0) - calls0

@@ -22,7 +22,7 @@ import numpy as np
 from srf._kernels import shading as _k
 from srf.errors import InputError
 
-__all__ = ["ShadingOps", "MergedOps", "collect_ops", "merged_from_dense", "ops_from_dense",
+__all__ = ["ShadingOps", "MergedOps", "collect_ops", "merge", "merged_from_dense", "ops_from_dense",
            "ops_per_camera"]
 
 
@@ -89,9 +89,12 @@ class ShadingOps:
 @dataclass
 class MergedOps:
     """Operations already merged in code space (what :func:`execute` merges ShadingOps into):
-    G ops with surfel, cam (G,) i4 and x, y (G,) f4, and light entries ``ent_start[g] <= e <
-    ent_start[g + 1]`` (ent_start (G + 1,) i8): light ent_light (E,) i4, RGB weight ent_w (E, 3)
-    f4. ``len()`` is E, the number of (surfel, camera, light) look-ups they stand for."""
+    G ops with surfel, cam (G,) i4 and x, y (G,) f4, and light entries ``ent_start[h] <= e <
+    ent_start[h + 1]`` of their entry group h (ent_start (H + 1,) i8): light ent_light (E,) i4,
+    RGB weight ent_w (E, 3) f4. ``ent_of`` (G,) i8 names each op's group; None: op g has group
+    g (H = G). Shared groups are per-pixel look-ups (:mod:`srf.render.gbuffer`): every pixel of
+    a surfel looks up its own position with that surfel's light entries. ``len()`` is the
+    number of (op, light) look-ups they stand for."""
 
     surfel: np.ndarray
     cam: np.ndarray
@@ -100,9 +103,19 @@ class MergedOps:
     ent_start: np.ndarray
     ent_light: np.ndarray
     ent_w: np.ndarray
+    ent_of: np.ndarray | None = None
 
     def __len__(self) -> int:
-        return int(self.ent_light.shape[0])
+        if self.ent_of is None:
+            return int(self.ent_light.shape[0])
+        return int(np.sum(self.ent_start[self.ent_of + 1] - self.ent_start[self.ent_of]))
+
+    @property
+    def op_ent(self) -> np.ndarray:
+        """(G,) i8 the entry group of each op."""
+        if self.ent_of is None:
+            return np.arange(self.n_ops, dtype=np.int64)
+        return self.ent_of
 
     @property
     def n_ops(self) -> int:
@@ -112,9 +125,13 @@ class MergedOps:
         """Raise :class:`InputError` unless indices are in range, values finite and the entry
         ranges consistent."""
         G = self.n_ops
-        if self.ent_start.shape != (G + 1,) or int(self.ent_start[-1]) != len(self) or \
+        Hg = G if self.ent_of is None else len(self.ent_start) - 1
+        if self.ent_start.shape != (Hg + 1,) or int(self.ent_start[-1]) != len(self.ent_light) or \
                 np.any(np.diff(self.ent_start) < 0):
-            raise InputError("merged ops: ent_start must be (G + 1,), non-decreasing, ending at E")
+            raise InputError("merged ops: ent_start must be (groups + 1,), non-decreasing, ending at E")
+        if self.ent_of is not None and (self.ent_of.shape != (G,) or (
+                G and (int(self.ent_of.min()) < 0 or int(self.ent_of.max()) >= Hg))):
+            raise InputError(f"merged ops: ent_of must be ({G},) with groups in 0..{Hg - 1}")
         for name, a, hi in (("surfel", self.surfel, n_surfels), ("cam", self.cam, n_views),
                             ("light", self.ent_light, n_lights)):
             if a.size and (int(a.min()) < 0 or int(a.max()) >= hi):
@@ -134,6 +151,18 @@ def merged_from_dense(dense, cam, w, xy, impl: str = "numba") -> MergedOps:
     args = (np.ascontiguousarray(dense, np.float32), np.ascontiguousarray(cam, np.int32),
             np.ascontiguousarray(w, np.float32), np.ascontiguousarray(xy, np.float32))
     return MergedOps(*k(*args))
+
+
+def merge(o: ShadingOps, n_surfels: int, n_views: int, n_lights: int) -> MergedOps:
+    """``o`` merged in code space (:func:`srf._kernels.shading.merge_ops`): the operations of one
+    (surfel, camera, x, y) become one with a light entry per light."""
+    if not len(o):
+        z = np.zeros(0, np.int32)
+        return MergedOps(z, z, z.astype(np.float32), z.astype(np.float32), np.zeros(1, np.int64), z,
+                         np.zeros((0, 3), np.float32))
+    first, ent_start, ent_light, ent_w = _k.merge_ops(o.surfel, o.cam, o.x, o.y, o.light, o.rgb,
+                                                      int(n_surfels), int(n_views), int(n_lights))
+    return MergedOps(o.surfel[first], o.cam[first], o.x[first], o.y[first], ent_start, ent_light, ent_w)
 
 
 def collect_ops(surfel, cams, cam_w, xy, lights, light_w, rgb) -> ShadingOps:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from srf.errors import InputError
 
-__all__ = ["RenderOptions", "DEFAULTS", "LOOKUPS", "VIZ", "ENV_PATHS", "SAMPLINGS", "ORDERS",
+__all__ = ["RenderOptions", "DEFAULTS", "LOOKUPS", "VIZ", "ENV_PATHS", "SAMPLINGS", "ORDERS", "SHADE_AT",
            "EXTRAPOLATION_DEG", "SCENE_KEYS", "option_doc", "scene_fields"]
 
 #: Look-up methods (``--lookup``): the paper's rotation L (design §9), and the evaluation's
@@ -29,6 +29,9 @@ ENV_PATHS = ("auto", "project", "sample")
 SAMPLINGS = ("auto", "nearest", "bilinear")
 #: Execution orders of the shading operations (design §12).
 ORDERS = ("sorted", "naive")
+#: Where the reflectance field is looked up (design §12): at each surfel's centre (the paper),
+#: or at each output pixel's own point through a G-buffer (srf.render.gbuffer).
+SHADE_AT = ("surfel", "pixel")
 #: A surfel whose best acquisition camera is farther than this from the wanted view direction
 #: (degrees) is counted as view extrapolation (``surfels_extrapolated``).
 EXTRAPOLATION_DEG = 20.0
@@ -46,7 +49,8 @@ def _opt(default, doc: str, **constraint):
 
 #: The fields a scene file's ``[render]`` table may set, in the order scene files dump them
 #: (the order is part of an animation's digest, so frames rendered before stay valid).
-SCENE_KEYS = ("lookup", "lowpass_px", "k_cameras", "k_lights", "cache_mb", "env_samples", "sampling")
+SCENE_KEYS = ("lookup", "lowpass_px", "k_cameras", "k_lights", "cache_mb", "env_samples", "sampling",
+              "shade_at")
 
 
 @dataclass(frozen=True)
@@ -77,8 +81,15 @@ class RenderOptions:
     # nearest when the impostor's spacing is at most half an acquisition pixel (even when a
     # frame magnifies the captures: at 5x nearest still scores +0.55 dB over bilinear)
     sampling: str = _opt("auto", "look-ups at the nearest pixel, bilinear, or auto (nearest "
-                                 "when surfels are at most half an acquisition pixel apart)",
+                                 "when surfels are at most half an acquisition pixel apart; "
+                                 "look-ups at pixels: bilinear where a frame magnifies the "
+                                 "captures over 1.5x)",
                          choices=SAMPLINGS)
+    # pixel: render vs codes 46.7 dB with surfels 1 acquisition pixel apart, where look-ups at
+    # surfels score 22.5 (demo doll, captured case); 11x fewer surfels for the same figures
+    shade_at: str = _opt("pixel", "look the reflectance field up at each surfel's centre (the "
+                                   "paper) or at each output pixel's own point (a G-buffer)",
+                         choices=SHADE_AT)
     lookup: str = _opt("rotation", "how deformed directions map to acquisition space: the "
                                    "paper's rotation L, none, inverse-jacobian, or fitted-brdf",
                        choices=LOOKUPS)

@@ -9,8 +9,14 @@
       -> deferred execution against the chunk cache -> per-surfel radiance  (execute)
       -> EWA splatting -> HDR image, alpha, depth                  (srf.render.splat)
 
-Every reflectance query goes through the surfel's acquisition-space position p0 and
-acquisition-space directions, so deformation only changes the first two steps.
+With look-ups at pixels (``RenderOptions.shade_at = "pixel"``, the default) the splatting comes
+first, as a G-buffer (each pixel's dominant surfel), the weights are made for the surfels the
+pixels show, and every pixel repeats its surfel's operations at its own acquisition-space point
+(srf.render.gbuffer) before the execution writes the image.
+
+Every reflectance query goes through an acquisition-space position (the surfel's p0, or the
+pixel's point on its splat) and acquisition-space directions, so deformation only changes the
+first two steps.
 """
 
 from __future__ import annotations
@@ -23,13 +29,16 @@ import numpy as np
 from srf import budget, viz
 from srf._kernels import frame as _kf
 from srf.errors import InputError
-from srf.render import lookup, ops, splat, ulr
+from srf.render import gbuffer, lookup, ops, splat, ulr
 from srf.render.cache import ChunkCache
 from srf.render.envmap import EnvironmentMap
 from srf.render.execute import execute
 from srf.render.lights import Light, pack_lights
 from srf.render.options import EXTRAPOLATION_DEG, LIGHT_EXTRAPOLATION_DEG, RenderOptions
 
+#: Per-pixel look-ups with sampling "auto" interpolate bilinearly where a frame magnifies the
+#: captures more than this (pixels per unit length at the object against the acquisition's).
+PIXEL_BILINEAR_MAG = 1.5
 #: Per-view light sets: up to this many new lights take the dense per-camera weights (memory
 #: (n, kc, L, 3) f4); more (an environment's samples) the raw operations.
 DENSE_CAMS_MAX_LIGHTS = 16
@@ -90,7 +99,8 @@ class Renderer:
             self.cache = ChunkCache(self.source.geometry,
                                     int(cache_mb * 2**20) if np.isfinite(cache_mb) else None)
         sampling = options.sampling
-        if sampling == "auto":
+        # (look-ups at pixels decide "auto" per frame, by its magnification: _pixel_sampling)
+        if sampling == "auto" and options.shade_at == "surfel":
             px = float(AcquireSettings.from_attrs(self.store.settings).surfel_spacing_px)
             sampling = "nearest" if px <= 0.5 else "bilinear"
         self.sampling = sampling
@@ -278,9 +288,10 @@ class Renderer:
         grow every splat by this factor (a preview drawing every k-th surfel uses sqrt(k)).
         """
         opt = self.options
-        # the cache grows to its budget at most, and to the store's decoded codes at most
+        # the cache grows to its budget at most, and to the store's decoded codes at most; an
+        # unbounded cache grows to what the frames touch, and checks each growth itself
         g = self.source.geometry
-        cache = min(opt.cache_mb, g.n_chunks * g.slot_bytes / 2**20)
+        cache = min(opt.cache_mb, g.n_chunks * g.slot_bytes / 2**20) if np.isfinite(opt.cache_mb) else 0.0
         budget.check_memory(f"rendering a {camera.width}x{camera.height} frame",
                             budget.render_bytes(camera.width, camera.height, len(self.surfels.p0), cache))
         lights = list(lights)
@@ -308,10 +319,14 @@ class Renderer:
         stats["ms_lookup"] = 1e3 * (time.perf_counter() - t0)
 
         unsampled = None  # surfels with no captured sample (the reflectance field's execution)
+        stats["shade_at"] = "surfel"
         if opt.viz == "anisotropy":
             radiance = viz.anisotropy_colors(ua, va)
         elif opt.lookup == "fitted-brdf" and opt.viz is None:
             radiance = self._shade_fitted(a, pa, ua, va, v_obj, lights, env, stats)
+        elif opt.shade_at == "pixel" and opt.viz is None:
+            return self._render_pixels(camera, a, pa, ua, va, L, v_acq, lights, env, deformed is not None,
+                                       splat_scale, stats, t_all)
         else:
             radiance, unsampled = self._shade_ulr(a, pa, L, v_acq, lights, env, deformed is not None, stats)
 
@@ -335,10 +350,85 @@ class Renderer:
         stats["ms_total"] = 1e3 * (time.perf_counter() - t_all)
         return Frame(rgb=img.rgb, alpha=img.alpha, depth=img.depth, stats=stats)
 
-    def _shade_ulr(self, a, pa, L, v_acq, lights, env, deformed: bool, stats):
+    def _render_pixels(self, camera, a, pa, ua, va, L, v_acq, lights, env, deformed: bool, splat_scale,
+                       stats, t_all) -> Frame:
+        """The frame by deferred per-pixel look-ups (:mod:`srf.render.gbuffer`): the active
+        surfels a (n,) splatted into a G-buffer first; only the surfels that some pixel shows
+        get camera and light weights (so the work follows min(surfels, pixels)), and each covered
+        pixel repeats its dominant surfel's operations at its own acquisition-space point."""
+        opt = self.options
+        sf = self.surfels
+        stats["shade_at"] = "pixel"
+        t0 = time.perf_counter()
+        u0, v0 = sf.u0[a], sf.v0[a]
+        if splat_scale != 1.0:
+            # grown splats (a preview): the rest frame grows with them, so that the splat
+            # coordinates still carry a pixel to its own point
+            ua, va = ua * np.float32(splat_scale), va * np.float32(splat_scale)
+            u0, v0 = u0 * np.float32(splat_scale), v0 * np.float32(splat_scale)
+        img = splat.splat(camera, pa, ua, va, np.zeros_like(pa), lowpass_px=opt.lowpass_px)
+        stats["ms_splat"] = 1e3 * (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        pts = gbuffer.pixel_points(camera, img.id, pa, ua, va, sf.p0[a], u0, v0)
+        shown, pts.dom = np.unique(pts.dom, return_inverse=True)
+        stats["surfels_shown"] = len(shown)
+        stats["ms_gbuffer"] = 1e3 * (time.perf_counter() - t0)
+        frame_ops = self._shade_ulr(a[shown], pa[shown], None if L is None else L[shown], v_acq[shown],
+                                    lights, env, deformed, stats, execute_ops=False)
+        t0 = time.perf_counter()
+        if isinstance(frame_ops, ops.ShadingOps):
+            g = self.source.geometry
+            frame_ops = ops.merge(frame_ops, len(shown), g.n_views, g.n_lights)
+        sampling = self._pixel_sampling(camera, pa)
+        stats["sampling"] = sampling
+        pops = gbuffer.pixel_ops(frame_ops, pts, self.rig, nearest=sampling == "nearest")
+        stats["ms_gbuffer"] += 1e3 * (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        radiance, es = execute(pops, self.source, len(pts), order=opt.order, cache=self.cache,
+                               simulate_naive=opt.naive_stats, renormalize=True)
+        self._exec_stats(es, stats)
+        stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
+        if not np.all(np.isfinite(radiance)):
+            bad = int(np.count_nonzero(~np.isfinite(radiance).all(axis=1)))
+            raise InputError(f"the store's reflectance data is not finite: {bad} pixels got NaN or inf")
+        np.maximum(radiance, 0.0, out=radiance)
+        H, W = img.id.shape
+        rgb = np.zeros((H * W, 3), np.float32)
+        rgb[pts.pix] = radiance
+        stats["pixels_shaded"] = len(pts)
+        stats["pixels_unsampled"] = len(es.unsampled)
+        if len(es.unsampled):
+            gbuffer.fill_unsampled(rgb, pts.pix[es.unsampled], pts.pix, W)
+        stats["ms_total"] = 1e3 * (time.perf_counter() - t_all)
+        return Frame(rgb=rgb.reshape(H, W, 3), alpha=img.alpha, depth=img.depth, stats=stats)
+
+    def _pixel_sampling(self, camera: Camera, pa) -> str:
+        """The per-pixel look-ups' sampling: the options', or with "auto" bilinear where the
+        frame magnifies the captures more than PIXEL_BILINEAR_MAG times (nearest there shows
+        the acquisition pixels as blocks; at the captures' own scale nearest is exact and
+        sharpest). The magnification: pixels per unit length at the object's centre pa (n, 3),
+        this camera's against the acquisition cameras' median."""
+        if self.sampling != "auto":
+            return self.sampling
+        if not len(pa):
+            return "nearest"
+        c = pa.mean(axis=0, dtype=np.float64)
+        out = camera.K[0, 0] / max(float(np.linalg.norm(camera.center - c)), 1e-12)
+        acq = np.median(self.rig.K[:, 0, 0] / np.maximum(np.linalg.norm(self.rig.centers - c, axis=1), 1e-12))
+        return "bilinear" if out > PIXEL_BILINEAR_MAG * acq else "nearest"
+
+    @staticmethod
+    def _exec_stats(es, stats) -> None:
+        for name in ("ops", "merged_ops", "chunks_needed", "chunk_reads", "bytes_read", "cache_hits",
+                     "naive_chunk_reads", "naive_bytes_read"):
+            stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))
+
+    def _shade_ulr(self, a, pa, L, v_acq, lights, env, deformed: bool, stats, execute_ops: bool = True):
         """Per-surfel radiance (n, 3) f32 from the reflectance field: ULR over cameras and
         lights, deferred shading against the chunk cache (or a blending-field visualization),
-        and the surfels (k,) i8 with no captured sample (None for a visualization)."""
+        and the surfels (k,) i8 with no captured sample (None for a visualization). Without
+        ``execute_ops``, the frame's operations (keyed by active surfel) instead of the radiance
+        (per-pixel look-ups execute them at the pixels' own points)."""
         opt = self.options
         cb = self._camera_blend(a, v_acq, stats)
         stats["sampling"] = self.sampling
@@ -392,15 +482,15 @@ class Renderer:
         # the light weights are timed on their own
         stats["ms_ops"] = 1e3 * (time.perf_counter() - t0) - stats.get("ms_light_weights", 0.0)
         self._light_extrapolation(a, pa, L, lights, cb, stats)
+        if not execute_ops:
+            return frame_ops
 
         t0 = time.perf_counter()
         radiance, es = execute(frame_ops, self.source, len(a), order=opt.order, cache=self.cache,
                                simulate_naive=opt.naive_stats, renormalize=True)
+        self._exec_stats(es, stats)
         stats["surfels_unsampled"] = len(es.unsampled)
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
-        for name in ("ops", "merged_ops", "chunks_needed", "chunk_reads", "bytes_read", "cache_hits",
-                     "naive_chunk_reads", "naive_bytes_read"):
-            stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))
         return radiance, es.unsampled
 
     def _camera_blend(self, a, v_acq, stats) -> ulr.CameraBlend:

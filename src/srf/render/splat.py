@@ -61,13 +61,16 @@ class SplatImage:
 
     rgb (H, W, 3) f32 linear HDR, ``sum(w c) / sum(w)`` where covered, 0 elsewhere;
     alpha (H, W) f32 coverage in [0, 1]; depth (H, W) f32 camera-z of the front surface, inf where
-    empty; weight (H, W) f32 the accumulated ``sum(w)`` of the front surface (diagnostics).
+    empty; weight (H, W) f32 the accumulated ``sum(w)`` of the front surface (diagnostics);
+    id (H, W) i4 the index of the front surface's splat of largest weight at each pixel (the
+    smallest index of a tie), -1 where empty: the G-buffer of per-pixel look-ups.
     """
 
     rgb: np.ndarray
     alpha: np.ndarray
     depth: np.ndarray
     weight: np.ndarray
+    id: np.ndarray
 
 
 # --------------------------------------------------------------------------------------------
@@ -139,9 +142,9 @@ def _consts(lowpass_px, cutoff):
     return inv_sig2, lp_inv2, qc
 
 
-def _finish(rgb, w, z, full_weight) -> SplatImage:
+def _finish(rgb, w, z, ids, full_weight) -> SplatImage:
     alpha = np.minimum(w / np.float32(full_weight), np.float32(1.0)).astype(np.float32)
-    return SplatImage(rgb=rgb, alpha=alpha, depth=z, weight=w)
+    return SplatImage(rgb=rgb, alpha=alpha, depth=z, weight=w, id=ids)
 
 
 # --------------------------------------------------------------------------------------------
@@ -183,13 +186,14 @@ def splat(
              float(cutoff), DEPTH_EPS_RADII, eps_abs, rec, box)
     ntx, nty = -(-W // TILE), -(-H // TILE)
     nchunks = max(1, min(4 * numba.get_num_threads(), N // 2048))
-    off, _, trec, tbox = _k.bin_tiles(rec, box, TILE, ntx, nty, nchunks)
+    off, ids, trec, tbox = _k.bin_tiles(rec, box, TILE, ntx, nty, nchunks)
     inv_sig2, lp_inv2, qc = _consts(lowpass_px, cutoff)
     rgb = np.empty((H, W, 3), np.float32)
     w = np.empty((H, W), np.float32)
     z = np.empty((H, W), np.float32)
-    _k.raster(trec, tbox, off, TILE, ntx, nty, W, H, inv_sig2, lp_inv2, qc, rgb, w, z)
-    return _finish(rgb, w, z, full_weight)
+    dom = np.empty((H, W), np.int32)
+    _k.raster(trec, tbox, off, ids, TILE, ntx, nty, W, H, inv_sig2, lp_inv2, qc, rgb, w, z, dom)
+    return _finish(rgb, w, z, dom, full_weight)
 
 
 def splat_ref(
@@ -213,8 +217,8 @@ def splat_ref(
     rec, box = _k.setup_ref(K, Kinv, R, t, p, u, v, color, W, H, bool(cull_backfaces),
                             float(lowpass_px), float(cutoff), DEPTH_EPS_RADII, eps_abs)
     inv_sig2, lp_inv2, qc = _consts(lowpass_px, cutoff)
-    rgb, w, z = _k.raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc)
-    return _finish(rgb, w, z, full_weight)
+    rgb, w, z, dom = _k.raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc)
+    return _finish(rgb, w, z, dom, full_weight)
 
 
 def splat_coords(camera: Camera, p, u, v, x, y, *, cull_backfaces: bool = True):

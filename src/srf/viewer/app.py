@@ -5,7 +5,7 @@ and streamed to the page as its background image.
 Panels: Status (the frame, its statistics, errors), View (acquisition views, field of view),
 Lights (point lights as draggable gizmos, directional lights as gizmos on a sphere, colour and
 power, add and remove), Environment, Warps (the stack: add, remove, reorder, a slider per
-parameter), Time (the time slider, add key at t, clear keys), Render (look-up, sampling,
+parameter), Time (the time slider, add key at t, clear keys), Render (look-up, sampling, look-ups at surfels or pixels,
 visualization, exposure and tone) and Save (the frame as EXR or PNG, the scene as TOML).
 """
 
@@ -418,11 +418,12 @@ class Viewer:
             self.keys_md = g.add_markdown("")
 
         with tabs.add_tab("Render"):
-            from srf.render.options import LOOKUPS, SAMPLINGS, VIZ
+            from srf.render.options import LOOKUPS, SAMPLINGS, SHADE_AT, VIZ
 
             r = s.anim.scene.render
             self.lookup = g.add_dropdown("look-up", LOOKUPS, initial_value=r.lookup)
             self.sampling = g.add_dropdown("sampling", SAMPLINGS, initial_value=r.sampling)
+            self.shade_at = g.add_dropdown("look-ups at", SHADE_AT, initial_value=r.shade_at)
             self.viz = g.add_dropdown("visualization", ("off", *VIZ), initial_value=r.viz or "off")
             self.kc = g.add_slider("cameras blended", 1, 16, 1, r.k_cameras)
             self.kl = g.add_slider("lights blended", 1, 16, 1, r.k_lights)
@@ -435,6 +436,7 @@ class Viewer:
             ab.on_click(lambda ev: self._apply(lambda: s.set_value(("output", "exposure"), "auto")))
             self._bind(self.lookup, lambda v: s.set_value(("render", "lookup"), v), interactive=False)
             self._bind(self.sampling, lambda v: s.set_value(("render", "sampling"), v), interactive=False)
+            self._bind(self.shade_at, lambda v: s.set_value(("render", "shade_at"), v), interactive=False)
             self._bind(self.viz, lambda v: s.set_value(("render", "viz"), None if v == "off" else v),
                        interactive=False)
             self._bind(self.kc, lambda v: s.set_value(("render", "k_cameras"), int(v)))
