@@ -16,14 +16,17 @@ def test_run_bench_reports_every_figure(tiny_store):
     r = run_bench(tiny_store, frames=2, size=(48, 48), cache_mb=1.0)
     for k in KEYS:
         assert k in r, k
-    assert r["frames"] == 2 and len(r["frame_ms_all"]) == 2
-    assert r["frame_ms_p10"] <= r["frame_ms_median"] <= r["frame_ms_p90"]
-    assert set(r["stages_ms"]) >= {"ms_deform", "ms_camera_weights", "ms_light_weights", "ms_ops",
-                                   "ms_execute", "ms_splat"}
-    # a 1 MB cache against the tiny store's codes: the cold frame reads, the warm orbit hits
+    for key in ("", "_unbounded"):
+        assert r["frames"] == 2 and len(r["frame_ms_all" + key]) == 2
+        assert r["frame_ms_p10" + key] <= r["frame_ms_median" + key] <= r["frame_ms_p90" + key]
+        assert set(r["stages_ms" + key]) >= {"ms_deform", "ms_camera_weights", "ms_light_weights", "ms_ops",
+                                             "ms_execute", "ms_splat"}
+        assert all(np.isfinite(v) for v in r["stages_ms" + key].values())
+    # a 1 MB cache against the tiny store's codes: the cold frame reads, and so does the orbit at
+    # that budget (its frames need more chunks than 1 MB holds); the unbounded orbit only hits
     assert r["bytes_read_sorted"] > 0 and r["bytes_read_naive"] >= r["bytes_read_sorted"]
-    assert r["warm_chunk_reads"] == 0 and r["warm_cache_hit_rate"] == 1.0
-    assert all(np.isfinite(v) for v in r["stages_ms"].values())
+    assert r["warm_chunk_reads"] > 0 and r["warm_cache_hit_rate"] < 1.0
+    assert r["warm_unbounded_chunk_reads"] == 0 and r["warm_unbounded_cache_hit_rate"] == 1.0
     json.dumps(r)
 
 

@@ -9,10 +9,12 @@ the phase advances with the frame), a camera orbiting the object over ``frames``
 Figures:
 
 - ``compile_s``: the first, tiny render (Numba kernels compiled or loaded from the cache);
-- warm frames: after a warm-up pass over the orbit with a cache large enough for every chunk
-  the orbit needs, the orbit again; median and spread (10th, 90th percentiles) of the frame time
-  (deformation + render), and the median of each stage (without the naive order's simulated
-  cache traffic, a statistic of the cold runs);
+- ``frame_ms_median``: the orbit at the ``cache_mb`` budget (the renderer's default 256 MB
+  unless given) after a warm-up pass over it: what a user's animation gets; median and spread
+  (10th, 90th percentiles) of the frame time (deformation + render), the median of each stage
+  (without the naive order's simulated cache traffic, a statistic of the cold runs);
+- ``frame_ms_median_unbounded``: the same with a cache large enough for every chunk the orbit
+  needs (``warm_cache_mb``), every look-up a hit;
 - cold frame: a fresh renderer with a ``cache_mb`` budget renders the orbit's first frame (and
   then the whole orbit): its time, chunk reads and bytes read, beside the bytes the naive
   (unsorted) order would read from the same cache state. The renderer's setup (opening the
@@ -37,7 +39,7 @@ import numpy as np
 
 from srf.errors import InputError
 
-BENCH_VERSION = 1
+BENCH_VERSION = 2
 LIGHTS = 5
 WARP = "sinusoid:speed=0.5"
 
@@ -198,29 +200,41 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
         out["rss_within_budget_plus_1gb"] = bool(out["peak_rss_cold_mb"] <= cache_mb + 1024)
         del rc
 
-    # warm: an unbounded cache (it grows to what the orbit touches), filled by one pass, then
-    # measured
+    def orbit(r, what):
+        """A pass over the orbit that fills the cache as it can, then the measured pass."""
+        for i in range(frames):
+            frame(r, i)
+            if progress:
+                progress(f"{what} warm-up", i + 1, frames)
+        per = []
+        for i in range(frames):
+            per.append(frame(r, i))
+            if progress:
+                progress(what, i + 1, frames)
+        return per
+
+    def figures(per, key):
+        ms = np.array([p["ms_frame"] for p in per])
+        out[f"frame_ms_median{key}"] = float(np.median(ms))
+        out[f"frame_ms_p10{key}"], out[f"frame_ms_p90{key}"] = (float(x) for x in np.percentile(ms, [10, 90]))
+        out[f"frame_ms_all{key}"] = [float(x) for x in ms]
+        out[f"stages_ms{key}"] = {k: float(np.median([p.get(k, 0.0) for p in per])) for k in _STAGES}
+        last = per[-1]
+        pre = "warm" + key
+        for k in ("surfels_active", "shading_ops", "merged_ops", "chunks_needed", "chunk_reads", "cache_hits"):
+            out[f"{pre}_{k}"] = int(last.get(k, 0))
+        total = last.get("chunk_reads", 0) + last.get("cache_hits", 0)
+        out[f"{pre}_cache_hit_rate"] = float(last.get("cache_hits", 0) / total) if total else None
+
+    # the orbit at the budget a user renders with (cache_mb; the default 256 MB): frames read
+    # what the cache cannot keep from the last pass
+    rb = Renderer(store, RenderOptions(cache_mb=cache_mb, views=views, naive_stats=False, shade_at=shade_at))
+    figures(orbit(rb, "orbit"), "")
+    del rb
+    # and with an unbounded cache (it grows to what the orbit touches): every chunk resident
     # (the naive order's traffic is a what-if statistic of the cold runs, not simulated here)
     rw = Renderer(store, RenderOptions(cache_mb=float("inf"), views=views, naive_stats=False, shade_at=shade_at))
-    for i in range(frames):
-        frame(rw, i)
-        if progress:
-            progress("warm-up", i + 1, frames)
-    per = []
-    for i in range(frames):
-        per.append(frame(rw, i))
-        if progress:
-            progress("warm orbit", i + 1, frames)
-    ms = np.array([p["ms_frame"] for p in per])
-    out["frame_ms_median"] = float(np.median(ms))
-    out["frame_ms_p10"], out["frame_ms_p90"] = (float(x) for x in np.percentile(ms, [10, 90]))
-    out["frame_ms_all"] = [float(x) for x in ms]
-    out["stages_ms"] = {k: float(np.median([p.get(k, 0.0) for p in per])) for k in _STAGES}
-    last = per[-1]
-    for k in ("surfels_active", "shading_ops", "merged_ops", "chunks_needed", "chunk_reads", "cache_hits"):
-        out[f"warm_{k}"] = int(last.get(k, 0))
-    total = last.get("chunk_reads", 0) + last.get("cache_hits", 0)
-    out["warm_cache_hit_rate"] = float(last.get("cache_hits", 0) / total) if total else None
+    figures(orbit(rw, "unbounded orbit"), "_unbounded")
     out["warm_cache_mb"] = rw.cache.nbytes / 2**20
     out["peak_rss_mb"] = _rss_mb()
     return out
@@ -235,9 +249,13 @@ def format_report(r: dict) -> str:
         f"output {r['size'][0]}x{r['size'][1]}, {r['point_lights']} point lights, warp {r['warp']}, "
         f"look-ups at {r.get('shade_at', 'surfel')}s, {r['frames']} orbit frames; {r['machine']['cpu']} ({r['machine']['cores']} cores)",
         f"compile (first tiny frame): {r['compile_s']:.2f} s",
-        f"warm frame: median {r['frame_ms_median']:.0f} ms (p10 {r['frame_ms_p10']:.0f}, "
-        f"p90 {r['frame_ms_p90']:.0f}); cache hit rate {100 * (r['warm_cache_hit_rate'] or 0):.1f} %",
+        f"orbit frame at the {r['cache_budget_mb']:.0f} MB cache budget: median {r['frame_ms_median']:.0f} ms "
+        f"(p10 {r['frame_ms_p10']:.0f}, p90 {r['frame_ms_p90']:.0f}); cache hit rate "
+        f"{100 * (r['warm_cache_hit_rate'] or 0):.1f} %, {r['warm_chunk_reads']} chunk reads in its last frame",
         "  stages (median ms): " + ", ".join(f"{k[3:]} {v:.0f}" for k, v in r["stages_ms"].items()),
+        f"warm frame, unbounded cache ({r['warm_cache_mb']:.0f} MB): median {r['frame_ms_median_unbounded']:.0f} ms "
+        f"(p10 {r['frame_ms_p10_unbounded']:.0f}, p90 {r['frame_ms_p90_unbounded']:.0f})",
+        "  stages (median ms): " + ", ".join(f"{k[3:]} {v:.0f}" for k, v in r["stages_ms_unbounded"].items()),
     ]
     if "cold_frame_ms" in r:
         lines += [

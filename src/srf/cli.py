@@ -642,7 +642,9 @@ def animate(
         res = run(scene, output, scheduler=scheduler, workers=workers, overwrite=overwrite,
                   progress=lambda d, t: prog.update("frames", d, t))
     ms = sorted(res.frame_ms)
-    med = f", median {ms[len(ms) // 2]:.0f} ms per frame" if ms else ""
+    # frames per second of the rendering itself (the median frame), as a viewer would see it
+    med = (f", median {ms[len(ms) // 2]:.0f} ms per frame, {1e3 / max(ms[len(ms) // 2], 1e-9):.1f} frames/s"
+           if ms else "")
     out.print(f"{res.frames} frames ({res.rendered} rendered, {res.skipped} already done{med}) "
               f"in {res.seconds:.1f} s, exposure {res.exposure_ev:+.2f} EV", highlight=False)
     for what, p in (("video", res.video), ("contact sheet", res.contact_sheet)):
