@@ -226,3 +226,21 @@ def test_captured_record_splits_codec_and_registration(tiny_records, tiny_store)
     rms = {n: 10.0 ** (-p / 20.0) for n, p in
            (("all", cap["psnr_db"]), ("codec", cv["psnr_db"]), ("render", rv["psnr_db"]))}
     assert abs(rms["codec"] - rms["render"]) - 1e-9 <= rms["all"] <= rms["codec"] + rms["render"] + 1e-9
+
+
+def test_captured_case_of_a_near_capture_is_its_lamp(near_store):
+    """On a capture lit by near point lights the captured case is an acquisition image: its
+    lamp (a point light at the acquisition light's position), not a directional light along
+    its direction (a novel light there: the codes then scored 14.5 dB against the truth, and
+    the render 15.5 dB against them). The codes reproduce the stage's image to the codec's
+    accuracy, and the render the codes (look-ups at pixels)."""
+    from srf.store import SrfStore
+
+    rec = run_static_suite(near_store, cases=["captured"])[0]
+    st = SrfStore.open(near_store)
+    li = rec["lights"][0]
+    assert li["kind"] == "point"
+    np.testing.assert_allclose(li["position"], st.rig.light_pos[rec["camera"]["view"], li["acquisition_light"]])
+    assert rec["codes_vs_truth"]["psnr_db"] > 24.0
+    assert rec["render_vs_codes"]["psnr_db"] > 38.0
+    assert rec["psnr_db"] > 24.0

@@ -188,10 +188,18 @@ def static_cases(rig: Rig, size: tuple[int, int] | None = None, seed: int = 0,
     ldirs = rig.light_dir[view]
     j_c = int(np.argmax(ldirs @ want))
     r_c, le_c = divmod(j_c, len(lel))
-    cap_light = DirectionalLight(ldirs[j_c], rig.light_rgb[view, j_c])
-    cap_info = [{"kind": "directional", "acquisition_light": j_c, "direction": num(ldirs[j_c]),
-                 "azimuth_deg": laz0 + 360.0 * r_c / rots, "elevation_deg": lel[le_c],
-                 "rgb": num(rig.light_rgb[view, j_c])}]
+    if rig.near:
+        # a near capture's image is lit by its lamp at a finite distance: the captured case is
+        # that lamp (a directional light along its direction is a novel light there)
+        cap_light = PointLight(rig.light_pos[view, j_c], rig.light_rgb[view, j_c])
+        cap_info = [{"kind": "point", "acquisition_light": j_c, "position": num(rig.light_pos[view, j_c]),
+                     "azimuth_deg": laz0 + 360.0 * r_c / rots, "elevation_deg": lel[le_c],
+                     "rgb": num(rig.light_rgb[view, j_c])}]
+    else:
+        cap_light = DirectionalLight(ldirs[j_c], rig.light_rgb[view, j_c])
+        cap_info = [{"kind": "directional", "acquisition_light": j_c, "direction": num(ldirs[j_c]),
+                     "azimuth_deg": laz0 + 360.0 * r_c / rots, "elevation_deg": lel[le_c],
+                     "rgb": num(rig.light_rgb[view, j_c])}]
 
     # novel camera: azimuth midway to the next step, elevation midway to a neighbouring arc
     nv_az = cam_az[s_c] + 0.5 * step_deg
