@@ -53,6 +53,16 @@ __all__ = ["Renderer", "Frame"]
 _NO_MAP = np.zeros((1, 3, 3))
 
 
+def _checked_radiance(radiance: np.ndarray, what: str) -> None:
+    """InputError if the execution's radiance (n, 3) is not finite (the store's data is bad);
+    else clamp it at 0 in place: the codec's reconstruction can dip slightly below zero where
+    the data is dark, radiance cannot."""
+    if not np.all(np.isfinite(radiance)):
+        bad = int(np.count_nonzero(~np.isfinite(radiance).all(axis=1)))
+        raise InputError(f"the store's reflectance data is not finite: {bad} {what} got NaN or inf")
+    np.maximum(radiance, 0.0, out=radiance)
+
+
 @dataclass
 class Frame:
     """A rendered frame: rgb (H, W, 3) f32 linear HDR, alpha (H, W) f32, depth (H, W) f32
@@ -330,12 +340,7 @@ class Renderer:
         else:
             radiance, unsampled = self._shade_ulr(a, pa, L, v_acq, lights, env, deformed is not None, stats)
 
-        if not np.all(np.isfinite(radiance)):
-            bad = int(np.count_nonzero(~np.isfinite(radiance).all(axis=1)))
-            raise InputError(f"the store's reflectance data is not finite: {bad} surfels got NaN or inf")
-        # the codec's reconstruction can dip slightly below zero where the data is dark;
-        # radiance cannot
-        np.maximum(radiance, 0.0, out=radiance)
+        _checked_radiance(radiance, "surfels")
         t0 = time.perf_counter()
         if unsampled is not None and len(unsampled):
             # no captured pixel under any of their samples (outside every chosen camera's
@@ -388,10 +393,7 @@ class Renderer:
                                simulate_naive=opt.naive_stats, renormalize=True)
         self._exec_stats(es, stats)
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
-        if not np.all(np.isfinite(radiance)):
-            bad = int(np.count_nonzero(~np.isfinite(radiance).all(axis=1)))
-            raise InputError(f"the store's reflectance data is not finite: {bad} pixels got NaN or inf")
-        np.maximum(radiance, 0.0, out=radiance)
+        _checked_radiance(radiance, "pixels")
         H, W = img.id.shape
         rgb = np.zeros((H * W, 3), np.float32)
         rgb[pts.pix] = radiance
