@@ -5,7 +5,7 @@ import json
 import numpy as np
 from typer.testing import CliRunner
 
-from srf.bench import cache_dir, run_bench, store_name
+from srf.bench import cache_dir, format_report, run_bench, store_name
 from srf.cli import app
 
 KEYS = ("frame_ms_median", "stages_ms", "compile_s", "peak_rss_mb", "cache_budget_mb",
@@ -27,7 +27,26 @@ def test_run_bench_reports_every_figure(tiny_store):
     assert r["bytes_read_sorted"] > 0 and r["bytes_read_naive"] >= r["bytes_read_sorted"]
     assert r["warm_chunk_reads"] > 0 and r["warm_cache_hit_rate"] < 1.0
     assert r["warm_unbounded_chunk_reads"] == 0 and r["warm_unbounded_cache_hit_rate"] == 1.0
+    # the roofline figures: a bandwidth, and the modelled traffic of stages that ran
+    assert 0.1 < r["memory_gbs"] < 1e4 and r["mean_rank_rows"] >= 1
+    for key in ("", "_unbounded"):
+        t = r["traffic" + key]
+        assert t["execute"]["mb"] > 0 and t["execute"]["gbs"] > 0 and t["execute"]["gmadds_per_s"] > 0
+    assert r["traffic"]["read"]["mb"] > 0 and r["traffic_unbounded"]["read"]["mb"] == 0
     json.dumps(r)
+    assert "memory bandwidth" in format_report(r)
+
+
+def test_stream_triad_twins():
+    from srf._kernels.stream import triad, triad_ref
+
+    rng = np.random.default_rng(3)
+    b, c = rng.normal(size=1001), rng.normal(size=1001)
+    a1, a2 = np.zeros(1001), np.zeros(1001)
+    triad(a1, b, c, 2.5)
+    triad_ref(a2, b, c, 2.5)
+    np.testing.assert_allclose(a1, a2, rtol=1e-15)
+    np.testing.assert_allclose(a1, b + 2.5 * c)
 
 
 def test_bench_views_subset_and_cli(tiny_store, tmp_path):
@@ -37,6 +56,15 @@ def test_bench_views_subset_and_cli(tiny_store, tmp_path):
     assert res.exit_code == 0, res.output
     d = json.loads(out.read_text())
     assert d["views"] == 8 and d["store_views"] == 24
+    # the scaling table in output pixels
+    res = CliRunner().invoke(app, ["bench", "--store", str(tiny_store), "--frames", "1", "--size", "32x32",
+                                   "--no-cold", "--pixel-sizes", "16,32", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    rows = json.loads(out.read_text())["pixel_scaling"]
+    assert [x["size"] for x in rows] == [16, 32] and rows[0]["pixels_shaded"] < rows[1]["pixels_shaded"]
+    assert "16x16" in res.output
+    res = CliRunner().invoke(app, ["bench", "--store", str(tiny_store), "--pixel-sizes", "16,big"])
+    assert res.exit_code == 2 and "pixel-sizes" in res.output
     res = CliRunner().invoke(app, ["bench", "--store", str(tiny_store), "--cache-mb", "0"])
     assert res.exit_code == 2 and "cache-mb" in res.output
 
@@ -48,7 +76,16 @@ def test_cached_store_name_follows_the_format(monkeypatch, tmp_path):
     assert cache_dir() == tmp_path
     a = store_name("doll", "doll")
     monkeypatch.setattr(srf.store, "SRF_FORMAT", 99)
-    assert store_name("doll", "doll") != a
+    b = store_name("doll", "doll")
+    assert b != a
+    # a new default codec target of the preset makes a new store too
+    import dataclasses
+
+    import srf.rig
+
+    p = srf.rig.PRESETS["doll"]
+    monkeypatch.setitem(srf.rig.PRESETS, "doll", dataclasses.replace(p, codec_psnr_db=45.0))
+    assert store_name("doll", "doll") not in (a, b) and "45dB" in store_name("doll", "doll")
 
 
 def test_bench_on_a_fresh_machine_acquires_its_store(monkeypatch, tmp_path):

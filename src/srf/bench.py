@@ -21,7 +21,14 @@ Figures:
   store, reserving the cache's memory) is timed apart (``cold_setup_ms``). Chunks come from
   the store's files through the OS page cache as it stands: after the first run the doll
   store's 190 MB are there; a first run after a reboot adds the disk's time;
-- ``peak_rss_mb``: the process's peak resident memory (getrusage), against the budget + 1 GB.
+- ``peak_rss_mb``: the process's peak resident memory (getrusage), against the budget + 1 GB;
+- ``memory_gbs``: this machine's memory bandwidth, a STREAM triad (``srf._kernels.stream``) on
+  all Numba threads, run in the same command; ``traffic*``: per frame, the bytes the read,
+  decode and execute stages must move at least (a model: the chunks read, the slots written,
+  every needed slot and fragment record touched once) over their time, in GB/s and as a
+  fraction of ``memory_gbs`` (how far from the memory roofline each sits), with the execute
+  stage's arithmetic (multiply-adds of its taps at the needed chunks' mean rank);
+- ``pixel_scaling`` (``pixel_sizes``): the orbit's medians at other output sizes (256 to 1024).
 
 Speed is measured, never asserted (tests run :func:`run_bench` on a small store only to check
 that it produces every figure).
@@ -50,12 +57,15 @@ def cache_dir() -> Path:
 
 
 def store_name(scene: str, preset: str) -> str:
-    """The cached store's name: it changes with the store format and the code layout, so a
-    format change regenerates it."""
+    """The cached store's name: it changes with the store format, the code layout and the
+    preset's codec target, so a change of any regenerates it."""
     from srf.codec import LAYOUT
+    from srf.rig import get_preset
+    from srf.settings import AcquireSettings
     from srf.store import SRF_FORMAT
 
-    return f"{scene}-{preset}-f{SRF_FORMAT}-{LAYOUT}.srf"
+    db = AcquireSettings.from_preset(get_preset(preset)).target_psnr_db
+    return f"{scene}-{preset}-f{SRF_FORMAT}-{LAYOUT}-{db:g}dB.srf"
 
 
 def ensure_store(scene: str = "doll", preset: str = "doll", progress=None) -> Path:
@@ -110,7 +120,7 @@ def _machine() -> dict:
 
 
 _STAGES = ("ms_deform", "ms_cull", "ms_lookup", "ms_camera_weights", "ms_light_weights", "ms_ops",
-           "ms_gbuffer", "ms_execute", "ms_splat")
+           "ms_gbuffer", "ms_execute", "ms_read", "ms_decode", "ms_splat")
 
 
 def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), cache_mb: float | None = None,
@@ -223,6 +233,7 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
         pre = "warm" + key
         for k in ("surfels_active", "shading_ops", "merged_ops", "chunks_needed", "chunk_reads", "cache_hits"):
             out[f"{pre}_{k}"] = int(last.get(k, 0))
+        out[f"frame_stats{key}"] = {k: v for k, v in last.items() if isinstance(v, (int, float, str))}
         total = last.get("chunk_reads", 0) + last.get("cache_hits", 0)
         out[f"{pre}_cache_hit_rate"] = float(last.get("cache_hits", 0) / total) if total else None
 
@@ -236,8 +247,78 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
     rw = Renderer(store, RenderOptions(cache_mb=float("inf"), views=views, naive_stats=False, shade_at=shade_at))
     figures(orbit(rw, "unbounded orbit"), "_unbounded")
     out["warm_cache_mb"] = rw.cache.nbytes / 2**20
+    out["mean_rank_rows"] = _mean_rank_rows(rw.cache)
     out["peak_rss_mb"] = _rss_mb()
+    del rw
+    out["memory_gbs"] = memory_bandwidth_gbs()
+    for key in ("", "_unbounded"):
+        out["traffic" + key] = _traffic(out, key, geom)
     return out
+
+
+def memory_bandwidth_gbs(n: int = 1 << 24, repeats: int = 5) -> float:
+    """The best of ``repeats`` STREAM triads over (n,) float64 arrays (3 x 128 MB by default),
+    in GB/s (1e9 bytes), on all Numba threads."""
+    from srf._kernels.stream import triad
+
+    a, b, c = np.zeros(n), np.ones(n), np.full(n, 2.0)
+    triad(a, b, c, 3.0)  # compile or load, and map the pages
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        triad(a, b, c, 3.0)
+        best = min(best, time.perf_counter() - t0)
+    return 24.0 * n / best / 1e9
+
+
+def _mean_rank_rows(cache) -> float:
+    """Mean over the resident chunks' non-empty codec tiles of rank[0] + rank[1] + rank[2]: the
+    coefficients an execution tap multiplies."""
+    R = cache.R[cache.slot_chunk >= 0].reshape(-1, 3).sum(axis=1)
+    R = R[R > 0]
+    return float(R.mean()) if len(R) else 0.0
+
+
+# bytes of one fragment's records the execution reads and writes: position, slot, op, chunk,
+# mask, the op's x, y and entry group, num (3 f8) and den (f8)
+_FRAGMENT_BYTES = 8 + 4 + 4 + 4 + 1 + 8 + 8 + 32
+
+
+def _traffic(out: dict, key: str, geom) -> dict:
+    """The traffic model of the read, decode and execute stages of the orbit's median frame."""
+    st = out["stages_ms" + key]
+    last = out["frame_stats" + key]
+    reads, needed = last.get("chunk_reads", 0), last.get("chunks_needed", 0)
+    slot = last.get("slot_bytes", geom.slot_bytes)
+    bw = out["memory_gbs"]
+    exec_ms = max(st["ms_execute"] - st.get("ms_read", 0.0) - st.get("ms_decode", 0.0), 1e-6)
+    stages = {
+        "read": (reads * geom.chunk_bytes, st.get("ms_read", 0.0)),
+        "decode": (reads * (geom.chunk_bytes + slot), st.get("ms_decode", 0.0)),
+        "execute": (needed * slot + last.get("fragments", 0) * _FRAGMENT_BYTES, exec_ms),
+    }
+    res = {}
+    for name, (nbytes, ms) in stages.items():
+        gbs = nbytes / (ms * 1e6) if ms > 0 else 0.0
+        res[name] = {"mb": nbytes / 2**20, "ms": ms, "gbs": gbs, "of_memory_bandwidth": gbs / bw}
+    madds = 3.0 * last.get("taps", 0) * out["mean_rank_rows"]
+    res["execute"]["gmadds_per_s"] = madds / (exec_ms * 1e6)
+    res["execute"]["madds_per_byte"] = madds / max(stages["execute"][0], 1)
+    return res
+
+
+def run_pixel_scaling(store_path, sizes=(256, 512, 1024), **kw) -> list[dict]:
+    """The orbit at each output size (square), at the budget and unbounded: a row per size
+    with its medians and the pixels shaded (``run_bench``'s keyword arguments, without cold
+    runs)."""
+    rows = []
+    for n in sizes:
+        r = run_bench(store_path, size=(n, n), cold=False, **kw)
+        rows.append({"size": n, "frame_ms_median": r["frame_ms_median"],
+                     "frame_ms_median_unbounded": r["frame_ms_median_unbounded"],
+                     "pixels_shaded": r["frame_stats_unbounded"].get("pixels_shaded", 0),
+                     "stages_ms_unbounded": r["stages_ms_unbounded"]})
+    return rows
 
 
 def format_report(r: dict) -> str:
@@ -274,6 +355,26 @@ def format_report(r: dict) -> str:
         lines.append(f"peak resident memory after the cold orbit {r['peak_rss_cold_mb']:.0f} MB "
                      f"({ok} the {r['cache_budget_mb']:.0f} MB budget + 1 GB)")
     lines.append(f"peak resident memory {r['peak_rss_mb']:.0f} MB (warm cache {r['warm_cache_mb']:.0f} MB)")
+    if "memory_gbs" in r:
+        lines.append(f"memory bandwidth (STREAM triad, {r['machine']['numba_threads']} threads): "
+                     f"{r['memory_gbs']:.1f} GB/s; modelled traffic of the median frame "
+                     f"(mean rank of a tap's rows {r['mean_rank_rows']:.1f}):")
+        for key, what in (("", f"at {r['cache_budget_mb']:.0f} MB"), ("_unbounded", "unbounded")):
+            t = r["traffic" + key]
+            lines.append(f"  {what}: " + ", ".join(
+                f"{n} {v['mb']:.0f} MB in {v['ms']:.0f} ms ({v['gbs']:.1f} GB/s, "
+                f"{100 * v['of_memory_bandwidth']:.0f} %)" for n, v in t.items())
+                + f"; execute {t['execute']['gmadds_per_s']:.2f} G multiply-adds/s")
+    if r.get("pixel_scaling"):
+        rows = r["pixel_scaling"]
+        base = next((x for x in rows if x["size"] == 512), rows[0])
+        lines.append("output pixels: size, pixels shaded, median at the budget / unbounded (x the "
+                     f"{base['size']} figure)")
+        for x in rows:
+            lines.append(f"  {x['size']}x{x['size']}: {x['pixels_shaded']:,} px, {x['frame_ms_median']:.0f} ms "
+                         f"({x['frame_ms_median'] / base['frame_ms_median']:.2f}x) / "
+                         f"{x['frame_ms_median_unbounded']:.0f} ms "
+                         f"({x['frame_ms_median_unbounded'] / base['frame_ms_median_unbounded']:.2f}x)")
     if r.get("store_made_in_this_run"):
         lines.append("  (this run also acquired and built the store, which the peak memory figures include: "
                      "rerun srf bench for the benchmark's own)")

@@ -173,7 +173,7 @@ def acquire(
     rig: Optional[Path] = typer.Option(None, "--rig", help="Rig JSON replacing the preset's rig (see docs/rig.md)."),
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Also store the raw float16 images."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store or partial acquisition."),
-    codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help=f"Codec PSNR target in dB (default {TARGET_PSNR_DB:g}; higher: more detail, more bytes)."),
+    codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help=f"Codec PSNR target in dB (default: the preset's, 51 for demo and doll, else {TARGET_PSNR_DB:g}; higher: more detail, more bytes)."),
     force: bool = typer.Option(False, "--force", help="Run even an acquisition estimated to take more than a day."),
     mesh: Optional[Path] = typer.Option(None, "--mesh", help="Capture your own model instead of a builtin scene: glTF/GLB, OBJ+MTL or PLY (see docs/meshes.md)."),
     up: str = typer.Option("y", "--up", help="The model's up axis, y or z (with --mesh; glTF is y)."),
@@ -382,6 +382,21 @@ def sheet(
     img = contact_sheet(s, views=views, lights=min(lights, s.n_lights))
     write_png(output, img)
     out.print(f"wrote {output}", highlight=False)
+
+
+def _parse_pixel_sizes(sizes: Optional[str]) -> tuple[int, ...]:
+    """``--pixel-sizes 256,512,1024`` -> (256, 512, 1024); each a square frame's side."""
+    from srf.errors import InputError
+
+    if sizes is None:
+        return ()
+    try:
+        out = tuple(int(x) for x in sizes.split(","))
+    except ValueError:
+        raise InputError(f"bad --pixel-sizes {sizes!r}: expected sides, e.g. 256,512,1024") from None
+    for n in out:
+        _parse_size(f"{n}x{n}")
+    return out
 
 
 def _parse_size(size: Optional[str]) -> Optional[tuple[int, int]]:
@@ -665,6 +680,7 @@ def bench(
     views: Optional[int] = typer.Option(None, "--views", help="Blend over this many acquisition views (spread over the rig; the scaling table)."),
     cold: bool = typer.Option(True, "--cold/--no-cold", help="Also measure cold frames and the orbit's cache traffic at --cache-mb."),
     shade_at: str = typer.Option(RENDER.shade_at, "--shade-at", help=f"surfel | pixel: {option_doc('shade_at')}."),
+    pixel_sizes: Optional[str] = typer.Option(None, "--pixel-sizes", help="Also run the orbit at these square output sizes (e.g. 256,512,1024): the scaling table in output pixels."),
     viewer: bool = typer.Option(False, "--viewer", help="Measure `srf view` in headless Chromium instead: time to the first frame (Numba compile apart), latency from a changed field to the new image, frames per second while dragging (needs chromium and playwright)."),
 ):
     """Measure frame time per stage, compile time, memory and cache traffic (sorted vs naive)."""
@@ -672,7 +688,7 @@ def bench(
 
     import numpy as np
 
-    from srf.bench import cache_dir, ensure_store, format_report, run_bench, store_name
+    from srf.bench import cache_dir, ensure_store, format_report, run_bench, run_pixel_scaling, store_name
     from srf.errors import InputError
     from srf.store import SrfStore
 
@@ -704,8 +720,12 @@ def bench(
             if not 1 <= views <= V:
                 raise InputError(f"--views must be between 1 and {V}")
             sub = tuple(int(v) for v in np.unique(np.linspace(0, V - 1, views).round().astype(int)))
+        sizes = _parse_pixel_sizes(pixel_sizes)
         res = run_bench(path, frames=frames, size=_parse_size(size), cache_mb=cache_mb, views=sub,
                         cold=cold, progress=prog.update, shade_at=shade_at)
+        if sizes:
+            res["pixel_scaling"] = run_pixel_scaling(path, sizes, frames=frames, cache_mb=cache_mb, views=sub,
+                                                     progress=prog.update, shade_at=shade_at)
         # the process's peak memory then includes the acquisition: say so, not a figure
         res["store_made_in_this_run"] = made
     if json_out is not None:

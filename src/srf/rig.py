@@ -626,6 +626,7 @@ class Preset:
     hull_resolution: voxels along the longest side of the carving grid.
     surfel_spacing_px: surfel spacing h in acquisition pixels at the object's distance.
     tile: pixel tile side of store chunks and of the codec's blocks.
+    codec_psnr_db: the codec's PSNR target in dB; None takes :data:`srf.codec.TARGET_PSNR_DB`.
     """
 
     name: str
@@ -634,6 +635,7 @@ class Preset:
     hull_resolution: int
     surfel_spacing_px: float
     tile: int
+    codec_psnr_db: float | None = None
 
     def rig(self) -> Rig:
         return Rig.turntable(self.turntable)
@@ -655,7 +657,8 @@ PRESETS: dict[str, Preset] = {
             width=128, height=128,
             light_elevations_deg=(-15.0, 20.0, 55.0), light_rotations=10,
         ),
-        spp=2, hull_resolution=128, surfel_spacing_px=0.3, tile=16,
+        # 51 dB: `captured` at 36 dB needs it (about 7 : 1 on the payload, a few MB of store)
+        spp=2, hull_resolution=128, surfel_spacing_px=0.3, tile=16, codec_psnr_db=51.0,
     ),
     "doll": Preset(
         "doll",
@@ -664,7 +667,8 @@ PRESETS: dict[str, Preset] = {
             width=512, height=512,
             light_elevations_deg=(-20.0, 10.0, 40.0, 70.0), light_rotations=15,
         ),
-        spp=2, hull_resolution=256, surfel_spacing_px=1.0, tile=32,
+        # 51 dB: `captured` at 36 dB, about 21 : 1 (the paper's floor is 10 : 1)
+        spp=2, hull_resolution=256, surfel_spacing_px=1.0, tile=32, codec_psnr_db=51.0,
     ),
     # the paper's mug set (216 views over 180 degrees, 44 lights) scaled down so a Mitsuba
     # capture takes minutes on two cores: 36 views all around, 18 lights

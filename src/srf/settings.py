@@ -60,7 +60,8 @@ class AcquireSettings:
     @staticmethod
     def from_preset(p: Preset, keep_raw: bool = False,
                     codec_psnr_db: float | None = None) -> "AcquireSettings":
-        extra = {} if codec_psnr_db is None else {"target_psnr_db": check_codec_psnr(codec_psnr_db)}
+        db = codec_psnr_db if codec_psnr_db is not None else p.codec_psnr_db
+        extra = {} if db is None else {"target_psnr_db": check_codec_psnr(db)}
         return AcquireSettings(spp=p.spp, hull_resolution=p.hull_resolution,
                                surfel_spacing_px=p.surfel_spacing_px, tile=p.tile,
                                keep_raw=keep_raw, **extra)

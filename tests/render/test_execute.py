@@ -424,7 +424,8 @@ def _lru_state(S, n_chunks):
         return rcache.ChunkCache(g, S * g.slot_bytes).lru_state()
     c = rcache.ChunkCache(g, None)  # 40 chunks: starts with all 40 slots; shrink it to 3 first
     c.n_slots = 3
-    c.Z, c.B, c.M, c.R = c.Z[:3], c.B[:3], c.M[:3], c.R[:3]
+    for name in ("Q", "B", "F", "M", "R"):
+        setattr(c, name, getattr(c, name)[:3])
     c.clear()
     kern.lru_access(np.array([5, 9, 5, 11, 2], np.int32), c.chunk_slot, c.slot_chunk, c.prev, c.next, c.ends)
     c.grow(9)
@@ -443,20 +444,25 @@ def test_decode_and_exec_twins(store, source):
     caches = [rcache.ChunkCache(g, 12 * g.slot_bytes) for _ in range(3)]
     args = (ch.coef, ch.basis, ch.scale, ch.color, ch.rank, ch.wide, ch.mask, slots)
     for c, f in zip(caches, (kern.decode_chunks, kern.decode_chunks_serial, kern.decode_chunks_ref)):
-        c.Z[:] = 7.0  # stale content must be overwritten
-        f(*args, c.Z, c.B, c.M, c.R)
+        c.Q[:] = 7  # stale content must be overwritten
+        c.F[:] = 7.0
+        f(*args, *c.slots)
     for c in caches[1:]:
-        np.testing.assert_array_equal(c.R, caches[0].R)
-        np.testing.assert_array_equal(c.B, caches[0].B)
-        np.testing.assert_array_equal(c.M, caches[0].M)
-        np.testing.assert_allclose(c.Z, caches[0].Z, rtol=1e-5, atol=1e-7 * np.abs(caches[0].Z).max())
+        for name in ("Q", "B", "F", "M", "R"):  # integers and products of two floats: exact
+            np.testing.assert_array_equal(getattr(c, name), getattr(caches[0], name), err_msg=name)
     # a decoded slot reproduces codec.decode_tile under one-hot light weights
     v, ty, tx = (int(u) for u in g.split_id(ids[0]))
     code = store.code(v)
     t = g.code_tile
-    cz, cb = caches[0].Z[slots[0]], caches[0].B[slots[0]]
+    c0 = caches[0]
+
+    def per_pixel(a):  # (nc, nc, ...) -> (T, T, ...)
+        return np.repeat(np.repeat(a, t, 0), t, 1)
+
+    cq, cb, cf = (a[slots[0]].astype(np.float64) for a in (c0.Q, c0.B, c0.F))
     li = 3
-    got = np.einsum("ijck,ijk->ijc", cz, np.repeat(np.repeat(cb[:, :, li, :], t, 0), t, 1))
+    cz = np.einsum("ijdk,ijdck->ijck", cq, per_pixel(cf))
+    got = np.einsum("ijck,ijk->ijc", cz, per_pixel(cb[:, :, li, :]))
     want = codec.relight_view(code, np.eye(g.n_lights)[li])[ty * T:(ty + 1) * T, tx * T:(tx + 1) * T]
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * max(np.abs(want).max(), 1e-6))
 
@@ -486,7 +492,7 @@ def test_decode_and_exec_twins(store, source):
         num = np.zeros((len(fchunk), 3))
         den = np.zeros(len(fchunk))
         f(0, len(pos), 8, order, pos_slot, fop, fchunk, fmask, op_x, op_y, own, ent_start, ent_light, ent_w,
-          cache.Z, cache.B, cache.M, cache.R, g.nty, g.ntx, num, den)
+          *cache.slots, g.nty, g.ntx, num, den)
         outs.append((num, den))
     # shared entry groups (per-pixel look-ups): op m with group h gives what op m gives with
     # group h's entries copied as its own
@@ -498,9 +504,9 @@ def test_decode_and_exec_twins(store, source):
         a_num, a_den = np.zeros((len(fchunk), 3)), np.zeros(len(fchunk))
         b_num, b_den = np.zeros((len(fchunk), 3)), np.zeros(len(fchunk))
         f(0, len(pos), 8, order, pos_slot, fop, fchunk, fmask, op_x, op_y, grp, ent_start, ent_light, ent_w,
-          cache.Z, cache.B, cache.M, cache.R, g.nty, g.ntx, a_num, a_den)
+          *cache.slots, g.nty, g.ntx, a_num, a_den)
         f(0, len(pos), 8, order, pos_slot, fop, fchunk, fmask, op_x, op_y, own, st2, ent_light[idx2],
-          ent_w[idx2], cache.Z, cache.B, cache.M, cache.R, g.nty, g.ntx, b_num, b_den)
+          ent_w[idx2], *cache.slots, g.nty, g.ntx, b_num, b_den)
         np.testing.assert_array_equal(a_num, b_num)
         np.testing.assert_array_equal(a_den, b_den)
         assert np.abs(a_num - outs[0][0]).max() > 0  # the groups matter

@@ -90,7 +90,16 @@ def test_cli_render_and_bench_defaults_derive_from_render_options():
 def test_one_codec_target():
     assert AcquireSettings().target_psnr_db == codec.TARGET_PSNR_DB
     assert inspect.signature(codec.encode_view).parameters["target_psnr_db"].default == codec.TARGET_PSNR_DB
-    assert f"default {codec.TARGET_PSNR_DB:g}" in _cli_params("acquire")["codec_psnr"].help
+    assert f"else {codec.TARGET_PSNR_DB:g}" in _cli_params("acquire")["codec_psnr"].help
+    # presets may ask their own target (demo and doll: captured at 36 dB); the others take it
+    from srf.rig import PRESETS
+
+    for name, p in PRESETS.items():
+        want = codec.TARGET_PSNR_DB if p.codec_psnr_db is None else p.codec_psnr_db
+        assert AcquireSettings.from_preset(p).target_psnr_db == want, name
+        assert AcquireSettings.from_preset(p, codec_psnr_db=45.0).target_psnr_db == 45.0
+        if p.codec_psnr_db is not None:
+            assert f"{p.codec_psnr_db:g} for" in _cli_params("acquire")["codec_psnr"].help, name
     # a store that predates a setting reads the default
     assert AcquireSettings.from_attrs({"spp": 3}) == AcquireSettings(spp=3)
     # no module writes the target out again

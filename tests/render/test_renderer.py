@@ -55,7 +55,7 @@ def test_sorted_and_naive_orders_render_the_same(demo_store):
     s = SrfStore.open(demo_store)
     cam = Camera.orbit(200, 10, 4.0, 32, 48, 48)
     light = [PointLight(position=(0.5, 2.0, 1.0), rgb=(5.0, 5.0, 5.0))]
-    fs = Renderer(s, RenderOptions(order="sorted", cache_mb=1)).render(cam, light)
+    fs = Renderer(s, RenderOptions(order="sorted", cache_mb=0.1)).render(cam, light)
     # the naive order really executes op by op: give it a cache that holds the frame, or it
     # rereads a chunk for nearly every operation (that case is covered on tiny in test_shading)
     fn = Renderer(s, RenderOptions(order="naive", cache_mb=64)).render(cam, light)

@@ -7,16 +7,20 @@ Geometry: V views of H x W pixels cut into pixel tiles (store chunks) of side T,
 nc x nc codec tiles of side t = T // nc; nty = H // T, ntx = W // T. A chunk is named by its id
 ``(v * nty + cy) * ntx + cx``.
 
-Decoded chunks live in the slots of a cache (S slots; Ke = the store's largest rank)::
+Decoded chunks live in the slots of a cache (S slots; Ke = the store's largest rank), compact:
+the codes' own 8-bit integers, unpacked, and the float factors per codec tile::
 
-    Zp (S, T, T, 3, Ke)   f32  Z[i, j, c, k] = sum_{c': k < rank[c']} color[c', c] scale[c', k] q[i, j, c', k]
-    Bp (S, nc, nc, L, Ke) f32  the codec tiles' basis rows, transposed: B[l, k] (zero beyond the
-                               tile's rows); both keep k innermost, the loop the kernels run
-    Mp (S, T, T)          f32  coverage
-    Rp (S, nc, nc)        i4   basis rows the codec tile uses (max over c' of its ranks)
+    Qp (S, T, T, 3, Ke)      i1  q[i, j, c', k]: coefficient k of colour row c' (0 beyond rank[c'])
+    Bp (S, nc, nc, L, Ke)    i1  the codec tiles' basis rows, transposed: B[l, k] (0 beyond the
+                                 tile's rows); both keep k innermost, the loop the kernels run
+    Fp (S, nc, nc, 3, 3, Ke) f4  F[c', c, k] = color[c', c] scale[c', k] (0 beyond rank[c'])
+    Mp (S, T, T)             f4  coverage
+    Rp (S, nc, nc, 3)        i4  rank[c'] of each codec tile
 
 which regroups ``srf.codec``'s decoder: pixel (i, j) of the chunk under light weights w (L, 3) is
-``R(i, j, c) = sum_{k < Rp} Z[i, j, c, k] * sum_l B[l, k] w[l, c]``.
+``R(i, j, c) = sum_c' sum_{k < rank[c']} q[i, j, c', k] F[c', c, k] P[c, k]`` with the codec
+tile's light sum ``P[c, k] = sum_l B[l, k] w[l, c]``. The execution decodes the integers as it
+goes, so a slot holds a quarter of the bytes a float decode would.
 
 Operations (after merging): op m looks up view cam[m] at continuous image position
 (x[m], y[m]) (pixel (i, j) has its center at (j + 0.5, i + 0.5)) with the light entries
@@ -494,93 +498,82 @@ def plan_batches_ref(slot, access, miss, n_slots, max_reads):
 
 
 @numba.njit(cache=True)
-def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp, q, F):
-    """Decode chunk b into slot slots[b]; q (Ke,) and F (3, Ke, 3) f4 are scratch."""
+def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp, q):
+    """Decode chunk b into slot slots[b]; q (Ke,) f4 is scratch."""
     T = coef.shape[1]
     nc = basis.shape[1]
     L = basis.shape[4]
-    Ke = Zp.shape[4]
+    Ke = Qp.shape[4]
     t = T // nc
     s = slots[b]
     cb = coef[b]
     for cy in range(nc):
         for cx in range(nc):
             R = max(rank[b, cy, cx, 0], rank[b, cy, cx, 1], rank[b, cy, cx, 2])
-            Rp[s, cy, cx] = R
+            for cc in range(3):
+                Rp[s, cy, cx, cc] = rank[b, cy, cx, cc]
             for l in range(L):
                 for k in range(Ke):
-                    Bp[s, cy, cx, l, k] = np.float32(basis[b, cy, cx, k, l]) if k < R else np.float32(0.0)
-            # F[c', k, c] = color[c', c] scale[c', k] on the rows c' uses
+                    Bp[s, cy, cx, l, k] = basis[b, cy, cx, k, l] if k < R else 0
             for cc in range(3):
-                for k in range(Ke):
-                    live = k < rank[b, cy, cx, cc]
-                    for c in range(3):
-                        F[cc, k, c] = color[b, cy, cx, cc, c] * scale[b, cy, cx, cc, k] if live else 0.0
+                r = rank[b, cy, cx, cc]
+                for c in range(3):
+                    for k in range(Ke):
+                        Fp[s, cy, cx, cc, c, k] = color[b, cy, cx, cc, c] * scale[b, cy, cx, cc, k] if k < r else 0.0
             for i in range(cy * t, cy * t + t):
                 for j in range(cx * t, cx * t + t):
                     Mp[s, i, j] = mask[b, i, j]
-                    for c in range(3):
-                        for k in range(Ke):
-                            Zp[s, i, j, c, k] = 0.0
                     for cc in range(3):
                         r = rank[b, cy, cx, cc]
-                        if r == 0:
-                            continue
-                        _row_coefs(cb, i, j, cc, r, wide[b, cy, cx, cc], q)
-                        for c in range(3):
-                            for k in range(r):
-                                Zp[s, i, j, c, k] += F[cc, k, c] * q[k]
+                        if r > 0:
+                            _row_coefs(cb, i, j, cc, r, wide[b, cy, cx, cc], q)
+                        for k in range(Ke):
+                            Qp[s, i, j, cc, k] = np.int8(q[k]) if k < r else 0
 
 
 @numba.njit(cache=True, parallel=True)
-def decode_chunks(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp):
+def decode_chunks(coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp):
     """Decode n chunks into their cache slots (layout in the module docstring), in parallel.
 
     coef (n, T, T, 3, Kc) i1, basis (n, nc, nc, Kc, L) i1, scale (n, nc, nc, 3, Kc) f4, color
     (n, nc, nc, 3, 3) f4, rank / wide (n, nc, nc, 3) u1, mask (n, T, T) f4, with Kc = Ke slots
     (the store's slots beyond its largest rank are empty, so readers trim them); slots (n,) i4.
     """
-    Ke = Zp.shape[4]
+    Ke = Qp.shape[4]
     for b in prange(coef.shape[0]):
         q = np.zeros(Ke, np.float32)
-        F = np.zeros((3, Ke, 3), np.float32)
-        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp, q, F)
+        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp, q)
 
 
 @numba.njit(cache=True)
-def decode_chunks_serial(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp):
+def decode_chunks_serial(coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp):
     """:func:`decode_chunks` on one thread (the same per-chunk code), for a batch too small to
     pay a parallel launch."""
-    Ke = Zp.shape[4]
-    q = np.zeros(Ke, np.float32)
-    F = np.zeros((3, Ke, 3), np.float32)
+    q = np.zeros(Qp.shape[4], np.float32)
     for b in range(coef.shape[0]):
-        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp, q, F)
+        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp, q)
 
 
-def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp, Mp, Rp):
+def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp):
     """NumPy twin of :func:`decode_chunks` (through ``srf.codec``'s slot unpacking)."""
-    n, T = coef.shape[:2]
-    nc = basis.shape[1]
+    t = coef.shape[1] // basis.shape[1]
     Kc = coef.shape[4]
-    Ke = Zp.shape[3]
-    t = T // nc
 
     def per_pixel(a):  # (n, nc, nc, ...) -> (n, T, T, ...)
         return np.repeat(np.repeat(a, t, axis=1), t, axis=2)
 
-    q = unpack_slots(coef, per_pixel(rank), per_pixel(wide)).astype(np.float32)  # (n, T, T, 3, Kc)
+    q = unpack_slots(coef, per_pixel(rank), per_pixel(wide))  # (n, T, T, 3, Kc), 0 beyond rank
     live = np.arange(Kc) < rank[..., None]  # (n, nc, nc, 3, Kc)
-    F = np.where(live[..., None], scale[..., None] * color[:, :, :, :, None, :], 0.0)  # (.., 3, Kc, 3)
-    Z = np.einsum("nijdk,nijdkc->nijck", q, per_pixel(F).astype(np.float32))
-    R = rank.max(axis=3).astype(np.int32)
-    B = np.where(np.arange(Kc)[:, None] < R[..., None, None], basis, 0).astype(np.float32)
-    Zp[slots] = 0.0
-    Zp[slots, :, :, :, :Kc] = Z
-    Bp[slots] = 0.0
-    Bp[slots, :, :, :, :Kc] = np.swapaxes(B, 3, 4)
+    F = np.where(live[..., None, :], color[..., :, :, None] * scale[..., :, None, :], 0.0)  # (.., 3, 3, Kc)
+    R = rank.max(axis=3)
+    B = np.where(np.arange(Kc)[:, None] < R[..., None, None], basis, 0)
+    for a in (Qp, Bp, Fp):
+        a[slots] = 0
+    Qp[slots, :, :, :, :Kc] = q.astype(np.int8)
+    Bp[slots, :, :, :, :Kc] = np.swapaxes(B, 3, 4).astype(np.int8)
+    Fp[slots, :, :, :, :, :Kc] = F.astype(np.float32)
     Mp[slots] = mask
-    Rp[slots] = R
+    Rp[slots] = rank.astype(np.int32)
 
 
 # --------------------------------------------------------------------------------------------
@@ -590,12 +583,13 @@ def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, slots, Zp, Bp
 
 @numba.njit(cache=True, fastmath=True)
 def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent,
-                ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den, P):
-    """Execute the fragments at sorted positions a0 <= p < a1; P (3, Ke) f8 is scratch."""
-    T = Zp.shape[1]
+                ent_start, ent_light, ent_w, Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den, P, G):
+    """Execute the fragments at sorted positions a0 <= p < a1; P (3, Ke) and G (3, 3, Ke) f4
+    are scratch."""
+    T = Qp.shape[1]
     nc = Bp.shape[1]
     t = T // nc
-    # the key of the light sum in P: consecutive fragments of pixels that share a surfel's
+    # the key of the light sum in G: consecutive fragments of pixels that share a surfel's
     # entries in one codec tile (per-pixel look-ups) reuse it
     k_me = -1
     k_s = -1
@@ -625,16 +619,19 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
             lj = j0 + (q & 1) - ox
             ty = li // t
             tx = lj // t
-            R = Rp[s, ty, tx]
+            r0 = Rp[s, ty, tx, 0]
+            r1 = Rp[s, ty, tx, 1]
+            r2 = Rp[s, ty, tx, 2]
+            R = max(r0, r1, r2)
             if R == 0:
                 continue
-            # the light sum of this codec tile, P[c, k] = sum_e B[l_e, k] w[e, c]
             me = op_ent[m]
             if me != k_me or s != k_s or ty != k_ty or tx != k_tx:
                 k_me = me
                 k_s = s
                 k_ty = ty
                 k_tx = tx
+                # the light sum of this codec tile, P[c, k] = sum_e B[l_e, k] w[e, c] ...
                 for k in range(R):
                     P[0, k] = np.float32(0.0)
                     P[1, k] = np.float32(0.0)
@@ -645,11 +642,18 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
                     w1 = ent_w[e, 1]
                     w2 = ent_w[e, 2]
                     for k in range(R):
-                        bl = Bp[s, ty, tx, lt, k]
+                        bl = np.float32(Bp[s, ty, tx, lt, k])
                         P[0, k] += bl * w0
                         P[1, k] += bl * w1
                         P[2, k] += bl * w2
-            # this corner and every later one of the fragment in the same codec tile use P
+                # ... and its colour rows, G[c', c, k] = F[c', c, k] P[c, k] (k < rank[c']:
+                # the later rows keep few slots)
+                for cc in range(3):
+                    r = r0 if cc == 0 else (r1 if cc == 1 else r2)
+                    for c in range(3):
+                        for k in range(r):
+                            G[cc, c, k] = Fp[s, ty, tx, cc, c, k] * P[c, k]
+            # this corner and every later one of the fragment in the same codec tile use G
             for q2 in range(q, 4):
                 if not (msk >> q2) & 1 or (done >> q2) & 1:
                     continue
@@ -662,12 +666,14 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
                 z0 = np.float32(0.0)
                 z1 = np.float32(0.0)
                 z2 = np.float32(0.0)
-                for k in range(R):
-                    z0 += Zp[s, li2, lj2, 0, k] * P[0, k]
-                for k in range(R):
-                    z1 += Zp[s, li2, lj2, 1, k] * P[1, k]
-                for k in range(R):
-                    z2 += Zp[s, li2, lj2, 2, k] * P[2, k]
+                for cc in range(3):
+                    r = r0 if cc == 0 else (r1 if cc == 1 else r2)
+                    for k in range(r):
+                        z0 += np.float32(Qp[s, li2, lj2, cc, k]) * G[cc, 0, k]
+                    for k in range(r):
+                        z1 += np.float32(Qp[s, li2, lj2, cc, k]) * G[cc, 1, k]
+                    for k in range(r):
+                        z2 += np.float32(Qp[s, li2, lj2, cc, k]) * G[cc, 2, k]
                 n0 += b * z0
                 n1 += b * z1
                 n2 += b * z2
@@ -679,38 +685,41 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
 
 @numba.njit(cache=True, parallel=True)
 def exec_fragments(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                   op_ent, ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
+                   op_ent, ent_start, ent_light, ent_w, Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den):
     """Execute the fragments at sorted positions p0 <= p < p1 (their chunks resident), in
     n_blocks parallel blocks.
 
     pos_frag (F,) fragment at each position, pos_slot (F,) the slot of its chunk; frag_op,
     frag_chunk (F,), frag_mask (F,) u1; op_x, op_y (G,) f4; op_ent (G,) i8 the entry group of
-    each op (ops may share one); entries as in the module docstring.
+    each op (ops may share one); entries and slots as in the module docstring.
     Writes num[f] (F, 3) f8 and den[f] (F,) f8 of every executed fragment f. Corners of one
-    fragment in one codec tile share the light sum ``P[c, k] = sum_e B[l_e, k] w[e, c]``.
+    fragment in one codec tile share the light sum.
     """
-    Ke = Zp.shape[4]
+    Ke = Qp.shape[4]
     total = p1 - p0
     for blk in prange(n_blocks):
         P = np.empty((3, Ke), np.float32)
+        G = np.empty((3, 3, Ke), np.float32)
         _exec_range(p0 + total * blk // n_blocks, p0 + total * (blk + 1) // n_blocks, pos_frag, pos_slot,
                     frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent, ent_start, ent_light, ent_w,
-                    Zp, Bp, Mp, Rp, nty, ntx, num, den, P)
+                    Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den, P, G)
 
 
 @numba.njit(cache=True)
 def exec_fragments_serial(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                          op_ent, ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
+                          op_ent, ent_start, ent_light, ent_w, Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den):
     """:func:`exec_fragments` on one thread (the same per-fragment code; n_blocks is ignored)."""
-    P = np.empty((3, Zp.shape[4]), np.float32)
+    Ke = Qp.shape[4]
+    P = np.empty((3, Ke), np.float32)
+    G = np.empty((3, 3, Ke), np.float32)
     _exec_range(p0, p1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                op_ent, ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den, P)
+                op_ent, ent_start, ent_light, ent_w, Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den, P, G)
 
 
 def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                       op_ent, ent_start, ent_light, ent_w, Zp, Bp, Mp, Rp, nty, ntx, num, den):
+                       op_ent, ent_start, ent_light, ent_w, Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den):
     """NumPy twin of :func:`exec_fragments` (n_blocks is ignored)."""
-    T = Zp.shape[1]
+    T = Qp.shape[1]
     t = T // Bp.shape[1]
     f = np.asarray(pos_frag[p0:p1], np.int64)
     s = np.asarray(pos_slot[p0:p1], np.int64)
@@ -733,8 +742,10 @@ def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk
     ne = ent_start[ma + 1] - ent_start[ma]
     pair = np.repeat(np.arange(len(a)), ne)
     e = np.arange(len(pair)) - np.repeat(np.cumsum(ne) - ne, ne) + np.repeat(ent_start[ma], ne)
-    Z = Zp[sa[pair], li[pair], lj[pair]].astype(np.float64)  # (n3, 3, Ke)
-    B = Bp[sa[pair], li[pair] // t, lj[pair] // t, ent_light[e]].astype(np.float64)  # (n3, Ke)
+    sp, ip, jp = sa[pair], li[pair], lj[pair]
+    # the float decode Z[c, k] = sum_c' q[c', k] F[c', c, k] at each triple's corner
+    Z = np.einsum("ndk,ndck->nck", Qp[sp, ip, jp].astype(np.float64), Fp[sp, ip // t, jp // t].astype(np.float64))
+    B = Bp[sp, ip // t, jp // t, ent_light[e]].astype(np.float64)  # (n3, Ke)
     v = np.einsum("nck,nk->nc", Z, B) * ent_w[e].astype(np.float64) * b[pair][:, None]
     nn = np.zeros((len(f), 3))
     np.add.at(nn, a[pair], v)

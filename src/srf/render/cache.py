@@ -1,10 +1,10 @@
 """The decoded-chunk cache of deferred execution (design §12).
 
-A decoded chunk (a cache slot, ``srf._kernels.shading``) holds, per pixel, the code-space row
-values already folded with the codec tile's color rotation and scales,
-``Z[i, j, c, k] = sum_c' color[c', c] scale[c', k] q[i, j, c', k]``, the tile's basis rows as
-float32 (transposed, k innermost) and the coverage: an operation's corner costs O(K) per
-channel, the light sum O(K) per light entry and codec tile. Slots have a fixed size (the
+A decoded chunk (a cache slot, ``srf._kernels.shading``) stays compact: per pixel the codes'
+8-bit coefficients, unpacked (``Q``), per codec tile its 8-bit basis rows (``B``, transposed,
+k innermost), its colour rotation times scales as float32 (``F``) and its ranks (``R``), and the
+coverage (``M``). The execution turns the integers into light: an operation's corner costs O(K)
+per channel, the light sum O(K) per light entry and codec tile. Slots have a fixed size (the
 store's largest rank Ke), so a byte budget is a number of slots.
 """
 
@@ -21,6 +21,8 @@ __all__ = ["DEFAULT_CACHE_BYTES", "ChunkCache"]
 #: Default byte budget of a decoded-chunk cache: ``RenderOptions.cache_mb`` (the renderer passes
 #: its options' budget).
 DEFAULT_CACHE_BYTES = int(DEFAULTS.cache_mb * 2**20)
+
+_SLOT_ARRAYS = ("Q", "B", "F", "M", "R")
 
 
 class ChunkCache:
@@ -45,15 +47,16 @@ class ChunkCache:
                                  f"(one takes {g.slot_bytes} bytes)")
         self.n_slots = S
         T, nc, Ke, L = g.tile, g.nc, g.k_eff, g.n_lights
-        self.Z = np.zeros((S, T, T, 3, Ke), np.float32)
-        self.B = np.zeros((S, nc, nc, L, Ke), np.float32)
+        self.Q = np.zeros((S, T, T, 3, Ke), np.int8)
+        self.B = np.zeros((S, nc, nc, L, Ke), np.int8)
+        self.F = np.zeros((S, nc, nc, 3, 3, Ke), np.float32)
         self.M = np.zeros((S, T, T), np.float32)
-        self.R = np.zeros((S, nc, nc), np.int32)
+        self.R = np.zeros((S, nc, nc, 3), np.int32)
         if not self.unlimited:
             # reserve the budget now: the pages of a fresh allocation are mapped on first write,
             # which would otherwise land in the first frame's decode (measured 0.7 s for 256 MB
             # in a VM whose host maps guest memory lazily; ~0.1 s elsewhere)
-            for a in (self.Z, self.B):
+            for a in self.slots:
                 a.fill(0)
         self.clear()
 
@@ -75,7 +78,7 @@ class ChunkCache:
         if need(doubled) <= budget.memory_limit():
             S2 = doubled
         budget.check_memory(f"an unbounded chunk cache of {S2:,} chunks", need(S2))
-        for name in ("Z", "B", "M", "R"):
+        for name in _SLOT_ARRAYS:
             a = getattr(self, name)
             b = np.zeros((S2,) + a.shape[1:], a.dtype)
             b[:S] = a
@@ -90,6 +93,11 @@ class ChunkCache:
         self.prev[S] = tail
         self.ends[1] = S2 - 1
         self.n_slots = S2
+
+    @property
+    def slots(self) -> tuple[np.ndarray, ...]:
+        """The slot arrays (Q, B, F, M, R), in the order the kernels take them."""
+        return tuple(getattr(self, name) for name in _SLOT_ARRAYS)
 
     @property
     def nbytes(self) -> int:

@@ -304,7 +304,7 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
                 t1 = time.perf_counter()
                 decode = kern.decode_chunks if len(load) >= _SERIAL_CHUNKS else kern.decode_chunks_serial
                 decode(ch.coef, ch.basis, ch.scale, ch.color, ch.rank, ch.wide, ch.mask,
-                       np.ascontiguousarray(run_slot[load]), cache.Z, cache.B, cache.M, cache.R)
+                       np.ascontiguousarray(run_slot[load]), *cache.slots)
                 t2 = time.perf_counter()
                 st.seconds_read += t1 - t0
                 st.seconds_decode += t2 - t1
@@ -312,8 +312,7 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
             p0, p1 = int(run_start[a0]), int(run_start[a1])
             run = kern.exec_fragments if p1 - p0 >= _SERIAL_FRAGMENTS else kern.exec_fragments_serial
             run(p0, p1, max(1, min(p1 - p0, 8 * nthreads)), pos_frag, pos_slot, frag_op, frag_chunk, frag_mask,
-                op_x, op_y, op_ent, ent_start, ent_light, ent_w, cache.Z, cache.B, cache.M, cache.R, geom.nty,
-                geom.ntx, num, den)
+                op_x, op_y, op_ent, ent_start, ent_light, ent_w, *cache.slots, geom.nty, geom.ntx, num, den)
             st.seconds_exec += time.perf_counter() - t2
     except BaseException:
         cache.clear()  # its LRU state already reflects loads that did not happen

@@ -421,9 +421,12 @@ class Renderer:
 
     @staticmethod
     def _exec_stats(es, stats) -> None:
-        for name in ("ops", "merged_ops", "chunks_needed", "chunk_reads", "bytes_read", "cache_hits",
-                     "naive_chunk_reads", "naive_bytes_read"):
+        for name in ("ops", "merged_ops", "fragments", "taps", "chunks_needed", "chunk_reads", "bytes_read",
+                     "cache_hits", "naive_chunk_reads", "naive_bytes_read", "slot_bytes"):
             stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))
+        # parts of ms_execute: reading chunks from the store and decoding them into the cache
+        stats["ms_read"] = 1e3 * es.seconds_read
+        stats["ms_decode"] = 1e3 * es.seconds_decode
 
     def _shade_ulr(self, a, pa, L, v_acq, lights, env, deformed: bool, stats, execute_ops: bool = True):
         """Per-surfel radiance (n, 3) f32 from the reflectance field: ULR over cameras and

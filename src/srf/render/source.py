@@ -65,9 +65,10 @@ class ChunkGeometry:
 
     @property
     def slot_bytes(self) -> int:
-        """Bytes of one decoded chunk in the cache (Z, basis rows, coverage, row counts)."""
+        """Bytes of one decoded chunk in the cache (``srf.render.cache``: 8-bit coefficients
+        and basis rows, the float colour factors, coverage, ranks)."""
         T, nc, Ke, L = self.tile, self.nc, self.k_eff, self.n_lights
-        return T * T * Ke * 3 * 4 + nc * nc * Ke * L * 4 + T * T * 4 + nc * nc * 4
+        return T * T * 3 * Ke + nc * nc * (Ke * L + 9 * Ke * 4 + 3 * 4) + T * T * 4
 
     def chunk_id(self, view, ty, tx):
         return (np.asarray(view, np.int64) * self.nty + ty) * self.ntx + tx
