@@ -8,12 +8,18 @@ from typer.testing import CliRunner
 from srf.bench import cache_dir, format_report, run_bench, store_name
 from srf.cli import app
 
-KEYS = ("frame_ms_median", "stages_ms", "compile_s", "peak_rss_mb", "cache_budget_mb",
+KEYS = ("frame_ms_median", "stages_ms", "compile_s", "numba_compile_s", "numba_compiles", "peak_rss_mb", "cache_budget_mb",
         "bytes_read_sorted", "bytes_read_naive", "surfels", "views", "lights")
 
 
 def test_run_bench_reports_every_figure(tiny_store):
-    r = run_bench(tiny_store, frames=2, size=(48, 48), cache_mb=1.0)
+    from srf.render.cache import ChunkCache
+    from srf.render.source import CodeChunkSource
+    from srf.store import SrfStore
+
+    src = CodeChunkSource(SrfStore.open(tiny_store))
+    largest = ChunkCache(src.geometry, None, widths=src.row_widths()).largest
+    r = run_bench(tiny_store, frames=2, size=(48, 48), cache_mb=3 * largest / 2**20)
     for k in KEYS:
         assert k in r, k
     for key in ("", "_unbounded"):
@@ -22,8 +28,8 @@ def test_run_bench_reports_every_figure(tiny_store):
         assert set(r["stages_ms" + key]) >= {"ms_deform", "ms_camera_weights", "ms_light_weights", "ms_ops",
                                              "ms_execute", "ms_splat"}
         assert all(np.isfinite(v) for v in r["stages_ms" + key].values())
-    # a 1 MB cache against the tiny store's codes: the cold frame reads, and so does the orbit at
-    # that budget (its frames need more chunks than 1 MB holds); the unbounded orbit only hits
+    # a cache of three of the tiny store's largest slots: the cold frame reads, and so does the
+    # orbit at that budget (its frames need more chunks than it holds); the unbounded orbit only hits
     assert r["bytes_read_sorted"] > 0 and r["bytes_read_naive"] >= r["bytes_read_sorted"]
     assert r["warm_chunk_reads"] > 0 and r["warm_cache_hit_rate"] < 1.0
     assert r["warm_unbounded_chunk_reads"] == 0 and r["warm_unbounded_cache_hit_rate"] == 1.0
@@ -35,6 +41,27 @@ def test_run_bench_reports_every_figure(tiny_store):
     assert r["traffic"]["read"]["mb"] > 0 and r["traffic_unbounded"]["read"]["mb"] == 0
     json.dumps(r)
     assert "memory bandwidth" in format_report(r)
+
+
+def test_compile_timer_counts_real_compilations_only():
+    import numba
+
+    from srf.bench import _CompileTimer
+
+    @numba.njit
+    def inner(x):
+        return x + 1.0
+
+    @numba.njit
+    def outer(x):
+        return inner(x) * 2.0
+
+    with _CompileTimer() as ct:
+        assert outer(1.0) == 4.0
+    assert ct.count == 1 and ct.seconds > 0  # inner compiled inside outer's event
+    with _CompileTimer() as ct2:
+        outer(2.0)  # compiled already: no event
+    assert ct2.count == 0 and ct2.seconds == 0.0
 
 
 def test_stream_triad_twins():

@@ -108,13 +108,14 @@ def test_unbounded_cache_checks_its_growth(tiny_store, monkeypatch):
     from srf.store import SrfStore
 
     g = CodeChunkSource(SrfStore.open(tiny_store)).geometry
-    c = ChunkCache(g, None)  # starts at 64 slots
-    assert g.n_chunks > 200
-    room = budget.render_bytes(0, 0) + 100 * g.slot_bytes
+    c = ChunkCache(g, None)  # starts at 64 of the largest slots
+    S = g.slot_bytes
+    assert c.nbytes == 64 * S and g.n_chunks > 200
+    room = budget.render_bytes(0, 0) + 100 * S
     monkeypatch.setattr(budget, "memory_limit", lambda: int(room))
-    c.grow(90)
-    assert c.n_slots == 90  # doubling (128) would pass the limit: exactly what is needed
+    c.grow(90 * S)
+    assert c.nbytes == 90 * S  # doubling (128) would pass the limit: exactly what is needed
     with pytest.raises(InputError, match="unbounded chunk cache") as ei:
-        c.grow(g.n_chunks)
+        c.grow(g.n_chunks * S)
     assert "\n" not in str(ei.value)
-    assert c.n_slots == 90
+    assert c.nbytes == 90 * S

@@ -8,7 +8,14 @@ the phase advances with the frame), a camera orbiting the object over ``frames``
 
 Figures:
 
-- ``compile_s``: the first, tiny render (Numba kernels compiled or loaded from the cache);
+- ``compile_s``: the first frame of the orbit by a renderer of its own with a 16 MB cache
+  (Numba kernels compiled or loaded from the cache: the kernels a user's first frame needs;
+  a tiny frame would compile the brute-force searches that small query counts use instead);
+  ``numba_compile_s`` / ``numba_compiles``: the seconds and number of Numba compilations in
+  the whole run (Numba's compile events, nested ones counted in their caller): with an empty
+  Numba cache, the cold compile of everything the benchmark's frames use (some kernels, such as
+  the parallel execution of large batches, compile only in the first full frame); 0 when
+  everything loads from the cache;
 - ``frame_ms_median``: the orbit at the ``cache_mb`` budget (the renderer's default 256 MB
   unless given) after a warm-up pass over it: what a user's animation gets; median and spread
   (10th, 90th percentiles) of the frame time (deformation + render), the median of each stage
@@ -123,6 +130,40 @@ _STAGES = ("ms_deform", "ms_cull", "ms_lookup", "ms_camera_weights", "ms_light_w
            "ms_gbuffer", "ms_execute", "ms_read", "ms_decode", "ms_splat")
 
 
+class _CompileTimer:
+    """Seconds and count of Numba's compilations while installed (outermost events only: a
+    kernel's callees compile inside its own event)."""
+
+    def __init__(self):
+        from numba.core import event
+
+        timer = self
+
+        class _Listener(event.Listener):
+            def on_start(self, ev):
+                if timer.depth == 0:
+                    timer.t0 = time.perf_counter()
+                timer.depth += 1
+
+            def on_end(self, ev):
+                timer.depth -= 1
+                if timer.depth == 0:
+                    timer.seconds += time.perf_counter() - timer.t0
+                    timer.count += 1
+
+        self.depth, self.seconds, self.count, self.t0 = 0, 0.0, 0, 0.0
+        self._listener = _Listener()
+        self._event = event
+
+    def __enter__(self):
+        self._event.register("numba:compile", self._listener)
+        return self
+
+    def __exit__(self, *exc):
+        self._event.unregister("numba:compile", self._listener)
+        return False
+
+
 def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), cache_mb: float | None = None,
               views: tuple[int, ...] | None = None, cold: bool = True, progress=None,
               shade_at: str | None = None) -> dict:
@@ -132,6 +173,13 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
     over these acquisition views only (the scaling table); shade_at: where the field is looked
     up (``RenderOptions.shade_at``; None: the default). ``progress(what, done, total)``.
     """
+    with _CompileTimer() as ct:
+        out = _run_bench(store_path, frames, size, cache_mb, views, cold, progress, shade_at)
+    out["numba_compile_s"], out["numba_compiles"] = ct.seconds, ct.count
+    return out
+
+
+def _run_bench(store_path, frames, size, cache_mb, views, cold, progress, shade_at) -> dict:
     from srf import warps
     from srf.render import Renderer, RenderOptions
     from srf.render.source import CodeChunkSource
@@ -167,11 +215,10 @@ def run_bench(store_path, frames: int = 8, size: tuple[int, int] = (512, 512), c
         f.stats["ms_frame"] = 1e3 * (time.perf_counter() - t0)
         return f.stats
 
-    # compile (or load from Numba's cache) every kernel of the frame path on a tiny frame
+    # compile (or load from Numba's cache) every kernel of the frame path: the first frame
     t0 = time.perf_counter()
     r_small = Renderer(store, RenderOptions(cache_mb=16, views=views, shade_at=shade_at))
-    tiny = Camera.orbit(30.0, 20.0, dist, fov, 16, 16)
-    r_small.render(tiny, lights, deformed=r_small.deform(warp, 0.0))
+    r_small.render(cams[0], lights, deformed=r_small.deform(warp, 0.0))
     compile_s = time.perf_counter() - t0
     del r_small
 
@@ -272,11 +319,11 @@ def memory_bandwidth_gbs(n: int = 1 << 24, repeats: int = 5) -> float:
 
 
 def _mean_rank_rows(cache) -> float:
-    """Mean over the resident chunks' non-empty codec tiles of rank[0] + rank[1] + rank[2]: the
-    coefficients an execution tap multiplies."""
-    R = cache.R[cache.slot_chunk >= 0].reshape(-1, 3).sum(axis=1)
-    R = R[R > 0]
-    return float(R.mean()) if len(R) else 0.0
+    """Mean over the resident chunks of K0 + K1 + K2, their row widths: the coefficients an
+    execution tap multiplies at most."""
+    w = cache.widths[cache.resident_chunks()].sum(axis=1)
+    w = w[w > 0]
+    return float(w.mean()) if len(w) else 0.0
 
 
 # bytes of one fragment's records the execution reads and writes: position, slot, op, chunk,
@@ -288,14 +335,13 @@ def _traffic(out: dict, key: str, geom) -> dict:
     """The traffic model of the read, decode and execute stages of the orbit's median frame."""
     st = out["stages_ms" + key]
     last = out["frame_stats" + key]
-    reads, needed = last.get("chunk_reads", 0), last.get("chunks_needed", 0)
-    slot = last.get("slot_bytes", geom.slot_bytes)
+    reads = last.get("chunk_reads", 0)
     bw = out["memory_gbs"]
     exec_ms = max(st["ms_execute"] - st.get("ms_read", 0.0) - st.get("ms_decode", 0.0), 1e-6)
     stages = {
         "read": (reads * geom.chunk_bytes, st.get("ms_read", 0.0)),
-        "decode": (reads * (geom.chunk_bytes + slot), st.get("ms_decode", 0.0)),
-        "execute": (needed * slot + last.get("fragments", 0) * _FRAGMENT_BYTES, exec_ms),
+        "decode": (reads * geom.chunk_bytes + last.get("loaded_bytes", 0), st.get("ms_decode", 0.0)),
+        "execute": (last.get("needed_bytes", 0) + last.get("fragments", 0) * _FRAGMENT_BYTES, exec_ms),
     }
     res = {}
     for name, (nbytes, ms) in stages.items():
@@ -329,7 +375,8 @@ def format_report(r: dict) -> str:
         f"codes {r['codes_mb']:.0f} MB uncompressed",
         f"output {r['size'][0]}x{r['size'][1]}, {r['point_lights']} point lights, warp {r['warp']}, "
         f"look-ups at {r.get('shade_at', 'surfel')}s, {r['frames']} orbit frames; {r['machine']['cpu']} ({r['machine']['cores']} cores)",
-        f"compile (first tiny frame): {r['compile_s']:.2f} s",
+        f"first frame (kernels compiled or loaded): {r['compile_s']:.2f} s; Numba compiled {r.get('numba_compiles', 0)} "
+        f"kernels in {r.get('numba_compile_s', 0.0):.1f} s during the run (0 with a warm Numba cache)",
         f"orbit frame at the {r['cache_budget_mb']:.0f} MB cache budget: median {r['frame_ms_median']:.0f} ms "
         f"(p10 {r['frame_ms_p10']:.0f}, p90 {r['frame_ms_p90']:.0f}); cache hit rate "
         f"{100 * (r['warm_cache_hit_rate'] or 0):.1f} %, {r['warm_chunk_reads']} chunk reads in its last frame",

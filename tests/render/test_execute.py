@@ -49,6 +49,9 @@ class CountingSource:
         self.requested.extend(int(c) for c in chunks)
         return self.inner.read_many(chunks, reuse=reuse)
 
+    def row_widths(self):
+        return self.inner.row_widths()
+
 
 def object_pixels(masks, rng, n, interior=False):
     """n random (view, row, col) object pixels (mask > 0, or == 1 when interior)."""
@@ -251,10 +254,10 @@ def test_naive_order_gives_the_same_radiance_and_its_simulated_reads(store, sour
 def test_warm_cache_reads_nothing(store, source):
     rng = np.random.default_rng(6)
     ops = random_ops(store, rng, 1000)
-    cache = rcache.ChunkCache(source.geometry, None)  # unlimited: starts small, grows
-    n0 = cache.n_slots
+    cache = rcache.ChunkCache(source.geometry, None, widths=source.row_widths())  # unlimited: grows
+    n0 = cache.nbytes
     r1, s1 = ex.execute(ops, source, 50, cache=cache)
-    assert s1.chunks_needed > n0 and cache.n_slots >= s1.chunks_needed
+    assert s1.needed_bytes > n0 and cache.nbytes >= s1.needed_bytes and cache.resident == s1.chunks_needed
     r2, s2 = ex.execute(ops, source, 50, cache=cache)
     assert s1.chunk_reads == s1.chunks_needed and s2.chunk_reads == 0 and s2.naive_chunk_reads == 0
     # growing again keeps the resident chunks
@@ -282,7 +285,7 @@ def test_resident_chunks_go_first_and_hit(store, source, slots):
     a = random_ops(store, np.random.default_rng(61), 800)
     b = random_ops(store, np.random.default_rng(62), 800)
     ex.execute(a, source, 50, cache=cache)
-    resident = set(int(c) for c in cache.slot_chunk if c >= 0)
+    resident = set(cache.resident_chunks().tolist())
     assert len(resident) == slots
     cs = CountingSource(source)
     both = rops.ShadingOps.concat([a, b])
@@ -327,7 +330,7 @@ def test_inputs_are_validated(store, source):
     g = source.geometry
     ops = random_ops(store, np.random.default_rng(8), 10)
     with pytest.raises(InputError):
-        ex.execute(ops, source, 50, cache_bytes=g.slot_bytes - 1)
+        ex.execute(ops, source, 50, cache_bytes=rcache.ChunkCache(g, None, widths=source.row_widths()).largest - 1)
     with pytest.raises(InputError):
         ex.execute(ops, source, 5)  # surfel indices beyond n_surfels
     bad = ops.take(slice(None))
@@ -376,7 +379,7 @@ def test_op_fragments_twin():
     assert np.all(a[2][:100][(x[:100] > 1) & (x[:100] < W - 1) & (y[:100] > 1) & (y[:100] < H - 1)] <= 2)
 
 
-def test_sort_merge_lru_batch_twins():
+def test_sort_merge_arena_twins():
     rng = np.random.default_rng(11)
     keys = rng.integers(0, 37, 5000).astype(np.int32)
     for u, w in zip(kern.counting_sort(keys, 37), kern.counting_sort_ref(keys, 37)):
@@ -398,39 +401,53 @@ def test_sort_merge_lru_batch_twins():
     assert len(a[0]) < M and len(a[2]) < M
     np.testing.assert_allclose(a[3].sum(axis=0), rgb.sum(axis=0, dtype=np.float64), rtol=1e-5)
 
+    # the arena: slots of varied sizes, caches from smaller than a frame to all of it, cold and
+    # warm (wrapped around with chunks resident), batches of few and many reads
     n_chunks = 40
+    sizes = (rng.integers(1, 9, n_chunks) * 16).astype(np.int64)
+    warm = rng.integers(0, n_chunks, 200).astype(np.int32)
     access = rng.integers(0, n_chunks, 3000).astype(np.int32)
-    for S in (1, 2, 7, 40, "grown"):
-        cache = _lru_state(S, n_chunks)
-        ref = tuple(s.copy() for s in cache)
-        sa, ma = kern.lru_access(access, *cache)
-        sb, mb = kern.lru_access_ref(access, *ref)
-        np.testing.assert_array_equal(sa, sb)
-        np.testing.assert_array_equal(ma, mb)
-        for u, w in zip(cache, ref):
-            np.testing.assert_array_equal(u, w)
-        if S == n_chunks:
-            assert ma.sum() == len(np.unique(access))
-        S = len(cache[1])
-        for max_reads in (1, 5, 1000):
-            np.testing.assert_array_equal(kern.plan_batches(sa, access, ma, S, max_reads),
-                                          kern.plan_batches_ref(sa, access, ma, S, max_reads))
+    for cap in (128, 304, 1024, int(sizes.sum())):
+        for warmed in (False, True):
+            st0 = (np.full(n_chunks, -1, np.int64), np.zeros(n_chunks, np.int32), np.array([0, 0, 0, cap], np.int64))
+            if warmed:
+                kern.arena_access(warm, sizes, *st0, 7)
+            for max_reads in (1, 5, 1000):
+                sa, sb = tuple(x.copy() for x in st0), tuple(x.copy() for x in st0)
+                pa, ma, ba = kern.arena_access(access, sizes, *sa, max_reads)
+                pb, mb, bb = kern.arena_access_ref(access, sizes, *sb, max_reads)
+                for u, w in zip((pa, ma, ba, sa[0], sa[2]), (pb, mb, bb, sb[0], sb[2])):
+                    np.testing.assert_array_equal(u, w)
+                front, count = int(sa[2][1]), int(sa[2][2])
+                live = (front + np.arange(count)) % n_chunks
+                np.testing.assert_array_equal(sa[1][live], sb[1][live])
+                _check_arena(access, sizes, cap, pa, ma, ba, sa, max_reads, st0[0])
+                if cap == sizes.sum():  # everything fits: compulsory misses only
+                    assert ma.sum() == len(set(access.tolist()) - set(np.flatnonzero(st0[0] >= 0).tolist()))
 
 
-def _lru_state(S, n_chunks):
-    g = rsource.ChunkGeometry(n_views=1, height=16, width=16 * n_chunks, tile=16, code_tile=8,
-                              n_lights=1, k_max=1, k_eff=1)
-    if S != "grown":
-        return rcache.ChunkCache(g, S * g.slot_bytes).lru_state()
-    c = rcache.ChunkCache(g, None)  # 40 chunks: starts with all 40 slots; shrink it to 3 first
-    c.n_slots = 3
-    for name in ("Q", "B", "F", "M", "R"):
-        setattr(c, name, getattr(c, name)[:3])
-    c.clear()
-    kern.lru_access(np.array([5, 9, 5, 11, 2], np.int32), c.chunk_slot, c.slot_chunk, c.prev, c.next, c.ends)
-    c.grow(9)
-    assert c.n_slots == 9 and c.resident == 3
-    return c.lru_state()
+def _check_arena(access, sizes, cap, pos, miss, starts, state, max_reads, off0):
+    """What the arena promises: slots inside it; within a batch every chunk it accesses is
+    resident at once (disjoint slots), at most max_reads loads; a hit is where the chunk was."""
+    off, ring, st = state
+    assert starts[0] == 0 and starts[-1] == len(access) and np.all(np.diff(starts) > 0)
+    assert np.all(pos >= 0) and np.all(pos + sizes[access] <= cap) and np.all(pos % 16 == 0)
+    where = {int(c): int(off0[c]) for c in np.flatnonzero(off0 >= 0)}
+    for b in range(len(starts) - 1):
+        ext = {}
+        for a in range(starts[b], starts[b + 1]):
+            c = int(access[a])
+            if not miss[a]:
+                assert where[c] == pos[a]
+            where[c] = int(pos[a])
+            ext[c] = (int(pos[a]), int(pos[a] + sizes[c]))
+        iv = sorted(ext.values())
+        assert all(x[1] <= y[0] for x, y in zip(iv, iv[1:])), "a batch overwrote one of its own chunks"
+        assert miss[starts[b]:starts[b + 1]].sum() <= max_reads
+    res = np.flatnonzero(off >= 0)
+    assert len(res) == st[2]
+    iv = sorted((int(off[c]), int(off[c] + sizes[c])) for c in res)
+    assert all(x[1] <= y[0] for x, y in zip(iv, iv[1:])) and (not iv or iv[-1][1] <= cap)
 
 
 def test_decode_and_exec_twins(store, source):
@@ -440,16 +457,20 @@ def test_decode_and_exec_twins(store, source):
     m = store.masks().reshape(g.n_views, g.nty, T, g.ntx, T).max(axis=(2, 4))
     ids = rng.choice(np.flatnonzero(m.reshape(-1) > 0), 10, replace=False)  # chunks with object pixels
     ch = source.read_many(ids)
-    slots = rng.permutation(12)[:10].astype(np.int32)
-    caches = [rcache.ChunkCache(g, 12 * g.slot_bytes) for _ in range(3)]
-    args = (ch.coef, ch.basis, ch.scale, ch.color, ch.rank, ch.wide, ch.mask, slots)
+    widths = source.row_widths()
+    # slots sized by the chunks' own widths, placed in a shuffled order
+    sizes = rcache.slot_sizes(widths, g)[ids]
+    order_ = rng.permutation(10)
+    offs = np.zeros(10, np.int64)
+    offs[order_] = np.concatenate([[0], np.cumsum(sizes[order_])[:-1]])
+    caches = [rcache.ChunkCache(g, int(sizes.sum()) + 64, widths=widths) for _ in range(3)]
+    args = (ch.coef, ch.basis, ch.scale, ch.color, ch.rank, ch.wide, ch.mask, ids.astype(np.int32), offs)
     for c, f in zip(caches, (kern.decode_chunks, kern.decode_chunks_serial, kern.decode_chunks_ref)):
-        c.Q[:] = 7  # stale content must be overwritten
-        c.F[:] = 7.0
+        c.arena[:] = 7  # stale content must be overwritten
         f(*args, *c.slots)
-    for c in caches[1:]:
-        for name in ("Q", "B", "F", "M", "R"):  # integers and products of two floats: exact
-            np.testing.assert_array_equal(getattr(c, name), getattr(caches[0], name), err_msg=name)
+    for c in caches[1:]:  # integers and products of two floats: exact
+        np.testing.assert_array_equal(c.arena, caches[0].arena)
+    assert len(set(sizes.tolist())) > 1, "chunks of different ranks take slots of different sizes"
     # a decoded slot reproduces codec.decode_tile under one-hot light weights
     v, ty, tx = (int(u) for u in g.split_id(ids[0]))
     code = store.code(v)
@@ -459,10 +480,13 @@ def test_decode_and_exec_twins(store, source):
     def per_pixel(a):  # (nc, nc, ...) -> (T, T, ...)
         return np.repeat(np.repeat(a, t, 0), t, 1)
 
-    cq, cb, cf = (a[slots[0]].astype(np.float64) for a in (c0.Q, c0.B, c0.F))
+    cq, cb, cf, cm, cr = kern.slot_arrays_ref(c0.A8, c0.Af, c0.Ai, int(offs[0]), widths[ids[0]], T, g.nc,
+                                               g.n_lights)
+    np.testing.assert_array_equal(cr, ch.rank[0])
+    np.testing.assert_array_equal(cm, ch.mask[0])
     li = 3
-    cz = np.einsum("ijdk,ijdck->ijck", cq, per_pixel(cf))
-    got = np.einsum("ijck,ijk->ijc", cz, per_pixel(cb[:, :, li, :]))
+    cz = np.einsum("ijdk,ijdck->ijck", cq.astype(np.float64), per_pixel(cf.astype(np.float64)))
+    got = np.einsum("ijck,ijk->ijc", cz, per_pixel(cb[:, :, li, :].astype(np.float64)))
     want = codec.relight_view(code, np.eye(g.n_lights)[li])[ty * T:(ty + 1) * T, tx * T:(tx + 1) * T]
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * max(np.abs(want).max(), 1e-6))
 
@@ -480,19 +504,20 @@ def test_decode_and_exec_twins(store, source):
     ent_w = rng.uniform(0, 1, (ent_start[-1], 3)).astype(np.float32)
     fchunk, fmask, fop, fstart = ex._fragments(ex._IMPLS["numba"], g, op_cam, op_x, op_y)
     keep = np.isin(fchunk, ids)  # footprints leaving the chosen chunks: not resident, skip
-    slot_of = {int(c): int(s) for c, s in zip(ids, slots)}
+    off_of = {int(c): int(o) for c, o in zip(ids, offs)}
     pos = np.flatnonzero(keep)
-    pos_slot = np.zeros(len(fchunk), np.int32)
-    pos_slot[pos] = [slot_of[int(c)] for c in fchunk[pos]]
+    pos_off = np.zeros(len(fchunk), np.int64)
+    pos_off[pos] = [off_of[int(c)] for c in fchunk[pos]]
     order = np.concatenate([pos, np.flatnonzero(~keep)]).astype(np.int64)
-    pos_slot = pos_slot[order]
+    pos_off = pos_off[order]
+    geo = (T, g.nc, g.n_lights, g.nty, g.ntx)
     outs = []
     own = np.arange(n, dtype=np.int64)
     for f in (kern.exec_fragments, kern.exec_fragments_serial, kern.exec_fragments_ref):
         num = np.zeros((len(fchunk), 3))
         den = np.zeros(len(fchunk))
-        f(0, len(pos), 8, order, pos_slot, fop, fchunk, fmask, op_x, op_y, own, ent_start, ent_light, ent_w,
-          *cache.slots, g.nty, g.ntx, num, den)
+        f(0, len(pos), 8, order, pos_off, fop, fchunk, fmask, op_x, op_y, own, ent_start, ent_light, ent_w,
+          *cache.slots, *geo, num, den)
         outs.append((num, den))
     # shared entry groups (per-pixel look-ups): op m with group h gives what op m gives with
     # group h's entries copied as its own
@@ -503,10 +528,10 @@ def test_decode_and_exec_twins(store, source):
     for f in (kern.exec_fragments, kern.exec_fragments_ref):
         a_num, a_den = np.zeros((len(fchunk), 3)), np.zeros(len(fchunk))
         b_num, b_den = np.zeros((len(fchunk), 3)), np.zeros(len(fchunk))
-        f(0, len(pos), 8, order, pos_slot, fop, fchunk, fmask, op_x, op_y, grp, ent_start, ent_light, ent_w,
-          *cache.slots, g.nty, g.ntx, a_num, a_den)
-        f(0, len(pos), 8, order, pos_slot, fop, fchunk, fmask, op_x, op_y, own, st2, ent_light[idx2],
-          ent_w[idx2], *cache.slots, g.nty, g.ntx, b_num, b_den)
+        f(0, len(pos), 8, order, pos_off, fop, fchunk, fmask, op_x, op_y, grp, ent_start, ent_light, ent_w,
+          *cache.slots, *geo, a_num, a_den)
+        f(0, len(pos), 8, order, pos_off, fop, fchunk, fmask, op_x, op_y, own, st2, ent_light[idx2],
+          ent_w[idx2], *cache.slots, *geo, b_num, b_den)
         np.testing.assert_array_equal(a_num, b_num)
         np.testing.assert_array_equal(a_den, b_den)
         assert np.abs(a_num - outs[0][0]).max() > 0  # the groups matter

@@ -1,26 +1,31 @@
 """Numba kernels of deferred shading (``srf.render.execute``), each with a reference twin ``*_ref``.
 
-The twins are plain NumPy, except those of the two inherently sequential kernels (the LRU cache
-simulation and the batch planner), which are plain Python loops. The tests compare them.
+The twins are plain NumPy, except that of the inherently sequential kernel (the cache's arena
+simulation with its batch planner), a plain Python loop. The tests compare them.
 
 Geometry: V views of H x W pixels cut into pixel tiles (store chunks) of side T, each holding
 nc x nc codec tiles of side t = T // nc; nty = H // T, ntx = W // T. A chunk is named by its id
 ``(v * nty + cy) * ntx + cx``.
 
-Decoded chunks live in the slots of a cache (S slots; Ke = the store's largest rank), compact:
-the codes' own 8-bit integers, unpacked, and the float factors per codec tile::
+Decoded chunks live in an arena of bytes (the cache, ``srf.render.cache``), each in a slot
+sized by its own row widths ``widths[chunk] = (K0, K1, K2)``: per colour row c', the largest
+rank among the chunk's codec tiles; Kc = max(K0, K1, K2), Ks = K0 + K1 + K2. A slot at byte
+offset o (a multiple of 16) holds, seen through the arena's int32 / float32 views (``Ai``,
+``Af``, from word o / 4) and its int8 view (``A8``)::
 
-    Qp (S, T, T, 3, Ke)      i1  q[i, j, c', k]: coefficient k of colour row c' (0 beyond rank[c'])
-    Bp (S, nc, nc, L, Ke)    i1  the codec tiles' basis rows, transposed: B[l, k] (0 beyond the
-                                 tile's rows); both keep k innermost, the loop the kernels run
-    Fp (S, nc, nc, 3, 3, Ke) f4  F[c', c, k] = color[c', c] scale[c', k] (0 beyond rank[c'])
-    Mp (S, T, T)             f4  coverage
-    Rp (S, nc, nc, 3)        i4  rank[c'] of each codec tile
+    R  nc^2 x 3        i4  rank[c'] of each codec tile tl = cy * nc + cx
+    M  T x T           f4  coverage
+    F  nc^2 x 3 x 3 x Kc  f4  F[tl, c', c, k] = color[c', c] scale[c', k] (0 beyond rank[c'])
+    B  nc^2 x L x Kc   i1  the codec tiles' basis rows, transposed: B[tl, l, k] (0 beyond the
+                           tile's rows); k innermost, the loop the kernels run
+    Q  T x T x Ks      i1  per pixel the coefficients q[c', k] of row 0 (K0 wide), 1, 2 in turn
+                           (0 beyond the tile's rank[c'])
 
 which regroups ``srf.codec``'s decoder: pixel (i, j) of the chunk under light weights w (L, 3) is
 ``R(i, j, c) = sum_c' sum_{k < rank[c']} q[i, j, c', k] F[c', c, k] P[c, k]`` with the codec
 tile's light sum ``P[c, k] = sum_l B[l, k] w[l, c]``. The execution decodes the integers as it
-goes, so a slot holds a quarter of the bytes a float decode would.
+goes, so a slot holds a fraction of the bytes a float decode would (and a chunk of low rank a
+fraction of the largest slot).
 
 Operations (after merging): op m looks up view cam[m] at continuous image position
 (x[m], y[m]) (pixel (i, j) has its center at (j + 0.5, i + 0.5)) with the light entries
@@ -374,122 +379,131 @@ def dense_merged_ops_ref(dense, cam, w, xy):
 
 
 # --------------------------------------------------------------------------------------------
-# the chunk cache: LRU over fixed-size slots, and batches of the access sequence
+# the chunk cache: an arena of variable-size slots, first in first out, and batches
 # --------------------------------------------------------------------------------------------
 
 
 @numba.njit(cache=True)
-def lru_access(access, chunk_slot, slot_chunk, prev, nxt, ends):
-    """Run a sequence of chunk accesses through an LRU cache of slots, updating its state.
-
-    access (A,) chunk ids; state: chunk_slot (n_chunks,) i4 (-1: not resident), slot_chunk (S,)
-    i4 (-1: empty), prev / nxt (S,) i4 a doubly linked list of slots from ends[0] (most recently
-    used) to ends[1] (least recently used). A miss loads into the least recently used slot.
-    Returns slot (A,) i4 and miss (A,) bool.
-    """
-    A = access.shape[0]
-    slot = np.empty(A, np.int32)
-    miss = np.zeros(A, np.bool_)
-    for a in range(A):
-        ch = access[a]
-        s = chunk_slot[ch]
-        if s < 0:
-            s = ends[1]
-            old = slot_chunk[s]
-            if old >= 0:
-                chunk_slot[old] = -1
-            slot_chunk[s] = ch
-            chunk_slot[ch] = s
-            miss[a] = True
-        if ends[0] != s:  # move s to the front
-            p = prev[s]
-            n = nxt[s]
-            nxt[p] = n  # p >= 0: s is not the head
-            if n >= 0:
-                prev[n] = p
-            else:
-                ends[1] = p
-            prev[s] = -1
-            nxt[s] = ends[0]
-            prev[ends[0]] = s
-            ends[0] = s
-        slot[a] = s
-    return slot, miss
-
-
-def lru_access_ref(access, chunk_slot, slot_chunk, prev, nxt, ends):
-    """Plain-Python twin of :func:`lru_access` (a list of slots, most recent first)."""
-    order = []
-    s = ends[0]
-    while s >= 0:
-        order.append(int(s))
-        s = nxt[s]
-    A = len(access)
-    slot = np.empty(A, np.int32)
-    miss = np.zeros(A, bool)
-    for a, ch in enumerate(np.asarray(access)):
-        s = int(chunk_slot[ch])
-        if s < 0:
-            s = order[-1]
-            if slot_chunk[s] >= 0:
-                chunk_slot[slot_chunk[s]] = -1
-            slot_chunk[s] = ch
-            chunk_slot[ch] = s
-            miss[a] = True
-        order.remove(s)
-        order.insert(0, s)
-        slot[a] = s
-    for k, s in enumerate(order):
-        prev[s] = order[k - 1] if k else -1
-        nxt[s] = order[k + 1] if k + 1 < len(order) else -1
-    ends[0], ends[1] = order[0], order[-1]
-    return slot, miss
+def _evict_front(off, ring, st, R):
+    """Evict the oldest resident chunk (the ring's front); returns its id."""
+    c = ring[st[1]]
+    off[c] = -1
+    st[1] = (st[1] + 1) % R
+    st[2] -= 1
+    return c
 
 
 @numba.njit(cache=True)
-def plan_batches(slot, access, miss, n_slots, max_reads):
-    """Cut the access sequence into batches that can load all their chunks first and then run in
-    parallel: within a batch every slot holds one chunk (no slot is refilled while another access
-    of the batch needs its old content), and a batch loads at most max_reads chunks.
-    Returns starts (B + 1,) i8 into the access sequence."""
-    A = slot.shape[0]
-    stamp = np.full(n_slots, -1, np.int64)
-    owner = np.full(n_slots, -1, np.int64)
+def arena_access(access, size, off, ring, st, max_reads):
+    """Run a sequence of chunk accesses through the arena cache, updating its state, and cut it
+    into batches that can load all their chunks first and then run in parallel.
+
+    access (A,) chunk ids; size (n_chunks,) i8 each chunk's slot bytes; state: off (n_chunks,)
+    i8 each chunk's byte offset in the arena (-1: not resident), ring (R,) i4 the resident
+    chunks in load order from ring[st[1]] (the oldest), st (4,) i8 = (head: where the next load
+    goes, front, count, capacity in bytes). A miss loads at head, evicting the oldest chunks in
+    its way; past the arena's end it wraps to 0, evicting the chunks between head and the end
+    first (they are the oldest). A batch never evicts a chunk one of its own accesses uses,
+    and loads at most max_reads chunks.
+    Returns offset (A,) i8, miss (A,) bool and batch starts (B + 1,) i8.
+    """
+    A = access.shape[0]
+    R = ring.shape[0]
+    pos = np.empty(A, np.int64)
+    miss = np.zeros(A, np.bool_)
+    stamp = np.full(off.shape[0], -1, np.int64)
     starts = np.empty(A + 1, np.int64)
     nb = 0
     starts[0] = 0
     reads = 0
     for a in range(A):
-        s = slot[a]
-        if a > 0 and ((stamp[s] == nb and owner[s] != access[a]) or (miss[a] and reads >= max_reads)):
-            nb += 1
-            starts[nb] = a
-            reads = 0
-        stamp[s] = nb
-        owner[s] = access[a]
-        if miss[a]:
+        ch = access[a]
+        if off[ch] < 0:
+            need = size[ch]
+            if reads >= max_reads and a > starts[nb]:
+                nb += 1
+                starts[nb] = a
+                reads = 0
+            if st[0] + need > st[3]:
+                # wrap: the chunks between head and the end are the oldest
+                while st[2] > 0 and off[ring[st[1]]] >= st[0]:
+                    if stamp[ring[st[1]]] == nb:
+                        nb += 1
+                        starts[nb] = a
+                        reads = 0
+                    _evict_front(off, ring, st, R)
+                st[0] = 0
+            while st[2] > 0 and st[0] <= off[ring[st[1]]] < st[0] + need:
+                if stamp[ring[st[1]]] == nb:
+                    nb += 1
+                    starts[nb] = a
+                    reads = 0
+                _evict_front(off, ring, st, R)
+            off[ch] = st[0]
+            ring[(st[1] + st[2]) % R] = ch
+            st[2] += 1
+            st[0] += need
+            miss[a] = True
             reads += 1
+        pos[a] = off[ch]
+        stamp[ch] = nb
     if A > 0:
         nb += 1
     starts[nb] = A
-    return starts[: nb + 1].copy()
+    return pos, miss, starts[: nb + 1].copy()
 
 
-def plan_batches_ref(slot, access, miss, n_slots, max_reads):
-    """Plain-Python twin of :func:`plan_batches`."""
-    starts = [0]
-    held: dict[int, int] = {}
+def arena_access_ref(access, size, off, ring, st, max_reads):
+    """Plain-Python twin of :func:`arena_access` (a deque of resident chunks)."""
+    from collections import deque
+
+    R = len(ring)
+    q = deque(int(ring[(st[1] + i) % R]) for i in range(st[2]))
+    head, cap = int(st[0]), int(st[3])
+    pos, miss, starts = [], [], [0]
+    batch: set[int] = set()
     reads = 0
-    for a, (s, ch, m) in enumerate(zip(slot, access, miss)):
-        if a > 0 and ((s in held and held[s] != ch) or (m and reads >= max_reads)):
+    evicted = 0
+
+    def cut(a):
+        nonlocal reads
+        if starts[-1] != a:
             starts.append(a)
-            held = {}
-            reads = 0
-        held[int(s)] = int(ch)
-        reads += bool(m)
-    if len(slot):
-        starts.append(len(slot))
-    return np.asarray(starts, np.int64)
+        batch.clear()
+        reads = 0
+
+    for a, ch in enumerate(int(c) for c in access):
+        m = off[ch] < 0
+        if m:
+            need = int(size[ch])
+            if reads >= max_reads and a > starts[-1]:
+                cut(a)
+            if head + need > cap:
+                while q and off[q[0]] >= head:
+                    if q[0] in batch:
+                        cut(a)
+                    off[q.popleft()] = -1
+                    evicted += 1
+                head = 0
+            while q and head <= off[q[0]] < head + need:
+                if q[0] in batch:
+                    cut(a)
+                off[q.popleft()] = -1
+                evicted += 1
+            off[ch] = head
+            q.append(ch)
+            head += need
+            reads += 1
+        pos.append(int(off[ch]))
+        miss.append(m)
+        batch.add(ch)
+    if len(access):
+        starts.append(len(access))
+    front = (int(st[1]) + evicted) % R
+    for i, c in enumerate(q):
+        ring[(front + i) % R] = c
+    st[0], st[1], st[2] = head, front, len(q)
+    return np.asarray(pos, np.int64), np.asarray(miss, bool), np.asarray(starts, np.int64)
 
 
 # --------------------------------------------------------------------------------------------
@@ -498,82 +512,149 @@ def plan_batches_ref(slot, access, miss, n_slots, max_reads):
 
 
 @numba.njit(cache=True)
-def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp, q):
-    """Decode chunk b into slot slots[b]; q (Ke,) f4 is scratch."""
-    T = coef.shape[1]
-    nc = basis.shape[1]
-    L = basis.shape[4]
-    Ke = Qp.shape[4]
-    t = T // nc
-    s = slots[b]
-    cb = coef[b]
-    for cy in range(nc):
-        for cx in range(nc):
-            R = max(rank[b, cy, cx, 0], rank[b, cy, cx, 1], rank[b, cy, cx, 2])
-            for cc in range(3):
-                Rp[s, cy, cx, cc] = rank[b, cy, cx, cc]
-            for l in range(L):
-                for k in range(Ke):
-                    Bp[s, cy, cx, l, k] = basis[b, cy, cx, k, l] if k < R else 0
-            for cc in range(3):
-                r = rank[b, cy, cx, cc]
-                for c in range(3):
-                    for k in range(Ke):
-                        Fp[s, cy, cx, cc, c, k] = color[b, cy, cx, cc, c] * scale[b, cy, cx, cc, k] if k < r else 0.0
-            for i in range(cy * t, cy * t + t):
-                for j in range(cx * t, cx * t + t):
-                    Mp[s, i, j] = mask[b, i, j]
-                    for cc in range(3):
-                        r = rank[b, cy, cx, cc]
-                        if r > 0:
-                            _row_coefs(cb, i, j, cc, r, wide[b, cy, cx, cc], q)
-                        for k in range(Ke):
-                            Qp[s, i, j, cc, k] = np.int8(q[k]) if k < r else 0
-
-
-@numba.njit(cache=True, parallel=True)
-def decode_chunks(coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp):
-    """Decode n chunks into their cache slots (layout in the module docstring), in parallel.
-
-    coef (n, T, T, 3, Kc) i1, basis (n, nc, nc, Kc, L) i1, scale (n, nc, nc, 3, Kc) f4, color
-    (n, nc, nc, 3, 3) f4, rank / wide (n, nc, nc, 3) u1, mask (n, T, T) f4, with Kc = Ke slots
-    (the store's slots beyond its largest rank are empty, so readers trim them); slots (n,) i4.
-    """
-    Ke = Qp.shape[4]
-    for b in prange(coef.shape[0]):
-        q = np.zeros(Ke, np.float32)
-        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp, q)
+def _slot_bases(o, K0, K1, K2, T, nc, L):
+    """Where the parts of a slot at byte offset o start: (R, M, F) as 32-bit word indices,
+    (B, Q) as byte indices (layout in the module docstring)."""
+    Kc = max(K0, K1, K2)
+    n2 = nc * nc
+    wR = o // 4
+    wM = wR + 3 * n2
+    wF = wM + T * T
+    bB = 4 * (wF + 9 * n2 * Kc)
+    bQ = bB + n2 * L * Kc
+    return wR, wM, wF, bB, bQ
 
 
 @numba.njit(cache=True)
-def decode_chunks_serial(coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp):
+def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai, q):
+    """Decode chunk b (id chunks[b]) into the arena at byte offset offs[b]; q (Ke,) f4 is scratch."""
+    T = coef.shape[1]
+    nc = basis.shape[1]
+    L = basis.shape[4]
+    t = T // nc
+    ch = chunks[b]
+    K0 = widths[ch, 0]
+    K1 = widths[ch, 1]
+    K2 = widths[ch, 2]
+    Kc = max(K0, K1, K2)
+    Ks = K0 + K1 + K2
+    wR, wM, wF, bB, bQ = _slot_bases(offs[b], K0, K1, K2, T, nc, L)
+    cb = coef[b]
+    for cy in range(nc):
+        for cx in range(nc):
+            tl = cy * nc + cx
+            Rt = max(rank[b, cy, cx, 0], rank[b, cy, cx, 1], rank[b, cy, cx, 2])
+            for cc in range(3):
+                Ai[wR + tl * 3 + cc] = rank[b, cy, cx, cc]
+            for l in range(L):
+                for k in range(Kc):
+                    A8[bB + (tl * L + l) * Kc + k] = basis[b, cy, cx, k, l] if k < Rt else 0
+            for cc in range(3):
+                r = rank[b, cy, cx, cc]
+                for c in range(3):
+                    for k in range(Kc):
+                        Af[wF + ((tl * 3 + cc) * 3 + c) * Kc + k] = (
+                            color[b, cy, cx, cc, c] * scale[b, cy, cx, cc, k] if k < r else 0.0)
+            for i in range(cy * t, cy * t + t):
+                for j in range(cx * t, cx * t + t):
+                    Af[wM + i * T + j] = mask[b, i, j]
+                    at = bQ + (i * T + j) * Ks
+                    for cc in range(3):
+                        r = rank[b, cy, cx, cc]
+                        Kr = K0 if cc == 0 else (K1 if cc == 1 else K2)
+                        if r > 0:
+                            _row_coefs(cb, i, j, cc, r, wide[b, cy, cx, cc], q)
+                        for k in range(Kr):
+                            A8[at + k] = np.int8(q[k]) if k < r else 0
+                        at += Kr
+
+
+@numba.njit(cache=True, parallel=True)
+def decode_chunks(coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai):
+    """Decode n chunks into their arena slots (layout in the module docstring), in parallel.
+
+    coef (n, T, T, 3, Kc) i1, basis (n, nc, nc, Kc, L) i1, scale (n, nc, nc, 3, Kc) f4, color
+    (n, nc, nc, 3, 3) f4, rank / wide (n, nc, nc, 3) u1, mask (n, T, T) f4, with Kc = Ke slots
+    (the store's slots beyond its largest rank are empty, so readers trim them); chunks (n,) i4
+    their ids, offs (n,) i8 their slots' byte offsets; widths (n_chunks, 3) i4 the row widths;
+    A8, Af, Ai: the arena as int8, float32 and int32.
+    """
+    Ke = coef.shape[4]
+    for b in prange(coef.shape[0]):
+        q = np.zeros(max(Ke, 1), np.float32)
+        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai, q)
+
+
+@numba.njit(cache=True)
+def decode_chunks_serial(coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai):
     """:func:`decode_chunks` on one thread (the same per-chunk code), for a batch too small to
     pay a parallel launch."""
-    q = np.zeros(Qp.shape[4], np.float32)
+    q = np.zeros(max(coef.shape[4], 1), np.float32)
     for b in range(coef.shape[0]):
-        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp, q)
+        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai, q)
 
 
-def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp, Fp, Mp, Rp):
+def slot_arrays_ref(A8, Af, Ai, o, w, T, nc, L):
+    """The slot at byte offset o with row widths w = (K0, K1, K2) as dense arrays: Q (T, T, 3,
+    Kc) i1 (each row zero beyond its width), B (nc, nc, L, Kc) i1, F (nc, nc, 3, 3, Kc) f4,
+    M (T, T) f4, R (nc, nc, 3) i4, with Kc = max(w); views where the layout allows."""
+    K0, K1, K2 = (int(x) for x in w)
+    Kc, Ks = max(K0, K1, K2), K0 + K1 + K2
+    n2 = nc * nc
+    wR = o // 4
+    wM = wR + 3 * n2
+    wF = wM + T * T
+    bB = 4 * (wF + 9 * n2 * Kc)
+    bQ = bB + n2 * L * Kc
+    R = Ai[wR:wM].reshape(nc, nc, 3)
+    M = Af[wM:wF].reshape(T, T)
+    F = Af[wF:wF + 9 * n2 * Kc].reshape(nc, nc, 3, 3, Kc)
+    B = A8[bB:bQ].reshape(nc, nc, L, Kc)
+    rows = A8[bQ:bQ + T * T * Ks].reshape(T, T, Ks)
+    Q = np.zeros((T, T, 3, Kc), np.int8)
+    at = 0
+    for cc, K in enumerate((K0, K1, K2)):
+        Q[:, :, cc, :K] = rows[:, :, at:at + K]
+        at += K
+    return Q, B, F, M, R
+
+
+def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai):
     """NumPy twin of :func:`decode_chunks` (through ``srf.codec``'s slot unpacking)."""
-    t = coef.shape[1] // basis.shape[1]
-    Kc = coef.shape[4]
+    n, T = coef.shape[:2]
+    nc = basis.shape[1]
+    L = basis.shape[4]
+    Kc_in = coef.shape[4]
+    t = T // nc
 
     def per_pixel(a):  # (n, nc, nc, ...) -> (n, T, T, ...)
         return np.repeat(np.repeat(a, t, axis=1), t, axis=2)
 
-    q = unpack_slots(coef, per_pixel(rank), per_pixel(wide))  # (n, T, T, 3, Kc), 0 beyond rank
-    live = np.arange(Kc) < rank[..., None]  # (n, nc, nc, 3, Kc)
-    F = np.where(live[..., None, :], color[..., :, :, None] * scale[..., :, None, :], 0.0)  # (.., 3, 3, Kc)
-    R = rank.max(axis=3)
-    B = np.where(np.arange(Kc)[:, None] < R[..., None, None], basis, 0)
-    for a in (Qp, Bp, Fp):
-        a[slots] = 0
-    Qp[slots, :, :, :, :Kc] = q.astype(np.int8)
-    Bp[slots, :, :, :, :Kc] = np.swapaxes(B, 3, 4).astype(np.int8)
-    Fp[slots, :, :, :, :, :Kc] = F.astype(np.float32)
-    Mp[slots] = mask
-    Rp[slots] = rank.astype(np.int32)
+    q = unpack_slots(coef, per_pixel(rank), per_pixel(wide))  # (n, T, T, 3, Kc_in), 0 beyond rank
+    live = np.arange(Kc_in) < rank[..., None]  # (n, nc, nc, 3, Kc_in)
+    F = np.where(live[..., None, :], color[..., :, :, None] * scale[..., :, None, :], 0.0)
+    Rt = rank.max(axis=3)
+    B = np.where(np.arange(Kc_in)[:, None] < Rt[..., None, None], basis, 0)  # (n, nc, nc, Kc_in, L)
+    for b in range(n):
+        w = widths[chunks[b]]
+        K0, K1, K2 = (int(x) for x in w)
+        Kc, Ks = max(K0, K1, K2), K0 + K1 + K2
+        n2 = nc * nc
+        wR = int(offs[b]) // 4
+        wM = wR + 3 * n2
+        wF = wM + T * T
+        bB = 4 * (wF + 9 * n2 * Kc)
+        bQ = bB + n2 * L * Kc
+        Ai[wR:wM] = rank[b].astype(np.int32).ravel()
+        Af[wM:wF] = mask[b].ravel()
+        Fb = np.zeros((nc, nc, 3, 3, Kc), np.float32)
+        Fb[..., :min(Kc, Kc_in)] = F[b][..., :Kc]
+        Af[wF:wF + 9 * n2 * Kc] = Fb.ravel()
+        Bb = np.zeros((nc, nc, L, Kc), np.int8)
+        Bb[..., :min(Kc, Kc_in)] = np.swapaxes(B[b], 2, 3)[..., :Kc]
+        A8[bB:bQ] = Bb.ravel()
+        rows = np.concatenate([q[b, :, :, cc, :K] for cc, K in enumerate((K0, K1, K2))], axis=-1)
+        A8[bQ:bQ + T * T * Ks] = rows.astype(np.int8).ravel()
 
 
 # --------------------------------------------------------------------------------------------
@@ -582,25 +663,28 @@ def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, slots, Qp, Bp
 
 
 @numba.njit(cache=True, fastmath=True)
-def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent,
-                ent_start, ent_light, ent_w, Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den, P, G):
+def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent,
+                ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den, P, G):
     """Execute the fragments at sorted positions a0 <= p < a1; P (3, Ke) and G (3, 3, Ke) f4
     are scratch."""
-    T = Qp.shape[1]
-    nc = Bp.shape[1]
     t = T // nc
     # the key of the light sum in G: consecutive fragments of pixels that share a surfel's
     # entries in one codec tile (per-pixel look-ups) reuse it
     k_me = -1
-    k_s = -1
-    k_ty = -1
-    k_tx = -1
+    k_o = -1
+    k_tl = -1
     for p in range(a0, a1):
         f = pos_frag[p]
-        s = pos_slot[p]
+        o = pos_off[p]
         m = frag_op[f]
         msk = frag_mask[f]
         ch = frag_chunk[f]
+        K0 = widths[ch, 0]
+        K1 = widths[ch, 1]
+        K2 = widths[ch, 2]
+        Kc = max(K0, K1, K2)
+        Ks = K0 + K1 + K2
+        wR, wM, wF, bB, bQ = _slot_bases(o, K0, K1, K2, T, nc, L)
         oy = ((ch // ntx) % nty) * T
         ox = (ch % ntx) * T
         i0, j0, fy, fx = _corner_base(op_x[m], op_y[m])
@@ -612,37 +696,35 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
         for q in range(4):
             if not (msk >> q) & 1:
                 continue
-            d += _corner_weight(q, fy, fx) * Mp[s, i0 + (q >> 1) - oy, j0 + (q & 1) - ox]
-            if (done >> q) & 1:
-                continue
             li = i0 + (q >> 1) - oy
             lj = j0 + (q & 1) - ox
-            ty = li // t
-            tx = lj // t
-            r0 = Rp[s, ty, tx, 0]
-            r1 = Rp[s, ty, tx, 1]
-            r2 = Rp[s, ty, tx, 2]
+            d += _corner_weight(q, fy, fx) * Af[wM + li * T + lj]
+            if (done >> q) & 1:
+                continue
+            tl = (li // t) * nc + lj // t
+            r0 = Ai[wR + tl * 3]
+            r1 = Ai[wR + tl * 3 + 1]
+            r2 = Ai[wR + tl * 3 + 2]
             R = max(r0, r1, r2)
             if R == 0:
                 continue
             me = op_ent[m]
-            if me != k_me or s != k_s or ty != k_ty or tx != k_tx:
+            if me != k_me or o != k_o or tl != k_tl:
                 k_me = me
-                k_s = s
-                k_ty = ty
-                k_tx = tx
+                k_o = o
+                k_tl = tl
                 # the light sum of this codec tile, P[c, k] = sum_e B[l_e, k] w[e, c] ...
                 for k in range(R):
                     P[0, k] = np.float32(0.0)
                     P[1, k] = np.float32(0.0)
                     P[2, k] = np.float32(0.0)
                 for e in range(ent_start[me], ent_start[me + 1]):
-                    lt = ent_light[e]
+                    row = bB + (tl * L + ent_light[e]) * Kc
                     w0 = ent_w[e, 0]
                     w1 = ent_w[e, 1]
                     w2 = ent_w[e, 2]
                     for k in range(R):
-                        bl = np.float32(Bp[s, ty, tx, lt, k])
+                        bl = np.float32(A8[row + k])
                         P[0, k] += bl * w0
                         P[1, k] += bl * w1
                         P[2, k] += bl * w2
@@ -651,29 +733,32 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
                 for cc in range(3):
                     r = r0 if cc == 0 else (r1 if cc == 1 else r2)
                     for c in range(3):
+                        fo = wF + ((tl * 3 + cc) * 3 + c) * Kc
                         for k in range(r):
-                            G[cc, c, k] = Fp[s, ty, tx, cc, c, k] * P[c, k]
+                            G[cc, c, k] = Af[fo + k] * P[c, k]
             # this corner and every later one of the fragment in the same codec tile use G
             for q2 in range(q, 4):
                 if not (msk >> q2) & 1 or (done >> q2) & 1:
                     continue
                 li2 = i0 + (q2 >> 1) - oy
                 lj2 = j0 + (q2 & 1) - ox
-                if li2 // t != ty or lj2 // t != tx:
+                if (li2 // t) * nc + lj2 // t != tl:
                     continue
                 done |= 1 << q2
                 b = _corner_weight(q2, fy, fx)
                 z0 = np.float32(0.0)
                 z1 = np.float32(0.0)
                 z2 = np.float32(0.0)
+                at = bQ + (li2 * T + lj2) * Ks
                 for cc in range(3):
                     r = r0 if cc == 0 else (r1 if cc == 1 else r2)
                     for k in range(r):
-                        z0 += np.float32(Qp[s, li2, lj2, cc, k]) * G[cc, 0, k]
+                        z0 += np.float32(A8[at + k]) * G[cc, 0, k]
                     for k in range(r):
-                        z1 += np.float32(Qp[s, li2, lj2, cc, k]) * G[cc, 1, k]
+                        z1 += np.float32(A8[at + k]) * G[cc, 1, k]
                     for k in range(r):
-                        z2 += np.float32(Qp[s, li2, lj2, cc, k]) * G[cc, 2, k]
+                        z2 += np.float32(A8[at + k]) * G[cc, 2, k]
+                    at += K0 if cc == 0 else (K1 if cc == 1 else K2)
                 n0 += b * z0
                 n1 += b * z1
                 n2 += b * z2
@@ -684,45 +769,63 @@ def _exec_range(a0, a1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x
 
 
 @numba.njit(cache=True, parallel=True)
-def exec_fragments(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                   op_ent, ent_start, ent_light, ent_w, Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den):
+def exec_fragments(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y,
+                   op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den):
     """Execute the fragments at sorted positions p0 <= p < p1 (their chunks resident), in
     n_blocks parallel blocks.
 
-    pos_frag (F,) fragment at each position, pos_slot (F,) the slot of its chunk; frag_op,
-    frag_chunk (F,), frag_mask (F,) u1; op_x, op_y (G,) f4; op_ent (G,) i8 the entry group of
-    each op (ops may share one); entries and slots as in the module docstring.
+    pos_frag (F,) fragment at each position, pos_off (F,) i8 the byte offset of its chunk's
+    slot; frag_op, frag_chunk (F,), frag_mask (F,) u1; op_x, op_y (G,) f4; op_ent (G,) i8 the
+    entry group of each op (ops may share one); entries, widths and the arena (A8, Af, Ai) as
+    in the module docstring; T, nc, L the chunk side, codec tiles per side and lights.
     Writes num[f] (F, 3) f8 and den[f] (F,) f8 of every executed fragment f. Corners of one
     fragment in one codec tile share the light sum.
     """
-    Ke = Qp.shape[4]
+    Ke = max(1, np.max(widths)) if widths.size else 1
     total = p1 - p0
     for blk in prange(n_blocks):
         P = np.empty((3, Ke), np.float32)
         G = np.empty((3, 3, Ke), np.float32)
-        _exec_range(p0 + total * blk // n_blocks, p0 + total * (blk + 1) // n_blocks, pos_frag, pos_slot,
+        _exec_range(p0 + total * blk // n_blocks, p0 + total * (blk + 1) // n_blocks, pos_frag, pos_off,
                     frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent, ent_start, ent_light, ent_w,
-                    Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den, P, G)
+                    widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den, P, G)
 
 
 @numba.njit(cache=True)
-def exec_fragments_serial(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                          op_ent, ent_start, ent_light, ent_w, Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den):
+def exec_fragments_serial(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y,
+                          op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den):
     """:func:`exec_fragments` on one thread (the same per-fragment code; n_blocks is ignored)."""
-    Ke = Qp.shape[4]
+    Ke = max(1, np.max(widths)) if widths.size else 1
     P = np.empty((3, Ke), np.float32)
     G = np.empty((3, 3, Ke), np.float32)
-    _exec_range(p0, p1, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                op_ent, ent_start, ent_light, ent_w, Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den, P, G)
+    _exec_range(p0, p1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y,
+                op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den, P, G)
 
 
-def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                       op_ent, ent_start, ent_light, ent_w, Qp, Bp, Fp, Mp, Rp, nty, ntx, num, den):
-    """NumPy twin of :func:`exec_fragments` (n_blocks is ignored)."""
-    T = Qp.shape[1]
-    t = T // Bp.shape[1]
+def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y,
+                       op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den):
+    """NumPy twin of :func:`exec_fragments` (n_blocks is ignored): the executed slots as dense
+    arrays (:func:`slot_arrays_ref`), then the decode of every (fragment, corner, entry)."""
+    t = T // nc
     f = np.asarray(pos_frag[p0:p1], np.int64)
-    s = np.asarray(pos_slot[p0:p1], np.int64)
+    offs = np.asarray(pos_off[p0:p1], np.int64)
+    uo, s = np.unique(offs, return_inverse=True)
+    ch_of = {}
+    for o, c in zip(offs, frag_chunk[f]):
+        ch_of.setdefault(int(o), int(c))
+    Ke = max(1, int(np.max(widths))) if widths.size else 1
+    dense = [slot_arrays_ref(A8, Af, Ai, int(o), widths[ch_of[int(o)]], T, nc, L) for o in uo]
+
+    def stack(i, shape_k):  # slots' part i, zero-padded to Ke along k
+        out = []
+        for d in dense:
+            a = d[i]
+            pad = [(0, 0)] * (a.ndim - 1) + [(0, Ke - a.shape[-1])] if shape_k else [(0, 0)] * a.ndim
+            out.append(np.pad(a, pad))
+        return np.stack(out) if out else np.zeros((0,))
+
+    Qp, Bp, Fp = stack(0, True), stack(1, True), stack(2, True)
+    Mp, Rp = stack(3, False), stack(4, False)
     m = frag_op[f]
     ch = frag_chunk[f].astype(np.int64)
     oy = ((ch // ntx) % nty) * T
@@ -736,19 +839,21 @@ def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_slot, frag_op, frag_chunk
     b = bw[a, qq]
     sa = s[a]
     dd = np.zeros(len(f))
-    np.add.at(dd, a, b * Mp[sa, li, lj])
+    np.add.at(dd, a, b * Mp[sa, li, lj] if len(a) else 0.0)
     # (fragment, corner, light entry) triples
     ma = np.asarray(op_ent, np.int64)[m[a]]
     ne = ent_start[ma + 1] - ent_start[ma]
     pair = np.repeat(np.arange(len(a)), ne)
     e = np.arange(len(pair)) - np.repeat(np.cumsum(ne) - ne, ne) + np.repeat(ent_start[ma], ne)
     sp, ip, jp = sa[pair], li[pair], lj[pair]
-    # the float decode Z[c, k] = sum_c' q[c', k] F[c', c, k] at each triple's corner
-    Z = np.einsum("ndk,ndck->nck", Qp[sp, ip, jp].astype(np.float64), Fp[sp, ip // t, jp // t].astype(np.float64))
-    B = Bp[sp, ip // t, jp // t, ent_light[e]].astype(np.float64)  # (n3, Ke)
-    v = np.einsum("nck,nk->nc", Z, B) * ent_w[e].astype(np.float64) * b[pair][:, None]
     nn = np.zeros((len(f), 3))
-    np.add.at(nn, a[pair], v)
+    if len(pair):
+        # the float decode Z[c, k] = sum_c' q[c', k] F[c', c, k] at each triple's corner
+        Z = np.einsum("ndk,ndck->nck", Qp[sp, ip, jp].astype(np.float64),
+                      Fp[sp, ip // t, jp // t].astype(np.float64))
+        B = Bp[sp, ip // t, jp // t, ent_light[e]].astype(np.float64)  # (n3, Ke)
+        v = np.einsum("nck,nk->nc", Z, B) * ent_w[e].astype(np.float64) * b[pair][:, None]
+        np.add.at(nn, a[pair], v)
     num[f] = nn
     den[f] = dd
 

@@ -7,9 +7,10 @@
    light sum happens in code space before one decode; entries of the same light are summed);
 2. splits each operation's bilinear footprint into **fragments**, one per store chunk (pixel
    tile of one view) its corners touch, and **sorts** the fragments by chunk (a counting sort);
-3. runs the chunk accesses through an **LRU cache** of decoded chunks with a fixed byte budget
-   (:class:`srf.render.cache.ChunkCache`): in sorted order every needed chunk is read once per
-   frame, whatever the budget; misses are read in batches through a
+3. runs the chunk accesses through a **cache** of decoded chunks with a fixed byte budget
+   (:class:`srf.render.cache.ChunkCache`: slots sized by each chunk's ranks, first in first
+   out): in sorted order every needed chunk is read once per frame, whatever the budget;
+   misses are read in batches through a
    :class:`srf.render.source.ChunkSource` and decoded on load;
 4. **executes** the fragments against resident chunks, then divides and **accumulates** into
    per-surfel radiance (float64, race-free); only then are surfels splatted
@@ -61,11 +62,13 @@ class ExecStats:
     chunks touched; chunk_reads / bytes_read: chunks read from the source and their *stored*
     (uncompressed) size (``ChunkGeometry.chunk_bytes`` each); cache_hits: look-ups served by a
     resident chunk (fragments - chunk_reads); naive_*: the same for the unsorted, unmerged
-    operation order with the same budget and starting cache (an LRU simulation for
-    order="sorted", the executed figures for order="naive"; -1 when not simulated); cache_slots,
-    slot_bytes: the cache's size; batches: load-then-execute rounds; source_calls: the source's calls (zarr calls, or batches of direct reads);
-    seconds: wall time, split into plan (merge, fragments, sort, LRU), read (source), decode,
-    exec (fragments) and reduce.
+    operation order with the same budget and starting cache (a simulation of the cache for
+    order="sorted", the executed figures for order="naive"; -1 when not simulated);
+    cache_resident: chunks resident after the frame; slot_bytes: the largest slot;
+    needed_bytes / loaded_bytes: the slots of the chunks needed / loaded; batches:
+    load-then-execute rounds; source_calls: the source's calls (zarr calls, or batches of
+    direct reads); seconds: wall time, split into plan (merge, fragments, sort, cache
+    simulation), read (source), decode, exec (fragments) and reduce.
     """
 
     ops: int = 0
@@ -83,8 +86,10 @@ class ExecStats:
     naive_chunk_reads: int = -1
     naive_bytes_read: int = -1
     naive_cache_hits: int = -1
-    cache_slots: int = 0
+    cache_resident: int = 0
     slot_bytes: int = 0
+    needed_bytes: int = 0
+    loaded_bytes: int = 0
     batches: int = 0
     source_calls: int = 0
     seconds: float = 0.0
@@ -104,7 +109,7 @@ class _Impl:
 
     def __init__(self, ref: bool):
         suf = "_ref" if ref else ""
-        for name in ("op_fragments", "counting_sort", "merge_ops", "lru_access", "plan_batches",
+        for name in ("op_fragments", "counting_sort", "merge_ops", "arena_access",
                      "decode_chunks", "exec_fragments", "reduce_ops"):
             setattr(self, name, getattr(_k, name + suf))
         # one-thread variants (the same per-item code) for batches too small for a parallel launch
@@ -131,9 +136,9 @@ def _resident_first(cache: "ChunkCache", pos_frag, access, run_start):
     """Reorder a sorted access sequence so that the chunks already resident come first.
 
     In plain chunk order, a frame evicts chunks the last frame left resident before it reaches
-    them (an LRU scan); visiting them first makes each a hit. Still every needed chunk is
-    accessed once. Returns (pos_frag, access, run_start) reordered."""
-    res = cache.chunk_slot[access] >= 0
+    them (the oldest go first); visiting them first makes each a hit. Still every needed chunk
+    is accessed once. Returns (pos_frag, access, run_start) reordered."""
+    res = cache.off[access] >= 0
     if not res.any() or res.all():
         return pos_frag, access, run_start
     ro = np.concatenate([np.flatnonzero(res), np.flatnonzero(~res)])
@@ -223,7 +228,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     st = ExecStats(ops=len(ops), slot_bytes=geom.slot_bytes)
     ops.check(int(n_surfels), geom.n_views, geom.n_lights)
     if cache is None:
-        cache = ChunkCache(geom, cache_bytes)
+        widths = source.row_widths() if hasattr(source, "row_widths") else None
+        cache = ChunkCache(geom, cache_bytes, widths=widths)
     elif cache.geometry != geom:
         raise InputError("execute: the cache was made for another store layout")
     calls0 = getattr(getattr(source, "stats", None), "calls", 0)
@@ -262,9 +268,11 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
         access, run_start = _runs(frag_chunk)
     needed = access if order == "sorted" else np.unique(frag_chunk)
     st.chunks_needed = len(needed)
+    new = needed[cache.off[needed] < 0]
     if cache.unlimited:
-        cache.grow(cache.resident + int(np.count_nonzero(cache.chunk_slot[needed] < 0)))
-    st.cache_slots = cache.n_slots
+        cache.grow(int(cache.sizes[new].sum()))
+    st.needed_bytes = int(cache.sizes[needed].sum())
+    st.loaded_bytes = int(cache.sizes[new].sum())
 
     # 3. cache traffic: the naive order's (simulated, from the same starting state), then ours
     if order == "sorted" and simulate_naive:
@@ -273,20 +281,19 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
         # order, no sort) has the same misses
         nchunk = _fragments(kern, geom, ops.cam, ops.x, ops.y, chunks_only=True)
         naccess, _ = _runs(nchunk)
-        _, nmiss = kern.lru_access(naccess, *cache.lru_state())
+        _, nmiss, _ = kern.arena_access(naccess, cache.sizes, *cache.state_copy(), len(naccess) + 1)
         st.naive_chunk_reads = int(np.count_nonzero(nmiss))
         st.naive_bytes_read = st.naive_chunk_reads * geom.chunk_bytes
         st.naive_cache_hits = len(nchunk) - st.naive_chunk_reads
-    run_slot, run_miss = kern.lru_access(access, cache.chunk_slot, cache.slot_chunk, cache.prev,
-                                         cache.next, cache.ends)
+    run_off, run_miss, bstart = kern.arena_access(access, cache.sizes, *cache.state(), MAX_BATCH_READS)
     st.chunk_reads = int(np.count_nonzero(run_miss))
     st.bytes_read = st.chunk_reads * geom.chunk_bytes
     st.cache_hits = F - st.chunk_reads
     if order == "naive":
         st.naive_chunk_reads, st.naive_bytes_read, st.naive_cache_hits = st.chunk_reads, st.bytes_read, st.cache_hits
-    bstart = kern.plan_batches(run_slot, access, run_miss, cache.n_slots, MAX_BATCH_READS)
     st.batches = len(bstart) - 1
-    pos_slot = np.repeat(run_slot, np.diff(run_start)).astype(np.int32)
+    st.cache_resident = cache.resident
+    pos_off = np.repeat(run_off, np.diff(run_start))
     t_plan = time.perf_counter()
     st.seconds_plan = t_plan - t_start
 
@@ -304,18 +311,19 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
                 t1 = time.perf_counter()
                 decode = kern.decode_chunks if len(load) >= _SERIAL_CHUNKS else kern.decode_chunks_serial
                 decode(ch.coef, ch.basis, ch.scale, ch.color, ch.rank, ch.wide, ch.mask,
-                       np.ascontiguousarray(run_slot[load]), *cache.slots)
+                       np.ascontiguousarray(access[load]), np.ascontiguousarray(run_off[load]), *cache.slots)
                 t2 = time.perf_counter()
                 st.seconds_read += t1 - t0
                 st.seconds_decode += t2 - t1
             t2 = time.perf_counter()
             p0, p1 = int(run_start[a0]), int(run_start[a1])
             run = kern.exec_fragments if p1 - p0 >= _SERIAL_FRAGMENTS else kern.exec_fragments_serial
-            run(p0, p1, max(1, min(p1 - p0, 8 * nthreads)), pos_frag, pos_slot, frag_op, frag_chunk, frag_mask,
-                op_x, op_y, op_ent, ent_start, ent_light, ent_w, *cache.slots, geom.nty, geom.ntx, num, den)
+            run(p0, p1, max(1, min(p1 - p0, 8 * nthreads)), pos_frag, pos_off, frag_op, frag_chunk, frag_mask,
+                op_x, op_y, op_ent, ent_start, ent_light, ent_w, *cache.slots, geom.tile, geom.nc, geom.n_lights,
+                geom.nty, geom.ntx, num, den)
             st.seconds_exec += time.perf_counter() - t2
     except BaseException:
-        cache.clear()  # its LRU state already reflects loads that did not happen
+        cache.clear()  # its state already reflects loads that did not happen
         raise
 
     # 5. divide and accumulate into surfels

@@ -107,7 +107,8 @@ class Renderer:
             cache_mb = options.cache_mb
             # an infinite budget: a cache that grows to what the frames touch
             self.cache = ChunkCache(self.source.geometry,
-                                    int(cache_mb * 2**20) if np.isfinite(cache_mb) else None)
+                                    int(cache_mb * 2**20) if np.isfinite(cache_mb) else None,
+                                    widths=self.source.row_widths())
         sampling = options.sampling
         # (look-ups at pixels decide "auto" per frame, by its magnification: _pixel_sampling)
         if sampling == "auto" and options.shade_at == "surfel":
@@ -422,7 +423,8 @@ class Renderer:
     @staticmethod
     def _exec_stats(es, stats) -> None:
         for name in ("ops", "merged_ops", "fragments", "taps", "chunks_needed", "chunk_reads", "bytes_read",
-                     "cache_hits", "naive_chunk_reads", "naive_bytes_read", "slot_bytes"):
+                     "cache_hits", "naive_chunk_reads", "naive_bytes_read", "slot_bytes", "needed_bytes",
+                     "loaded_bytes"):
             stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))
         # parts of ms_execute: reading chunks from the store and decoding them into the cache
         stats["ms_read"] = 1e3 * es.seconds_read

@@ -24,6 +24,10 @@ from srf.store import SrfStore, is_url
 __all__ = ["ChunkGeometry", "CodeChunks", "ChunkSource", "SourceStats", "CodeChunkSource"]
 
 
+#: Cache slots start at multiples of this many bytes (their float parts need 4).
+SLOT_ALIGN = 16
+
+
 @dataclass(frozen=True)
 class ChunkGeometry:
     """Chunk layout of a store's codes: V views of H x W pixels, chunks (pixel tiles) of side T
@@ -65,10 +69,12 @@ class ChunkGeometry:
 
     @property
     def slot_bytes(self) -> int:
-        """Bytes of one decoded chunk in the cache (``srf.render.cache``: 8-bit coefficients
-        and basis rows, the float colour factors, coverage, ranks)."""
+        """Bytes of the largest decoded chunk in the cache, every row at the store's largest
+        rank (``srf.render.cache.slot_sizes``: 8-bit coefficients and basis rows, the float
+        colour factors, coverage, ranks)."""
         T, nc, Ke, L = self.tile, self.nc, self.k_eff, self.n_lights
-        return T * T * 3 * Ke + nc * nc * (Ke * L + 9 * Ke * 4 + 3 * 4) + T * T * 4
+        n = T * T * 3 * Ke + nc * nc * (Ke * L + 9 * Ke * 4 + 3 * 4) + T * T * 4
+        return (n + SLOT_ALIGN - 1) // SLOT_ALIGN * SLOT_ALIGN
 
     def chunk_id(self, view, ty, tx):
         return (np.asarray(view, np.int64) * self.nty + ty) * self.ntx + tx
@@ -166,6 +172,7 @@ class CodeChunkSource:
         if self.geometry.tile % self.geometry.code_tile:
             raise StoreError(f"{store.path}: codec tile {store.code_tile} does not divide the chunk tile {store.tile}")
         self.stats = SourceStats(calls=1)
+        self._widths: np.ndarray | None = None
         self._mem: dict[str, np.ndarray] | None = None
         self._direct = self._direct_readers(store) if direct and not preload else None
         self._staging: dict[str, np.ndarray] | None = None
@@ -178,6 +185,18 @@ class CodeChunkSource:
             self._mem = mem
             self.stats.calls += len(_SOURCE_ARRAYS) * V
             self.stats.seconds += time.perf_counter() - t0
+
+    def row_widths(self) -> np.ndarray:
+        """Each chunk's row widths (n_chunks, 3) i4: per colour row, the largest rank among its
+        codec tiles (how wide a cache slot keeps that row, ``srf.render.cache``). Read once, from
+        the store's rank array (V, H / t, W / t, 3)."""
+        if self._widths is None:
+            g = self.geometry
+            r = self._mem["rank"] if self._mem is not None else np.asarray(self._arr["rank"][...])
+            nc = g.nc
+            w = r.reshape(g.n_views, g.nty, nc, g.ntx, nc, 3).max(axis=(2, 4))
+            self._widths = np.ascontiguousarray(np.minimum(w.reshape(-1, 3), g.k_eff), np.int32)
+        return self._widths
 
     @property
     def direct(self) -> bool:
