@@ -34,7 +34,8 @@ Figures:
   decode and execute stages must move at least (a model: the chunks read, the slots written,
   every needed slot and fragment record touched once) over their time, in GB/s and as a
   fraction of ``memory_gbs`` (how far from the memory roofline each sits), with the execute
-  stage's arithmetic (multiply-adds of its taps at the needed chunks' mean rank);
+  stage's arithmetic (multiply-adds of its taps and light sums at the resident chunks' mean
+  row widths, light sums counted before their reuse: an upper bound);
 - ``pixel_scaling`` (``pixel_sizes``): the orbit's medians at other output sizes (256 to 1024).
 
 Speed is measured, never asserted (tests run :func:`run_bench` on a small store only to check
@@ -294,7 +295,7 @@ def _run_bench(store_path, frames, size, cache_mb, views, cold, progress, shade_
     rw = Renderer(store, RenderOptions(cache_mb=float("inf"), views=views, naive_stats=False, shade_at=shade_at))
     figures(orbit(rw, "unbounded orbit"), "_unbounded")
     out["warm_cache_mb"] = rw.cache.nbytes / 2**20
-    out["mean_rank_rows"] = _mean_rank_rows(rw.cache)
+    out["mean_rank_rows"], out["mean_rank_max"] = _mean_ranks(rw.cache)
     out["peak_rss_mb"] = _rss_mb()
     del rw
     out["memory_gbs"] = memory_bandwidth_gbs()
@@ -318,12 +319,14 @@ def memory_bandwidth_gbs(n: int = 1 << 24, repeats: int = 5) -> float:
     return 24.0 * n / best / 1e9
 
 
-def _mean_rank_rows(cache) -> float:
-    """Mean over the resident chunks of K0 + K1 + K2, their row widths: the coefficients an
-    execution tap multiplies at most."""
-    w = cache.widths[cache.resident_chunks()].sum(axis=1)
-    w = w[w > 0]
-    return float(w.mean()) if len(w) else 0.0
+def _mean_ranks(cache) -> tuple[float, float]:
+    """Means over the resident chunks of K0 + K1 + K2 and of max(K0, K1, K2), their row widths:
+    the coefficients an execution tap multiplies, and a light sum's basis row, at most."""
+    w = cache.widths[cache.resident_chunks()]
+    w = w[w.sum(axis=1) > 0]
+    if not len(w):
+        return 0.0, 0.0
+    return float(w.sum(axis=1).mean()), float(w.max(axis=1).mean())
 
 
 # bytes of one fragment's records the execution reads and writes: position, slot, op, chunk,
@@ -347,7 +350,10 @@ def _traffic(out: dict, key: str, geom) -> dict:
     for name, (nbytes, ms) in stages.items():
         gbs = nbytes / (ms * 1e6) if ms > 0 else 0.0
         res[name] = {"mb": nbytes / 2**20, "ms": ms, "gbs": gbs, "of_memory_bandwidth": gbs / bw}
-    madds = 3.0 * last.get("taps", 0) * out["mean_rank_rows"]
+    # taps: a row of every colour (mean widths sum) per channel; light sums: a basis row of
+    # the widest colour row per light entry and channel, counted before their reuse
+    kc = out["mean_rank_max"]
+    madds = 3.0 * last.get("taps", 0) * out["mean_rank_rows"] + 3.0 * last.get("light_terms", 0) * kc
     res["execute"]["gmadds_per_s"] = madds / (exec_ms * 1e6)
     res["execute"]["madds_per_byte"] = madds / max(stages["execute"][0], 1)
     return res
@@ -405,7 +411,7 @@ def format_report(r: dict) -> str:
     if "memory_gbs" in r:
         lines.append(f"memory bandwidth (STREAM triad, {r['machine']['numba_threads']} threads): "
                      f"{r['memory_gbs']:.1f} GB/s; modelled traffic of the median frame "
-                     f"(mean rank of a tap's rows {r['mean_rank_rows']:.1f}):")
+                     f"(coefficients per tap {r['mean_rank_rows']:.1f}, per light-sum row {r['mean_rank_max']:.1f}):")
         for key, what in (("", f"at {r['cache_budget_mb']:.0f} MB"), ("_unbounded", "unbounded")):
             t = r["traffic" + key]
             lines.append(f"  {what}: " + ", ".join(

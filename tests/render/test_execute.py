@@ -646,3 +646,21 @@ def test_execute_renormalizes_ops_outside_the_image(store, source):
         ok = mine & ~np.isin(np.arange(len(ops)), lost)
         w_ok = ops.rgb[ok].astype(np.float64).sum(axis=0)
         np.testing.assert_allclose(fixed[sf], plain[sf] * w_all / w_ok, rtol=1e-4)
+
+
+def test_row_widths_are_each_chunks_largest_ranks(store):
+    """A chunk's row widths: per colour row the largest rank among its codec tiles, the same
+    read directly from the shards, through zarr and from preloaded codes."""
+    srcs = [rsource.CodeChunkSource(store), rsource.CodeChunkSource(store, direct=False),
+            rsource.CodeChunkSource(store, preload=True)]
+    assert srcs[0].direct
+    w = srcs[0].row_widths()
+    for s in srcs[1:]:
+        np.testing.assert_array_equal(s.row_widths(), w)
+    g = srcs[0].geometry
+    nc = g.nc
+    for v in (0, store.n_views - 1):
+        r = store.code(v).rank  # (H / t, W / t, 3)
+        want = r.reshape(g.nty, nc, g.ntx, nc, 3).max(axis=(1, 3)).reshape(-1, 3)
+        np.testing.assert_array_equal(w[v * g.nty * g.ntx:(v + 1) * g.nty * g.ntx], want)
+    assert w.max() == g.k_eff and (w.min(axis=1) < w.max(axis=1)).any()

@@ -57,7 +57,8 @@ class ExecStats:
     """What one :func:`execute` did.
 
     ops: operations given; merged_ops: operations executed after merging (= ops unmerged);
-    fragments: (operation, chunk) look-ups; taps: bilinear corners used; empty_ops: executed
+    fragments: (operation, chunk) look-ups; taps: bilinear corners used; light_terms: light
+    entries summed over the fragments (each a light sum's row, before reuse); empty_ops: executed
     operations with coverage <= min_coverage (contributed nothing); chunks_needed: distinct
     chunks touched; chunk_reads / bytes_read: chunks read from the source and their *stored*
     (uncompressed) size (``ChunkGeometry.chunk_bytes`` each); cache_hits: look-ups served by a
@@ -75,6 +76,7 @@ class ExecStats:
     merged_ops: int = 0
     fragments: int = 0
     taps: int = 0
+    light_terms: int = 0
     empty_ops: int = 0
     chunks_needed: int = 0
     chunk_reads: int = 0
@@ -256,6 +258,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     F = len(frag_chunk)
     st.fragments = F
     st.taps = int(_POPCOUNT4[frag_mask].sum())
+    # light entries over all fragments: the light sums' work before reuse
+    st.light_terms = int(np.diff(ent_start)[op_ent[frag_op]].sum()) if F else 0
     if order == "sorted":
         pos_frag, bins = kern.counting_sort(frag_chunk, geom.n_chunks)
         nz = np.flatnonzero(np.diff(bins))

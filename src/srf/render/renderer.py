@@ -422,7 +422,7 @@ class Renderer:
 
     @staticmethod
     def _exec_stats(es, stats) -> None:
-        for name in ("ops", "merged_ops", "fragments", "taps", "chunks_needed", "chunk_reads", "bytes_read",
+        for name in ("ops", "merged_ops", "fragments", "taps", "light_terms", "chunks_needed", "chunk_reads", "bytes_read",
                      "cache_hits", "naive_chunk_reads", "naive_bytes_read", "slot_bytes", "needed_bytes",
                      "loaded_bytes"):
             stats[name if name != "ops" else "shading_ops"] = int(getattr(es, name))

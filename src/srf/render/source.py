@@ -192,11 +192,29 @@ class CodeChunkSource:
         the store's rank array (V, H / t, W / t, 3)."""
         if self._widths is None:
             g = self.geometry
-            r = self._mem["rank"] if self._mem is not None else np.asarray(self._arr["rank"][...])
+            if self._mem is not None:
+                r = self._mem["rank"]
+            elif self._direct is not None:
+                r = self._ranks_direct()
+            else:
+                r = np.asarray(self._arr["rank"][...])
             nc = g.nc
             w = r.reshape(g.n_views, g.nty, nc, g.ntx, nc, 3).max(axis=(2, 4))
             self._widths = np.ascontiguousarray(np.minimum(w.reshape(-1, 3), g.k_eff), np.int32)
         return self._widths
+
+    def _ranks_direct(self) -> np.ndarray:
+        """The whole rank array, every chunk file read once and its frames decompressed
+        together (``shardio.blocks``): about 0.5 s at the doll preset, where zarr's array API
+        takes 28 s (432 shards of 256 inner chunks)."""
+        rd = self._direct["rank"]
+        out = np.full(rd.shape, rd.fill[()], rd.dtype)
+        _, _, per = shardio.outer_grid(rd)
+        for outer, arrays, _ in shardio.blocks(rd):
+            for i, a in arrays:
+                at = tuple((o * p + q) * c for o, p, q, c in zip(outer, per, np.unravel_index(i, per), rd.chunk))
+                out[tuple(slice(s, s + n) for s, n in zip(at, a.shape))] = a
+        return out
 
     @property
     def direct(self) -> bool:
