@@ -531,19 +531,23 @@ def _slot_bases(o, K0, K1, K2, T, nc, L):
 
 
 @numba.njit(cache=True)
+def _slot_of(o, widths, ch, T, nc, L):
+    """Chunk ch's row widths, Kc, Ks and its slot's part offsets (:func:`_slot_bases`)."""
+    K0 = widths[ch, 0]
+    K1 = widths[ch, 1]
+    K2 = widths[ch, 2]
+    wR, wM, wF, bB, bQ = _slot_bases(o, K0, K1, K2, T, nc, L)
+    return K0, K1, K2, max(K0, K1, K2), K0 + K1 + K2, wR, wM, wF, bB, bQ
+
+
+@numba.njit(cache=True)
 def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai, q):
     """Decode chunk b (id chunks[b]) into the arena at byte offset offs[b]; q (Ke,) f4 is scratch."""
     T = coef.shape[1]
     nc = basis.shape[1]
     L = basis.shape[4]
     t = T // nc
-    ch = chunks[b]
-    K0 = widths[ch, 0]
-    K1 = widths[ch, 1]
-    K2 = widths[ch, 2]
-    Kc = max(K0, K1, K2)
-    Ks = K0 + K1 + K2
-    wR, wM, wF, bB, bQ = _slot_bases(offs[b], K0, K1, K2, T, nc, L)
+    K0, K1, K2, Kc, Ks, wR, wM, wF, bB, bQ = _slot_of(offs[b], widths, chunks[b], T, nc, L)
     cb = coef[b]
     for cy in range(nc):
         for cx in range(nc):
@@ -609,11 +613,7 @@ def slot_arrays_ref(A8, Af, Ai, o, w, T, nc, L):
     K0, K1, K2 = (int(x) for x in w)
     Kc, Ks = max(K0, K1, K2), K0 + K1 + K2
     n2 = nc * nc
-    wR = o // 4
-    wM = wR + 3 * n2
-    wF = wM + T * T
-    bB = 4 * (wF + 9 * n2 * Kc)
-    bQ = bB + n2 * L * Kc
+    wR, wM, wF, bB, bQ = _slot_bases.py_func(int(o), K0, K1, K2, T, nc, L)  # the layout, as Python
     R = Ai[wR:wM].reshape(nc, nc, 3)
     M = Af[wM:wF].reshape(T, T)
     F = Af[wF:wF + 9 * n2 * Kc].reshape(nc, nc, 3, 3, Kc)
@@ -648,11 +648,7 @@ def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, chunks, offs,
         K0, K1, K2 = (int(x) for x in w)
         Kc, Ks = max(K0, K1, K2), K0 + K1 + K2
         n2 = nc * nc
-        wR = int(offs[b]) // 4
-        wM = wR + 3 * n2
-        wF = wM + T * T
-        bB = 4 * (wF + 9 * n2 * Kc)
-        bQ = bB + n2 * L * Kc
+        wR, wM, wF, bB, bQ = _slot_bases.py_func(int(offs[b]), K0, K1, K2, T, nc, L)
         Ai[wR:wM] = rank[b].astype(np.int32).ravel()
         Af[wM:wF] = mask[b].ravel()
         Fb = np.zeros((nc, nc, 3, 3, Kc), np.float32)
@@ -687,12 +683,7 @@ def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
         m = frag_op[f]
         msk = frag_mask[f]
         ch = frag_chunk[f]
-        K0 = widths[ch, 0]
-        K1 = widths[ch, 1]
-        K2 = widths[ch, 2]
-        Kc = max(K0, K1, K2)
-        Ks = K0 + K1 + K2
-        wR, wM, wF, bB, bQ = _slot_bases(o, K0, K1, K2, T, nc, L)
+        K0, K1, K2, Kc, Ks, wR, wM, wF, bB, bQ = _slot_of(o, widths, ch, T, nc, L)
         oy = ((ch // ntx) % nty) * T
         ox = (ch % ntx) * T
         i0, j0, fy, fx = _corner_base(op_x[m], op_y[m])
