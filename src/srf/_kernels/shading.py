@@ -38,10 +38,6 @@ of one op that fall into one chunk. A fragment f returns ``num[f, c] = sum_q b_q
 w[e, c] R_{l_e}(corner q, c)`` and ``den[f] = sum_q b_q m_q``; the op's value is
 ``sum num / sum den`` over its fragments (the images are premultiplied by coverage m, so this is
 the mask-renormalized bilinear sample of the un-premultiplied image).
-
-Decoding and execution run their one-thread kernels (``nogil``) over blocks on Python threads
-(:func:`decode_chunks`, :func:`exec_fragments`; ``srf._kernels.threads``), not as ``prange``
-kernels: no parallel variant to compile.
 """
 
 from __future__ import annotations
@@ -53,7 +49,6 @@ import numpy as np
 from numba import prange
 
 from srf._kernels.codec import _row_coefs, unpack_slots
-from srf._kernels.threads import n_threads, run_blocks
 
 # --------------------------------------------------------------------------------------------
 # bilinear corners and fragments
@@ -578,9 +573,9 @@ def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, 
                         at += Kr
 
 
+@numba.njit(cache=True, parallel=True)
 def decode_chunks(coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai):
-    """Decode n chunks into their arena slots (layout in the module docstring), in parallel:
-    :func:`decode_chunks_serial` over blocks of chunks on Python threads (``srf._kernels.threads``).
+    """Decode n chunks into their arena slots (layout in the module docstring), in parallel.
 
     coef (n, T, T, 3, Kc) i1, basis (n, nc, nc, Kc, L) i1, scale (n, nc, nc, 3, Kc) f4, color
     (n, nc, nc, 3, 3) f4, rank / wide (n, nc, nc, 3) u1, mask (n, T, T) f4, with Kc = Ke slots
@@ -588,16 +583,13 @@ def decode_chunks(coef, basis, scale, color, rank, wide, mask, chunks, offs, wid
     their ids, offs (n,) i8 their slots' byte offsets; widths (n_chunks, 3) i4 the row widths;
     A8, Af, Ai: the arena as int8, float32 and int32.
     """
-    n = coef.shape[0]
-    arrays = (coef, basis, scale, color, rank, wide, mask, chunks, offs)
-
-    def block(b0, b1):
-        decode_chunks_serial(*(a[b0:b1] for a in arrays), widths, A8, Af, Ai)
-
-    run_blocks(block, n, min(n, 4 * n_threads()))
+    Ke = coef.shape[4]
+    for b in prange(coef.shape[0]):
+        q = np.zeros(max(Ke, 1), np.float32)
+        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai, q)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def decode_chunks_serial(coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai):
     """:func:`decode_chunks` on one thread (the same per-chunk code), for a batch too small to
     pay a parallel launch."""
@@ -767,10 +759,11 @@ def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
         den[f] = d
 
 
+@numba.njit(cache=True, parallel=True)
 def exec_fragments(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y,
                    op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den):
     """Execute the fragments at sorted positions p0 <= p < p1 (their chunks resident), in
-    n_blocks parallel blocks (:func:`exec_fragments_serial` on Python threads, ``srf._kernels.threads``).
+    n_blocks parallel blocks.
 
     pos_frag (F,) fragment at each position, pos_off (F,) i8 the byte offset of its chunk's
     slot; frag_op, frag_chunk (F,), frag_mask (F,) u1; op_x, op_y (G,) f4; op_ent (G,) i8 the
@@ -779,16 +772,17 @@ def exec_fragments(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, fra
     Writes num[f] (F, 3) f8 and den[f] (F,) f8 of every executed fragment f. Corners of one
     fragment in one codec tile share the light sum.
     """
-    rest = (pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent, ent_start, ent_light,
-            ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den)
+    Ke = max(1, np.max(widths)) if widths.size else 1
+    total = p1 - p0
+    for blk in prange(n_blocks):
+        P = np.empty((3, Ke), np.float32)
+        G = np.empty((3, 3, Ke), np.float32)
+        _exec_range(p0 + total * blk // n_blocks, p0 + total * (blk + 1) // n_blocks, pos_frag, pos_off,
+                    frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent, ent_start, ent_light, ent_w,
+                    widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den, P, G)
 
-    def block(a0, a1):
-        exec_fragments_serial(p0 + a0, p0 + a1, 1, *rest)
 
-    run_blocks(block, p1 - p0, n_blocks)
-
-
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def exec_fragments_serial(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y,
                           op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den):
     """:func:`exec_fragments` on one thread (the same per-fragment code; n_blocks is ignored)."""

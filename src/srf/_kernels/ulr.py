@@ -49,8 +49,6 @@ import numba
 import numpy as np
 from numba import prange
 
-from srf._kernels.threads import n_threads, run_blocks
-
 # Penalties (rad) are floored at this value in the 1 / pen factor; a threshold at or below it
 # means every selected penalty is ~0 (coincident cameras): uniform weights.
 PEN_EPS = 1e-12
@@ -1132,19 +1130,31 @@ def asin_upper_ref(x):
     return x + x * x2 * (1.0 / 6.0 + 0.075 * x2 / (1.0 - x2))
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _camera_select_fast_blocks(b0, b1, p, v, C, P, width, height, margin, vis, k, eye, res_w, n_face,
-                               cell_cams, cell_lb, o, r_min, cam, w, xy, fb, path):
-    """Blocks b0 <= b < b1 (of _BLOCK queries) of :func:`camera_select_fast`, into its outputs."""
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def camera_select_fast(p, v, C, P, width, height, margin, vis, k, eye, res_w, n_face, cell_cams,
+                       cell_lb, o, r_min):
+    """:func:`camera_select` with candidates from the direction index (same arguments, then
+    n_face cells per cube face side, cell_cams (6 n^2, n_prefix) i4 and cell_lb (6 n^2,
+    n_prefix) f4 of :func:`camera_table`, o (3,) f8 the center it was built for, r_min its
+    smallest camera distance). Same results bit for bit; also path (N,) u1: PATH_FAST,
+    PATH_EXHAUSTED (the cell's list ran out before its bound decided: brute force) or PATH_FAR
+    (outside the index's domain: brute force).
+    """
     N = p.shape[0]
     V = C.shape[1]
     B = vis.shape[1]
     kk = k + 1
     full = cell_cams.shape[1] >= V  # complete lists: running out is a complete search
     C32 = C.astype(np.float32)
+    cam = np.full((N, k), -1, np.int32)
+    w = np.zeros((N, k), np.float32)
+    xy = np.zeros((N, k, 2), np.float32)
+    fb = np.zeros(N, np.bool_)
+    path = np.zeros(N, np.uint8)
     use_res = res_w > 0.0
     rw = np.float32(res_w)
-    for b in range(b0, b1):
+    nblk = (N + _BLOCK - 1) // _BLOCK
+    for b in prange(nblk):
         key = np.full(8 * B, np.inf, np.float32)
         mask = np.zeros(8 * B, np.uint8)
         cm = np.empty(B, np.float32)
@@ -1202,33 +1212,6 @@ def _camera_select_fast_blocks(b0, b1, p, v, C, P, width, height, margin, vis, k
                                       margin, mask, key, cm, kbuf, sk, sc, sx, sy)
                 fb[n] = fbn
             _finish_query(C, p[n], v[n], eye[n], res_w, m, sc, sx, sy, pen, wb, k, n, cam, w, xy)
-
-
-def camera_select_fast(p, v, C, P, width, height, margin, vis, k, eye, res_w, n_face, cell_cams,
-                       cell_lb, o, r_min):
-    """:func:`camera_select` with candidates from the direction index (same arguments, then
-    n_face cells per cube face side, cell_cams (6 n^2, n_prefix) i4 and cell_lb (6 n^2,
-    n_prefix) f4 of :func:`camera_table`, o (3,) f8 the center it was built for, r_min its
-    smallest camera distance). Same results bit for bit; also path (N,) u1: PATH_FAST,
-    PATH_EXHAUSTED (the cell's list ran out before its bound decided: brute force) or PATH_FAR
-    (outside the index's domain: brute force).
-    """
-    N = p.shape[0]
-    cam = np.full((N, k), -1, np.int32)
-    w = np.zeros((N, k), np.float32)
-    xy = np.zeros((N, k, 2), np.float32)
-    fb = np.zeros(N, np.bool_)
-    path = np.zeros(N, np.uint8)
-    nblk = (N + _BLOCK - 1) // _BLOCK
-    args = (p, v, C, P, float(width), float(height), float(margin), vis, int(k), eye, float(res_w), int(n_face),
-            cell_cams, cell_lb, o, float(r_min), cam, w, xy, fb, path)
-
-    def blocks(b0, b1):
-        _camera_select_fast_blocks(b0, b1, *args)
-
-    # blocks of queries on Python threads (the kernel releases the GIL): no parallel variant
-    # to compile (srf._kernels.threads)
-    run_blocks(blocks, nblk, 4 * n_threads())
     return cam, w, xy, fb, path
 
 
