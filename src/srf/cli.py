@@ -646,12 +646,23 @@ def animate(
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://host:8786): render frames on that cluster."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Start a local Dask cluster of N worker processes."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace frames of another scene in the output folder."),
+    truth: bool = typer.Option(False, "--truth", help="Also render the light stage's truth of every frame (the deformed mesh, same camera, lights and environment) and score srf against it: OUT/truth/ gets truth.json (per-frame PSNR, FLIP), truth_plot.png and side_by_side.mp4 (truth | srf | FLIP error). Stores of stage scenes only."),
+    truth_every: int = typer.Option(1, "--truth-every", help="With --truth: score every n-th frame (and the last)."),
+    truth_spp: Optional[int] = typer.Option(None, "--truth-spp", help="With --truth: the stage's samples per pixel side (default: the store's acquisition spp)."),
+    truth_env_lights: int = typer.Option(512, "--truth-env-lights", help="With --truth: directional lights the environment is sampled into for the truth."),
 ):
     """Render an animation: every frame of a scene file, then the video (resumes where it stopped)."""
     from srf.animate import animate as run
     from srf.cluster import check_cluster_args
+    from srf.eval.animation import TruthSettings
 
     check_cluster_args(scheduler, workers)
+    tset = TruthSettings(spp=truth_spp, env_lights=truth_env_lights, every=truth_every)
+    tset.check()  # bad truth options, or a store without a truth, are errors before any frame
+    if truth:
+        from srf.eval.animation import check_truth
+
+        check_truth(scene)
     _output(output, folder=True)
     with _LazyProgress() as prog:
         res = run(scene, output, scheduler=scheduler, workers=workers, overwrite=overwrite,
@@ -666,6 +677,15 @@ def animate(
         if p is not None:
             out.print(f"{what}: {p}", highlight=False)
     out.print(f"frames: {res.out_dir / 'frames'}", highlight=False)
+    if truth:
+        from srf.eval.animation import animation_truth, format_summary
+
+        with _LazyProgress() as prog:
+            rep = animation_truth(scene, output, res.exposure_ev, tset,
+                                  progress=lambda d, t: prog.update("truth", d, t))
+        out.print(format_summary(rep), highlight=False)
+        out.print(f"truth: {Path(output) / 'truth'} (truth.json, truth_plot.png, side_by_side.mp4, worst.png)",
+                  highlight=False)
 
 
 @app.command()

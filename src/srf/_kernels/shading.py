@@ -743,12 +743,11 @@ def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
                 at = bQ + (li2 * T + lj2) * Ks
                 for cc in range(3):
                     r = r0 if cc == 0 else (r1 if cc == 1 else r2)
-                    for k in range(r):
-                        z0 += np.float32(A8[at + k]) * G[cc, 0, k]
-                    for k in range(r):
-                        z1 += np.float32(A8[at + k]) * G[cc, 1, k]
-                    for k in range(r):
-                        z2 += np.float32(A8[at + k]) * G[cc, 2, k]
+                    for k in range(r):  # one pass over the row: each coefficient read once
+                        qv = np.float32(A8[at + k])
+                        z0 += qv * G[cc, 0, k]
+                        z1 += qv * G[cc, 1, k]
+                        z2 += qv * G[cc, 2, k]
                     at += K0 if cc == 0 else (K1 if cc == 1 else K2)
                 n0 += b * z0
                 n1 += b * z1
