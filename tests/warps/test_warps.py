@@ -536,17 +536,16 @@ def test_doll_arm_lift(doll, arm):
     # up and outward
     assert (y[hand, 2] - V[hand, 2]).min() > 0.25
     assert (sign * (y[hand, 1] - V[hand, 1])).min() > 0.15
-    # the rest of the doll does not move at all (the dress under the arm included) ...
-    belt = doll.part_vertex_mask("braid_gold")
-    rest = ~part & ~belt
-    np.testing.assert_array_equal(y[rest], V[rest])
-    # ... except the stretch of the belt that runs through the hanging arm (inside its capsule)
+    # the rest of the doll does not move at all: the dress under the arm and the belt beside it
+    np.testing.assert_array_equal(y[~part], V[~part])
+    # the belt does not run through the hanging arm: the arm's surface clears the belt's cord
+    belt = V[doll.part_vertex_mask("braid_gold") & (np.abs(V[:, 2] - doll_rig.LIFT[2]) < 0.1)]
+    from scipy.spatial import cKDTree
+
+    gap = cKDTree(belt).query(V[part])[0].min()
+    assert gap > doll_rig.TORSO_BAND + 0.005, gap
     bone = doll_rig.arm_bones(arm)[0]
-    a, b = np.array(bone["head"]), np.array(bone["tail"])
-    s = np.clip((V - a) @ (b - a) / np.sum((b - a) ** 2), 0, 1)
-    dist = np.linalg.norm(V - (a + s[:, None] * (b - a)), axis=1)
-    moved = np.linalg.norm(y - V, axis=1) > 0
-    assert moved[belt].any() and dist[belt & moved].max() < bone["radius"] + bone["falloff"]
+    a = np.array(bone["head"])
     # the arm moves rigidly beyond 0.15 of its shoulder: rotation about +-X at the pivot
     far = part & (np.linalg.norm(V - a, axis=1) > 0.15)
     assert far.sum() > 0.5 * part.sum()  # the hand half of the arm

@@ -564,7 +564,7 @@ def _build_doll() -> Scene:
     # (the measurements and the skinning rig that lifts the arms: srf.capture.doll)
     arm_l = _capsule(*doll.arm("left"), *doll.ARM_RADII)
     arm_r = _capsule(*doll.arm("right"), *doll.ARM_RADII)
-    gold = _cord(radius=0.162, z0=0.0, strand_radius=0.027, twists=6)
+    gold = _cord(radius=doll.BELT_RADIUS, z0=doll.BELT_Z, strand_radius=doll.BELT_STRAND, twists=6)
     # a gold circlet around the head (more specular pixels at 128 x 128)
     gold += _cord(radius=0.168, z0=0.6, strand_radius=0.02, twists=8)
     brushed = _cord(radius=0.342, z0=-0.578, strand_radius=0.025, twists=14, samples_per_twist=24)

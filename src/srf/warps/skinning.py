@@ -35,8 +35,8 @@ class Skin(Warp):
     Builtin rig ``rig=doll``: ``arm`` = left (+Y), right or both, ``angle`` in [0, 150] degrees
     raises the arm(s) outward and up, rotating about +X (left; -X right) at a pivot at the top
     outer edge of the shoulder, (0, +-0.185, 0.28). The doll's weights also vanish inside its
-    torso (a band 0.015 wide outside the dress surface), so the dress next to the hanging arm
-    never moves and the arm moves rigidly beyond 0.15 of its shoulder. det J > 0 on the whole doll
+    torso and its belt (a band 0.015 wide outside their surfaces), so the dress next to the
+    hanging arm and the belt never move and the arm moves rigidly beyond 0.15 of its shoulder. det J > 0 on the whole doll
     surface up to about 120 degrees; beyond, LBS's collapse at half weights folds a little of
     the shoulder (reported by :func:`check_degenerate`).
     """
