@@ -161,6 +161,24 @@ def test_other_scene_in_the_output_folder_is_refused(serial, tmp_path):
         animate(other, out)
 
 
+def test_frames_of_an_earlier_build_of_the_store_are_not_reused(store_copy, tmp_path):
+    """A store acquired or built again (here: its creation stamp changed) makes the frames
+    rendered from it stale: a rerun refuses them, and --overwrite renders them all again."""
+    import zarr
+
+    from srf.animate import _RENDERERS
+
+    scene = write(tmp_path, scene_text(store_copy, frames=(0, 2), formats='["png"]', size="[32, 32]"))
+    out = tmp_path / "out"
+    assert animate(scene, out).rendered == 2
+    assert animate(scene, out).skipped == 2
+    zarr.open_group(str(store_copy), mode="r+").attrs["created"] = "2027-01-01T00:00:00+00:00"
+    _RENDERERS.clear()  # a new process would open the store afresh
+    with pytest.raises(InputError, match="another build of the store"):
+        animate(scene, out)
+    assert animate(scene, out, overwrite=True).rendered == 2
+
+
 @pytest.mark.slow
 def test_sigkill_then_rerun_gives_the_same_frames(serial, tmp_path):
     scene, out_ref, _ = serial

@@ -581,9 +581,17 @@ class AnimateResult:
     frame_ms: list[float]
 
 
+def store_identity(store) -> str:
+    """A digest of a store's creation time and stage records: it changes when the store is
+    acquired or built again, so frames rendered from an earlier build are not taken as done."""
+    doc = {"created": store.attrs.get("created"), "stages": store.attrs.get("stages")}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def _prepare_out(anim: Animation, out_dir: Path, overwrite: bool) -> None:
-    """Create ``out_dir`` (or check it), and its manifest: the scene's digest. Frames of another
-    scene there are an error (or removed with ``overwrite``)."""
+    """Create ``out_dir`` (or check it), and its manifest: the scene's digest and the store's
+    identity. Frames of another scene, or of another build of the store, there are an error (or
+    removed with ``overwrite``)."""
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         probe = out_dir / ".srf-write-test"
@@ -597,16 +605,20 @@ def _prepare_out(anim: Animation, out_dir: Path, overwrite: bool) -> None:
             old = json.loads(man.read_text())
         except (OSError, ValueError):
             old = {}
-        if old.get("digest") != anim.digest:
+        same_scene = old.get("digest") == anim.digest
+        if not same_scene or old.get("store_id") != store_identity(_renderer(anim).store):
             if not overwrite:
-                raise InputError(f"{out_dir} holds frames of another scene (or other settings); "
+                what = ("another scene (or other settings)" if not same_scene
+                        else "another build of the store (acquired or built again since)")
+                raise InputError(f"{out_dir} holds frames of {what}; "
                                  "use --overwrite to replace them, or another folder")
             shutil.rmtree(out_dir / "frames", ignore_errors=True)
             man.unlink()
 
 
 def _write_manifest(anim: Animation, out_dir: Path, exposure_ev: float) -> None:
-    doc = {"digest": anim.digest, "scene_file": str(anim.path), "store": anim.store_path,
+    doc = {"digest": anim.digest, "store_id": store_identity(_renderer(anim).store),
+           "scene_file": str(anim.path), "store": anim.store_path,
            "frames": [anim.frames.start, anim.frames.stop], "fps": anim.scene.output.fps,
            "exposure_ev": exposure_ev, "scene": anim.scene.model_dump(mode="json")}
     from srf.files import write_text

@@ -123,8 +123,12 @@ def truth_frame(scene, anim, t: float, spp: int, store_settings: dict, env_light
     return rgb.astype(np.float32), mask.astype(np.float32), material, time.perf_counter() - t0
 
 
-def _digest(anim, settings: TruthSettings, spp: int) -> str:
-    doc = {"scene": anim.digest, "spp": spp, "env_lights": settings.env_lights, "seed": settings.seed}
+def _digest(anim, store, settings: TruthSettings, spp: int) -> str:
+    from srf.animate import store_identity
+
+    # the store's identity too: acquired again (another model of the scene), its truth differs
+    doc = {"scene": anim.digest, "store": store_identity(store), "spp": spp,
+           "env_lights": settings.env_lights, "seed": settings.seed}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -278,7 +282,7 @@ def animation_truth(scene_path, out_dir, exposure_ev: float, settings: TruthSett
     scene_name, scene = scene_of(store)  # a real capture has no truth: StoreError, one line
     spp = int(settings.spp if settings.spp is not None else AcquireSettings.from_attrs(store.settings).spp)
     tdir = Path(out_dir) / TRUTH_DIR
-    _prepare(tdir, _digest(anim, settings, spp))
+    _prepare(tdir, _digest(anim, store, settings, spp))
     todo = scored_frames(anim.frames, settings.every)
     records, panels = [], []
     if progress:
