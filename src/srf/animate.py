@@ -15,6 +15,7 @@ monotone cubic for more, constant outside); a plain value is a constant.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -527,8 +528,9 @@ def ldr_frame(anim: Animation, rgb, alpha, exposure_ev: float) -> np.ndarray:
     return ldr * alpha[..., None] + bg * (1.0 - alpha[..., None])
 
 
-def write_frame(anim: Animation, out_dir: Path, frame: int, exposure_ev: float) -> float:
-    """Render and write one frame (each file atomically); returns the render milliseconds."""
+def write_frame(anim: Animation, out_dir: Path, frame: int, exposure_ev: float) -> tuple[float, int]:
+    """Render and write one frame (each file atomically); returns the render milliseconds and
+    the number of point lights inside the object (``lights_inside``: srf casts no shadows)."""
     from srf.files import write_exr, write_png
 
     f, _ = render_frame(anim, frame)
@@ -538,7 +540,7 @@ def write_frame(anim: Animation, out_dir: Path, frame: int, exposure_ev: float) 
         write_exr(paths["exr"], f.rgb, f.alpha, f.depth)
     if "png" in paths:
         write_png(paths["png"], ldr_frame(anim, f.rgb, f.alpha, exposure_ev))
-    return float(f.stats.get("ms_total", 0.0))
+    return float(f.stats.get("ms_total", 0.0)), int(f.stats.get("lights_inside", 0))
 
 
 def _needed(anim: Animation) -> list[str]:
@@ -552,12 +554,12 @@ def frame_done(anim: Animation, out_dir: Path, frame: int) -> bool:
     return all(p.exists() for p in frame_paths(out_dir, frame, _needed(anim)).values())
 
 
-def _batch(scene_path: str, out_dir: str, frames: list[int], exposure_ev: float) -> list[tuple[int, float]]:
+def _batch(scene_path: str, out_dir: str, frames: list[int], exposure_ev: float) -> list[tuple[int, float, int]]:
     """A worker's task: load the scene (cached per process) and write ``frames``."""
     anim = _SCENES.get(scene_path)
     if anim is None:
         anim = _SCENES[scene_path] = load_scene(scene_path)
-    return [(i, write_frame(anim, Path(out_dir), i, exposure_ev)) for i in frames]
+    return [(i, *write_frame(anim, Path(out_dir), i, exposure_ev)) for i in frames]
 
 
 _SCENES: dict[str, Animation] = {}
@@ -579,6 +581,8 @@ class AnimateResult:
     contact_sheet: Path | None
     seconds: float
     frame_ms: list[float]
+    #: frames (rendered in this run) with a point light inside the object
+    lights_inside: list[int] = dataclasses.field(default_factory=list)
 
 
 def store_identity(store) -> str:
@@ -687,9 +691,13 @@ def animate(scene_path, out_dir, scheduler: str | None = None, workers: int | No
         if progress:
             progress(done, total)
         frame_ms: list[float] = []
+        inside: list[int] = []
         if client is None:
             for i in todo:
-                frame_ms.append(write_frame(anim, out_dir, i, exposure_ev))
+                ms, n_in = write_frame(anim, out_dir, i, exposure_ev)
+                frame_ms.append(ms)
+                if n_in:
+                    inside.append(i)
                 done += 1
                 if progress:
                     progress(done, total)
@@ -701,7 +709,8 @@ def animate(scene_path, out_dir, scheduler: str | None = None, workers: int | No
                                   c, exposure_ev, pure=False) for c in chunks]
             for fut in as_completed(futs):
                 res = fut.result()
-                frame_ms += [ms for _, ms in res]
+                frame_ms += [ms for _, ms, _ in res]
+                inside += [i for i, _, n_in in res if n_in]
                 done += len(res)
                 if progress:
                     progress(done, total)
@@ -714,7 +723,7 @@ def animate(scene_path, out_dir, scheduler: str | None = None, workers: int | No
     sheet = write_contact_sheet(anim, out_dir) if anim.scene.output.contact_sheet else None
     return AnimateResult(out_dir=out_dir, frames=total, rendered=len(todo), skipped=total - len(todo),
                          exposure_ev=exposure_ev, video=video, contact_sheet=sheet,
-                         seconds=time.perf_counter() - t0, frame_ms=frame_ms)
+                         seconds=time.perf_counter() - t0, frame_ms=frame_ms, lights_inside=sorted(inside))
 
 
 def _read_png(path: Path) -> np.ndarray:

@@ -677,6 +677,10 @@ def animate(
         if p is not None:
             out.print(f"{what}: {p}", highlight=False)
     out.print(f"frames: {res.out_dir / 'frames'}", highlight=False)
+    if res.lights_inside:
+        err.print(f"[yellow]warning:[/] a point light is inside the object in {len(res.lights_inside)} frame(s) "
+                  f"({_ranges(res.lights_inside)}): srf casts no shadows, so it lights the object from within "
+                  "where the real object would be dark; keep light paths outside the object", highlight=False)
     if truth:
         from srf.eval.animation import animation_truth, format_summary
 
@@ -686,6 +690,18 @@ def animate(
         out.print(format_summary(rep), highlight=False)
         out.print(f"truth: {Path(output) / 'truth'} (truth.json, truth_plot.png, side_by_side.mp4, worst.png)",
                   highlight=False)
+
+
+def _ranges(xs: list[int]) -> str:
+    """Sorted integers as ranges: [3, 4, 5, 9] -> "frames 3-5, 9"."""
+    parts, start = [], None
+    for k, x in enumerate(xs):
+        if start is None:
+            start = x
+        if k + 1 == len(xs) or xs[k + 1] != x + 1:
+            parts.append(f"{start}" if start == x else f"{start}-{x}")
+            start = None
+    return "frames " + ", ".join(parts)
 
 
 @app.command()

@@ -115,3 +115,50 @@ def test_parse_light_rejects_malformed(spec, match):
     assert "light spec" in msg
 
 
+
+
+def test_lights_inside_the_object(tiny_store):
+    """A point light inside the doll (its dress, its head) is found; lights outside it, beside
+    it and directional lights are not; only the kept surfels count."""
+    from srf.render.lights import DirectionalLight, PointLight, lights_inside
+    from srf.store import SrfStore
+
+    sf = SrfStore.open(tiny_store).surfels()
+    p, u, v = sf.p0, sf.u0, sf.v0
+    lights = [PointLight([0.0, 0.0, -0.2], [1, 1, 1]),    # in the dress
+              PointLight([0.0, 0.0, 0.58], [1, 1, 1]),    # in the head
+              PointLight([0.0, 0.0, 2.5], [1, 1, 1]),     # above
+              PointLight([0.0, 0.45, -0.2], [1, 1, 1]),   # beside the dress, inside the bounding box
+              DirectionalLight([0.0, 0.0, 1.0], [1, 1, 1])]
+    assert lights_inside(lights, p, u, v) == [0, 1]
+    assert lights_inside(lights, p, u, v, np.ones(len(p), bool)) == [0, 1]
+    assert lights_inside(lights, p, u, v, np.zeros(len(p), bool)) == []
+    assert lights_inside([], p, u, v) == [] and lights_inside(lights, p[:0], u[:0], v[:0]) == []
+
+
+def test_animate_warns_of_a_light_inside_the_object(tiny_store, tmp_path):
+    from typer.testing import CliRunner
+
+    from srf.cli import app
+
+    scene = tmp_path / "s.toml"
+    scene.write_text(f'''store = "{tiny_store}"
+[output]
+size = [32, 32]
+fps = 4
+frames = [0, 5]
+formats = ["png"]
+exposure = 0.0
+
+[camera]
+azimuth = 30
+elevation = 10
+distance = 3.4
+
+[[light]]                        # straight through the doll at t = 0.5 s (frame 2)
+position = [[0.0, [-2.0, 0.0, 0.0]], [1.0, [2.0, 0.0, 0.0]]]
+rgb = [4.0, 4.0, 4.0]
+''')
+    res = CliRunner().invoke(app, ["animate", str(scene), "-o", str(tmp_path / "out")])
+    assert res.exit_code == 0, res.output
+    assert "point light is inside the object in 1 frame(s) (frames 2)" in res.output.replace("\n", " ")

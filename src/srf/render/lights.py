@@ -17,7 +17,7 @@ import numpy as np
 from srf import validate
 from srf.errors import InputError
 
-__all__ = ["PointLight", "DirectionalLight", "Light", "parse_light"]
+__all__ = ["PointLight", "DirectionalLight", "Light", "parse_light", "lights_inside"]
 
 
 #: Largest light intensity (per channel): radiance is float32, and a reflectance of up to ~10
@@ -232,3 +232,31 @@ def pack_lights(lights, env_dirs=None, env_rgb=None, mapped: bool = False) -> Pa
                         np.asarray(att, np.float64).reshape(S, 3),
                         np.asarray(ud, np.float64).reshape(-1, 3),
                         np.asarray(uc, np.float64).reshape(-1, 3))
+
+
+def lights_inside(lights, p: np.ndarray, u: np.ndarray, v: np.ndarray, keep: np.ndarray | None = None
+                  ) -> list[int]:
+    """Indices of the point ``lights`` inside the object whose surfels are at ``p`` (N, 3) with
+    tangent axes ``u``, ``v`` (N, 3) (object frame, outward normal u x v), of which only
+    ``keep`` (N,) bool count when given: a light is inside when the surfel nearest to it faces
+    away from it. srf casts no shadows, so such a light lights the object from within where the
+    true object would be dark around it. Lights outside the surfels' bounding box are outside
+    without a search."""
+    out = []
+    point = [(i, np.asarray(x.position, np.float32)) for i, x in enumerate(lights) if isinstance(x, PointLight)]
+    if not point or not len(p):
+        return out
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    point = [(i, q) for i, q in point if np.all(q >= lo) and np.all(q <= hi)]
+    if point and keep is not None:
+        p, u, v = p[keep], u[keep], v[keep]
+    for i, q in point:
+        if not len(p):
+            break
+        d = p - q
+        k = int(np.argmin(np.einsum("ij,ij->i", d, d)))
+        n = np.cross(u[k].astype(np.float64), v[k].astype(np.float64))
+        if float(np.dot(n, q - p[k])) < 0.0:
+            out.append(i)
+    return out
+

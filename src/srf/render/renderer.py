@@ -33,7 +33,7 @@ from srf.render import gbuffer, lookup, ops, splat, ulr
 from srf.render.cache import ChunkCache
 from srf.render.envmap import EnvironmentMap
 from srf.render.execute import execute
-from srf.render.lights import Light, pack_lights
+from srf.render.lights import Light, lights_inside, pack_lights
 from srf.render.options import EXTRAPOLATION_DEG, LIGHT_EXTRAPOLATION_DEG, RenderOptions
 
 #: Per-pixel look-ups with sampling "auto" interpolate bilinearly where a frame magnifies the
@@ -323,6 +323,7 @@ class Renderer:
         pa, ua, va = _kf.gather_rows(p, u, v, a)
         stats["surfels"] = len(p)
         stats["surfels_active"] = len(a)
+        stats["lights_inside"] = len(lights_inside(lights, p, u, v, kept))
         stats["ms_cull"] = 1e3 * (time.perf_counter() - t0)
 
         t0 = time.perf_counter()
