@@ -431,6 +431,7 @@ def render(
     env_rotate: float = typer.Option(0.0, "--env-rotate", help="Turn the map about +Z (degrees)."),
     env_scale: float = typer.Option(1.0, "--env-scale", help="Multiply the map's radiance."),
     env_path: str = typer.Option(RENDER.env_path, "--env-path", help=f"auto | project | sample: {option_doc('env_path')}."),
+    light_prior: str = typer.Option(RENDER.light_prior, "--light-prior", help=f"cosine | none: {option_doc('light_prior')}."),
     env_samples: int = typer.Option(RENDER.env_samples, "--env-samples", help=option_doc("env_samples").capitalize() + "."),
     size: Optional[str] = typer.Option(None, "--size", help="WxH (default: the acquisition size)."),
     exposure: Optional[float] = typer.Option(None, "--exposure", help="PNG exposure in stops (default: automatic)."),
@@ -493,7 +494,7 @@ def render(
     warp_obj = _warp_stack(warp, warp_file)
     r = Renderer(s, RenderOptions(lowpass_px=lowpass, cache_mb=cache_mb, env_path=env_path,
                                   env_samples=env_samples, sampling=sampling, shade_at=shade_at, k_cameras=k_cameras,
-                                  k_lights=k_lights, lookup=lookup, viz=viz))
+                                  k_lights=k_lights, lookup=lookup, viz=viz, light_prior=light_prior))
     deformed = None
     if warp_obj is not None:
         deformed = r.deform(warp_obj, time_, allow_degenerate=allow_degenerate,

@@ -201,6 +201,25 @@ def test_deform_suite_on_the_tiny_store(tiny_store, tmp_path):
         ed.run_deform_suite(tiny_store, warps=["wobble"])
 
 
+def test_classes_a_warp_leaves_in_place_are_not_compared():
+    """The arm lift moves the skin of the arm and no vertex of the belt, the braids, the dress or
+    the base: those classes are not applicable there, whatever the renders' noise."""
+    from srf import warps as W
+    from srf.capture.scenes import builtin_scene
+    from srf.eval import deform as ed
+
+    doll = builtin_scene("doll")
+    moved = ed.classes_moved(doll, doll.deformed(W.parse_warp("skin:rig=doll,arm=left,angle=80"), 0.0))
+    assert moved == {"wood": False, "fabric": False, "plastic": True, "specular": False, "anisotropic": False}
+    assert all(ed.classes_moved(doll, doll.deformed(W.parse_warp("bend:angle=75"), 0.0)).values())
+    rec = {"scene": "doll", "warp": "arm_lift", "material": "specular", "flip": 0.2}
+    recs = [dict(rec, lookup="rotation", psnr_db=18.0, class_moved=False),
+            dict(rec, lookup="none", psnr_db=18.3, class_moved=False)]
+    assert [c["met"] for c in ed.conditions(recs)] == [None]
+    recs = [dict(r, class_moved=True) for r in recs]
+    assert [c["met"] for c in ed.conditions(recs)] == [False]
+
+
 def test_captured_record_splits_codec_and_registration(tiny_records, tiny_store):
     """The captured case scores the acquisition image decoded from the codes against the truth
     and the render against that image; the first matches the store's raw image decoded the
@@ -242,5 +261,7 @@ def test_captured_case_of_a_near_capture_is_its_lamp(near_store):
     assert li["kind"] == "point"
     np.testing.assert_allclose(li["position"], st.rig.light_pos[rec["camera"]["view"], li["acquisition_light"]])
     assert rec["codes_vs_truth"]["psnr_db"] > 24.0
-    assert rec["render_vs_codes"]["psnr_db"] > 38.0
+    # 41.96 dB on the doll before its arms hung further out; since, 30.79: at 64 px a few pixels
+    # of the gap between the arm and the dress are sampled by no camera (pixels_unsampled)
+    assert rec["render_vs_codes"]["psnr_db"] > 29.0
     assert rec["psnr_db"] > 24.0

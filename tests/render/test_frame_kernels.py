@@ -175,10 +175,11 @@ def _light_args(rig, k, cells=8):
     return D, n_face, c, m, cd
 
 
-def light_dense(p, L, has, kind, vec, rgb, att, base, D, k, *tab):
+def light_dense(p, L, has, kind, vec, rgb, att, base, D, k, *tab, n0=None, prior=False):
     """K.light_dense into a NaN-filled array (every entry must be written): (dense, bad)."""
     out = np.full((len(p), D.shape[1], 3), np.nan, np.float32)
-    bad = K.light_dense(p, L, has, kind, vec, rgb, att, base, D, k, *tab, out)
+    n0 = np.zeros((1, 3)) if n0 is None else n0
+    bad = K.light_dense(p, L, has, kind, vec, rgb, att, base, D, k, *tab, out, n0, prior)
     assert not np.isnan(out).any()
     return out, bad
 
@@ -233,7 +234,7 @@ def test_light_dense_kernel_matches_numpy_twin(light_rig, k):
     full, _ = light_dense(p, Lrot, True, kind, vec, rgb, att, *args)
     sub, _ = light_dense(p, Lrot, True, kind[keep], vec[keep], rgb[keep], att[keep], *args)
     buf = np.full_like(full, 7.0)
-    K.light_dense(p, Lrot, True, kind, vec, rgb, att, *args, buf)  # into a used buffer
+    K.light_dense(p, Lrot, True, kind, vec, rgb, att, *args, buf, np.zeros((1, 3)), False)  # into a used buffer
     np.testing.assert_array_equal(buf, full)
     np.testing.assert_array_equal(sub[0], full[0])
     assert np.all(np.any(sub[1:] != full[1:], axis=(1, 2)))
@@ -319,7 +320,7 @@ class ReferenceRenderer(Renderer):
 
     def _light_dense(self, a, p, L, lights, env_dirs, env_rgb, stats):
         return ulr.dense_light_weights_ref(p, L, lights, env_dirs, env_rgb, self.rig,
-                                           self.options.k_lights)
+                                           self.options.k_lights, self._prior_normals(a))
 
 
 @pytest.fixture(scope="module")
@@ -332,11 +333,12 @@ LIGHTS = [PointLight(position=(1.6, -1.2, 1.4), rgb=(9.0, 7.0, 5.0)),
           DirectionalLight(direction=(0.3, -0.4, 0.8), rgb=(0.5, 0.4, 0.3))]
 
 
+@pytest.mark.parametrize("prior", ["cosine", "none"])
 @pytest.mark.parametrize("lookup_method", ["rotation", "inverse-jacobian"])
-def test_light_dense_equals_reference_on_a_store(tiny, lookup_method):
+def test_light_dense_equals_reference_on_a_store(tiny, lookup_method, prior):
     from srf import warps
 
-    r = Renderer(tiny, RenderOptions(lookup=lookup_method))
+    r = Renderer(tiny, RenderOptions(lookup=lookup_method, light_prior=prior))
     cam = Camera.orbit(40, 20, 3.6, 32, 64, 64)
     env_d, env_c = EnvironmentMap.builtin("studio").to_directional(64)
     d = r.deform(warps.parse_warp("sinusoid:speed=0.5"), 0.3)
@@ -348,7 +350,7 @@ def test_light_dense_equals_reference_on_a_store(tiny, lookup_method):
         assert (L is None) == (deformed is None)
         for env in ((None, None), (env_d, env_c)):
             got = r._light_dense(a, pa, L, LIGHTS, *env, {})
-            ref = ulr.dense_light_weights_ref(pa, L, LIGHTS, *env, r.rig, r.options.k_lights)
+            ref = ulr.dense_light_weights_ref(pa, L, LIGHTS, *env, r.rig, r.options.k_lights, r._prior_normals(a))
             assert got.dtype == np.float32 and got.shape == ref.shape
             np.testing.assert_array_equal(got != 0, ref != 0)
             np.testing.assert_allclose(got, ref, rtol=2e-6, atol=1e-7 * ref.max())
@@ -371,3 +373,45 @@ def test_fused_frame_equals_reference_frame(tiny):
             assert abs(f.stats["extrapolation_max_deg"] - g.stats["extrapolation_max_deg"]) < 1e-9
             np.testing.assert_array_equal(f.alpha, g.alpha)
             np.testing.assert_allclose(f.rgb, g.rgb, rtol=1e-5, atol=1e-6 * g.rgb.max())
+
+
+@pytest.mark.parametrize("k", [3, 4])
+def test_light_dense_cosine_prior(light_rig, k):
+    """The cosine prior (kernel and twin agree): a Lambertian surfel's blend of its acquisition
+    lights' cosines equals its cosine at the new light (gain within its clamp), a light on an
+    acquisition light keeps its weights, and a light below the horizon adds nothing."""
+    rng = np.random.default_rng(3 + k)
+    D, *tab = _light_args(light_rig, k)
+    Lr = D.shape[1]
+    n = 400
+    p = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+    kind, vec, rgb, att = _sources(rng, D)
+    n0 = np.asarray([unit(x) for x in rng.normal(size=(n, 3))])
+    Lrot = rotations(rng, n)
+    base = np.zeros((Lr, 3))
+    for L, has in ((np.zeros((1, 3, 3)), False), (Lrot, True)):
+        got, _ = light_dense(p, L, has, kind, vec, rgb, att, base, D, k, *tab, n0=n0, prior=True)
+        ref, _ = K.light_dense_ref(p, L, has, kind, vec, rgb, att, base, D, k, n0=n0, prior=True)
+        np.testing.assert_allclose(got, ref, rtol=2e-6, atol=1e-7)
+    # one directional light at a time, undeformed: sum_j dense_j max(0, n0.d_j) = e max(0, n0.l)
+    cosD = np.maximum(n0 @ D, 0.0)  # (n, Lr)
+    n_below = 0
+    for q in range(5, len(kind)):
+        sl = slice(q, q + 1)
+        got, _ = light_dense(p, np.zeros((1, 3, 3)), False, kind[sl], vec[sl], rgb[sl], att[sl], base, D, k,
+                             *tab, n0=n0, prior=True)
+        plain, _ = light_dense(p, np.zeros((1, 3, 3)), False, kind[sl], vec[sl], rgb[sl], att[sl], base, D, k,
+                               *tab)
+        blend = np.einsum("nj,njc->nc", cosD, got.astype(np.float64))
+        want = np.maximum(n0 @ vec[q], 0.0)[:, None] * rgb[q][None, :]
+        cb = np.einsum("nj,njc->nc", cosD, plain.astype(np.float64))[:, 0] / rgb[q][0]
+        ok = (cb >= K.PRIOR_MIN_COS) & (np.maximum(n0 @ vec[q], 0.0) < K.PRIOR_MAX_GAIN * cb * 0.999)
+        assert ok.mean() > 0.3
+        np.testing.assert_allclose(blend[ok], want[ok], rtol=1e-4, atol=1e-6)
+        below = (n0 @ vec[q] <= 0) & (cb >= K.PRIOR_MIN_COS)
+        n_below += below.sum()
+        assert np.all(got[below] == 0)
+        if q == 5:  # exactly on acquisition light 0: the weights stay (gain 1 where it is lit)
+            lit = n0 @ D[:, 0] > 1e-3
+            np.testing.assert_allclose(got[lit], plain[lit], rtol=1e-5, atol=1e-7)
+    assert n_below > 0

@@ -79,7 +79,7 @@ def test_cli_render_and_bench_defaults_derive_from_render_options():
     p = _cli_params("render")
     for opt, field in (("lowpass", "lowpass_px"), ("cache_mb", "cache_mb"), ("env_path", "env_path"),
                        ("env_samples", "env_samples"), ("sampling", "sampling"), ("lookup", "lookup"),
-                       ("k_cameras", "k_cameras"), ("k_lights", "k_lights")):
+                       ("k_cameras", "k_cameras"), ("k_lights", "k_lights"), ("light_prior", "light_prior")):
         assert p[opt].default == getattr(DEFAULTS, field), opt
     assert _cli_params("bench")["cache_mb"].default == DEFAULTS.cache_mb
     from srf.bench import run_bench

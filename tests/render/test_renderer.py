@@ -104,8 +104,9 @@ def test_per_view_light_sets_render_as_the_shared_set(tiny_store, per_view_store
               DirectionalLight((0.3, -0.4, 0.8), (0.5, 0.4, 0.3))]
     env = EnvironmentMap.builtin("studio")
     warp = warps.parse_warp("sinusoid")
-    for opts, kw in ((RenderOptions(), {"lights": lights}),
-                     (RenderOptions(env_path="sample", env_samples=24), {"env": env})):
+    # (linear light blending: the cosine prior shapes shared sets only, design §10)
+    for opts, kw in ((RenderOptions(light_prior="none"), {"lights": lights}),
+                     (RenderOptions(env_path="sample", env_samples=24, light_prior="none"), {"env": env})):
         rs, rp = Renderer(shared, opts), Renderer(per_view_store, opts)
         for deform in (False, True):
             fs = rs.render(cam, deformed=rs.deform(warp, 0.2) if deform else None, **kw)

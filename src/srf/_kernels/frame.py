@@ -338,9 +338,33 @@ def light_candidates(D, n_face, k):
     return np.ascontiguousarray(cand, np.int32), np.ascontiguousarray(count, np.int32), cand_dir
 
 
+#: The cosine prior's gain is at most this (a new light far brighter on the surfel than the
+#: blend of its acquisition lights: their own gain would be unbounded near the horizon) ...
+PRIOR_MAX_GAIN = 4.0
+#: ... and it is left at 1 where the blended cosine is below this (all of the blended lights at
+#: or below the surfel's horizon: nothing to shape).
+PRIOR_MIN_COS = 1e-3
+
+
+@numba.njit(cache=True, inline="always")
+def _prior_gain(nx, ny, nz, lx, ly, lz, D, sc, m, k, wb):
+    """The cosine prior's gain of one new light: max(0, n.l) over the blend of the max(0, n.d_j)
+    of its k weighted acquisition lights, clamped (PRIOR_MAX_GAIN, PRIOR_MIN_COS)."""
+    cb = 0.0
+    for r in range(min(m, k)):
+        j = sc[r]
+        c = nx * D[0, j] + ny * D[1, j] + nz * D[2, j]
+        if c > 0.0:
+            cb += np.float64(np.float32(wb[r])) * c
+    if cb < PRIOR_MIN_COS:
+        return 1.0
+    cn = max(0.0, nx * lx + ny * ly + nz * lz)
+    return min(cn / cb, PRIOR_MAX_GAIN)
+
+
 @numba.njit(cache=True, parallel=True, error_model="numpy")
 def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count, cand_dir,
-                out):
+                out, n0, prior):
     """Per-surfel RGB weights over the shared acquisition lights of a set of new lights.
 
     p (n, 3) f4 surfel positions (object space); L (n, 3, 3) f8 per-surfel maps object ->
@@ -355,12 +379,16 @@ def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, coun
     count (G,) i4 and cand_dir (G, 3, Kc) f8 the light candidates of D for k of each cube-map
     cell of the direction index, and their directions (:func:`light_candidates`); out
     (n, Lr, 3) f4 C-contiguous receives the weights (every entry is written: it may be a
-    reused buffer, which spares the page faults of a fresh 30 MB array every frame).
+    reused buffer, which spares the page faults of a fresh 30 MB array every frame). n0 (n, 3)
+    f8 the surfels' unit rest normals (acquisition space), read where ``prior``.
 
     Per surfel and light: l and the intensity e as ``PointLight.directions_at`` gives them
     (float32; a surfel at the light itself has l = 0, e = 0), l mapped through L, the k best
     acquisition lights and their ULR weights w (float32), and ``dense[j] += w_j e`` (float64
-    sums, as the scatter of the old path). A zero-length direction (|l|^2 < 1e-24) contributes
+    sums, as the scatter of the old path). With ``prior`` (the cosine prior, design §10) every
+    w_j of the light is multiplied by its gain g = max(0, n0.l) / sum_j w_j max(0, n0.d_j)
+    (:func:`_prior_gain`): a Lambertian surfel's blend then equals its cosine at l, and at an
+    acquisition light (w = 1 there) g = 1, so captured images are reproduced. A zero-length direction (|l|^2 < 1e-24) contributes
     nothing if its intensity is 0 and is flagged otherwise; so is a non-finite one.
     Returns bad (n,) bool (the flagged surfels).
     """
@@ -429,9 +457,12 @@ def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, coun
                     ig = all_ids
                 m = _rank_lights(lx, ly, lz, Dg, ig, nc, False, kk, kb, sk, sc)
                 _weigh_lights(lx, ly, lz, D, sc, m, k, pen, wb)
+                g = 1.0
+                if prior:
+                    g = _prior_gain(n0[s, 0], n0[s, 1], n0[s, 2], lx, ly, lz, D, sc, m, k, wb)
                 for r in range(min(m, k)):
                     j = sc[r]
-                    w = np.float64(np.float32(wb[r]))  # the light weights are float32
+                    w = np.float64(np.float32(wb[r])) * g  # the light weights are float32
                     acc[3 * j] += w * e0
                     acc[3 * j + 1] += w * e1
                     acc[3 * j + 2] += w * e2
@@ -442,9 +473,9 @@ def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, coun
 
 
 def light_dense_ref(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face=None, cand=None,
-                    count=None, cand_dir=None, out=None):
+                    count=None, cand_dir=None, out=None, n0=None, prior=False):
     """NumPy twin of :func:`light_dense` (same arguments; the index arguments are not needed;
-    returns (dense, bad), into out where given):
+    returns (dense, bad), into out where given; the cosine prior's gain as there):
     directions and intensities as ``PointLight.directions_at``, the map as ``Renderer._map``,
     the selection and weights of :func:`srf._kernels.ulr.light_select_ref` (dense over all
     lights, stable argsort) and the scatter of ``scatter_light_weights_ref``."""
@@ -485,6 +516,14 @@ def light_dense_ref(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face=None, c
         w = blend_weights_ref(pen, m, k).astype(np.float32).astype(np.float64)
         w = np.where(ok[:, None], w, 0.0)
         sel = np.arange(k)[None, :] < np.minimum(m, k)[:, None]
+        if prior:
+            nn = np.asarray(n0, np.float64)
+            cd = np.maximum(np.einsum("nc,nkc->nk", nn, Dt[order[:, :k]]), 0.0)
+            cb = np.sum(np.where(sel, w * cd, 0.0), axis=1)
+            cn = np.maximum(np.einsum("nc,nc->n", nn, l), 0.0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                g = np.where(cb < PRIOR_MIN_COS, 1.0, np.minimum(cn / cb, PRIOR_MAX_GAIN))
+            w = w * g[:, None]
         s, r = np.nonzero(sel & ok[:, None])
         np.add.at(acc, (s, order[s, r]), w[s, r, None] * e[s])
     if out is None:

@@ -167,6 +167,7 @@ def run_deform_suite(store_paths, size: tuple[int, int] | None = None, warps=Non
         gt_s = time.perf_counter() - t0
         mask, k = g.mask, exposure_of(g.images, g.mask)
         regions = class_regions(scene, g.material)
+        moved = classes_moved(scene, dscene)
         shown = {}
 
         def score(method, img, stats, extra, mask=mask, k=k, regions=regions, ref=g.images):
@@ -174,6 +175,7 @@ def run_deform_suite(store_paths, size: tuple[int, int] | None = None, warps=Non
             for cls, s in sc.items():
                 rec = {"scene": scene_name, "warp": wc.name, "spec": wc.spec, "material": cls,
                        "lookup": method, **{key: float(v) for key, v in s.as_dict().items()},
+                       "class_moved": bool(moved.get(cls, True)),
                        "pixels": int(np.count_nonzero((mask > 0.5) & (regions[cls] if cls != "all" else True)))}
                 if cls == "all":
                     rec.update({"store": str(path), "exposure_k": float(k), "camera_center": num(cam.center),
@@ -211,6 +213,19 @@ def run_deform_suite(store_paths, size: tuple[int, int] | None = None, warps=Non
     if progress:
         progress("done", len(jobs), len(jobs))
     return records
+
+
+def classes_moved(scene, dscene) -> dict[str, bool]:
+    """Material class -> whether the warp moves any vertex of that class's faces (by more than
+    1e-9 of the scene's diagonal): a class it leaves in place has nothing to compare."""
+    classes = scene.material_classes
+    moved = np.linalg.norm(dscene.vertices - scene.vertices, axis=1) > 1e-9 * scene.diagonal
+    out = {}
+    for c in dict.fromkeys(classes):
+        ids = [i for i, k in enumerate(classes) if k == c]
+        verts = np.unique(scene.faces[np.isin(scene.face_material, ids)])
+        out[c] = bool(moved[verts].any())
+    return out
 
 
 def write_deform_figure(path, gt_hdr, tests, mask, k, gap: int = 2) -> None:
@@ -272,9 +287,11 @@ def conditions(records: list[dict]) -> list[dict]:
                 o = T.get((scene, warp, cls, other))
                 if rot and o:
                     d = rot["psnr_db"] - o["psnr_db"]
-                    # a class the warp leaves in place renders the same with every method
-                    # (the arm lift and the hem braid): nothing to compare
-                    same = abs(d) < 1e-3 and abs(rot["flip"] - o["flip"]) < 1e-4
+                    # a class the warp leaves in place (the arm lift: the belt, the braids)
+                    # has nothing to compare: no vertex of it moves, or (records without that
+                    # flag) it renders the same with every method
+                    same = rot.get("class_moved") is False or (
+                        abs(d) < 1e-3 and abs(rot["flip"] - o["flip"]) < 1e-4)
                     out.append({"scene": scene, "warp": warp, "material": cls,
                                 "check": f"rotation beats {other}", "margin_db": d,
                                 "met": None if same else bool(d > 0)})

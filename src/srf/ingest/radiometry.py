@@ -314,7 +314,9 @@ def response_from_brackets(stacks, exposures: Sequence[float], method: str = "de
         coded.append(c)
     h = min(c[0].shape[0] for c in coded)
     imgs = [np.ascontiguousarray(np.concatenate([c[i][:h] for c in coded], axis=1)[..., ::-1]) for i in range(len(t))]
-    cal = cv2.createCalibrateDebevec() if method == "debevec" else cv2.createCalibrateRobertson()
+    # Debevec fits the curve on a grid of sample pixels: 70 by default, which on an object
+    # against black (a turntable capture) land mostly on the background
+    cal = cv2.createCalibrateDebevec(samples=400) if method == "debevec" else cv2.createCalibrateRobertson()
     try:
         crf = cal.process(imgs, np.asarray(t, np.float32))
     except cv2.error as e:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from srf.errors import InputError
 
-__all__ = ["RenderOptions", "DEFAULTS", "LOOKUPS", "VIZ", "ENV_PATHS", "SAMPLINGS", "ORDERS", "SHADE_AT",
+__all__ = ["RenderOptions", "DEFAULTS", "LOOKUPS", "VIZ", "ENV_PATHS", "SAMPLINGS", "ORDERS", "SHADE_AT", "LIGHT_PRIORS",
            "EXTRAPOLATION_DEG", "SCENE_KEYS", "option_doc", "scene_fields"]
 
 #: Look-up methods (``--lookup``): the paper's rotation L (design §9), and the evaluation's
@@ -32,6 +32,10 @@ ORDERS = ("sorted", "naive")
 #: Where the reflectance field is looked up (design §12): at each surfel's centre (the paper),
 #: or at each output pixel's own point through a G-buffer (srf.render.gbuffer).
 SHADE_AT = ("surfel", "pixel")
+#: How new lights are interpolated from the acquisition lights (design §10): linear ULR
+#: blending, or shaped by a cosine prior (each light's blend scaled so that a Lambertian
+#: surfel's blend equals its cosine at the new light; exact at acquisition lights).
+LIGHT_PRIORS = ("none", "cosine")
 #: A surfel whose best acquisition camera is farther than this from the wanted view direction
 #: (degrees) is counted as view extrapolation (``surfels_extrapolated``).
 EXTRAPOLATION_DEG = 20.0
@@ -50,7 +54,7 @@ def _opt(default, doc: str, **constraint):
 #: The fields a scene file's ``[render]`` table may set, in the order scene files dump them
 #: (the order is part of an animation's digest, so frames rendered before stay valid).
 SCENE_KEYS = ("lookup", "lowpass_px", "k_cameras", "k_lights", "cache_mb", "env_samples", "sampling",
-              "shade_at")
+              "shade_at", "light_prior")
 
 
 @dataclass(frozen=True)
@@ -90,6 +94,10 @@ class RenderOptions:
     shade_at: str = _opt("pixel", "look the reflectance field up at each surfel's centre (the "
                                    "paper) or at each output pixel's own point (a G-buffer)",
                          choices=SHADE_AT)
+    # cosine: novel_light 22.22 -> 22.70 dB, FLIP 0.153 -> 0.101 (demo doll, look-ups at pixels)
+    light_prior: str = _opt("cosine", "interpolate new lights by linear ULR blending (none) or "
+                                      "shaped by each surfel's cosine (cosine: exact at the "
+                                      "acquisition lights)", choices=LIGHT_PRIORS)
     lookup: str = _opt("rotation", "how deformed directions map to acquisition space: the "
                                    "paper's rotation L, none, inverse-jacobian, or fitted-brdf",
                        choices=LOOKUPS)

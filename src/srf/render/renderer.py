@@ -162,11 +162,33 @@ class Renderer:
         or None): :func:`srf.render.ulr.dense_light_weights`. a (n,) the active surfels, p
         (n, 3) f4 their positions (object space), L (n, 3, 3) f8 the maps or None."""
         t0 = time.perf_counter()
-        packed = pack_lights(lights, env_dirs, env_rgb, mapped=L is not None)
-        dense = ulr.dense_light_weights(p, L, packed, self.light_rig, self.options.k_lights,
-                                        self._light_cand, self._dense_out(len(p), self.light_rig.n_lights))
+        n0 = self._prior_normals(a)
+        rig, k = self.light_rig, self.options.k_lights
+        out = self._dense_out(len(p), rig.n_lights)
+        if n0 is None or env_dirs is None:
+            packed = pack_lights(lights, env_dirs, env_rgb, mapped=L is not None or n0 is not None)
+            dense = ulr.dense_light_weights(p, L, packed, rig, k, self._light_cand, out, n0)
+        else:
+            # the lights shaped one by one, the environment as a whole (one gain per surfel and
+            # channel, as a projected environment gets: the two paths agree)
+            dense = ulr.dense_light_weights(p, L, pack_lights(lights, mapped=True), rig, k, self._light_cand,
+                                            out, n0)
+            w_env = ulr.dense_light_weights(p, L, pack_lights([], env_dirs, env_rgb, mapped=L is not None), rig, k,
+                                            self._light_cand, np.empty_like(out))
+            n_env = n0 if L is None else ulr.unit_rows(np.einsum("nji,nj->ni", L, n0))  # L^T n0
+            dense += w_env * ulr.env_prior_gain(n0, n_env, env_dirs, env_rgb, w_env, rig.light_dir[0])[:, None, :]
         stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
         return self._all_lights(dense)
+
+    def _prior_normals(self, a) -> np.ndarray | None:
+        """The unit rest normals (n, 3) f8 (acquisition space) of the active surfels a that the
+        cosine prior shapes the light blend with, or None without the prior."""
+        if self.options.light_prior != "cosine":
+            return None
+        sf = self.surfels
+        n0 = np.cross(sf.u0[a].astype(np.float64), sf.v0[a].astype(np.float64))
+        n0 /= np.maximum(np.linalg.norm(n0, axis=1, keepdims=True), 1e-300)
+        return n0
 
     def _all_lights(self, w: np.ndarray) -> np.ndarray:
         """Weights (..., L_sub, 3) over the blended lights -> (..., L, 3) over the store's (zero at
@@ -479,7 +501,13 @@ class Renderer:
         elif self.rig.shared_lights:
             dense = self._light_dense(a, pa, L, lights, env_dirs, env_rgb, stats)
             if project_env is not None:
-                dense += np.asarray(project_env, np.float32)[None]
+                pe = np.asarray(project_env, np.float32)[None]
+                if opt.light_prior == "cosine":
+                    n0 = self._prior_normals(a)
+                    proj = pe if self.light_map is None else pe[:, self.light_map]
+                    dirs, rgb = env.to_directional(opt.env_samples)
+                    pe = pe * ulr.env_prior_gain(n0, n0, dirs, rgb, proj, self.light_rig.light_dir[0])[:, None, :]
+                dense += pe
             if opt.order == "sorted":
                 frame_ops = ops.merged_from_dense(dense, cb.cam, cb.w, cb.xy)
             else:
@@ -643,3 +671,4 @@ class Renderer:
                                   cb.xy.reshape(-1, 1, 2))
         m.surfel = (m.surfel // kc).astype(np.int32)
         return m
+

@@ -476,15 +476,17 @@ class LightCandidates:
 
 
 def dense_light_weights(p, L, packed, rig: Rig, k: int, candidates: LightCandidates,
-                        out: np.ndarray) -> np.ndarray:
+                        out: np.ndarray, n0=None) -> np.ndarray:
     """Per-surfel weights (n, Lr, 3) f4 over the rig's shared acquisition lights: the sum over
     all new lights of their intensity (A * I) times their ULR light weights (design §10, §11).
 
     p (n, 3) f4 surfel positions (object space); L (n, 3, 3) f8 the maps object -> acquisition
     space, or None (undeformed); packed the new lights (``srf.render.lights.pack_lights`` with
     ``mapped = L is not None``); candidates the kept candidate tables; out an (n, Lr, 3) f4
-    buffer that receives the result. One fused pass per surfel
-    (:func:`srf._kernels.frame.light_dense`); the uniform sources are weighted once. Equals
+    buffer that receives the result; n0 (n, 3) the surfels' unit rest normals (acquisition
+    space) to shape the blend with the cosine prior (design §10; None: linear blending). One
+    fused pass per surfel (:func:`srf._kernels.frame.light_dense`); the uniform sources are
+    weighted once (the prior needs every source per surfel: pack them with ``mapped``). Equals
     :func:`dense_light_weights_ref` up to float32 rounding (the same bits on the benchmark
     frame), except at a surfel exactly at a point light: there that light has no direction
     and no intensity and adds nothing, where the reference stops with light_weights'
@@ -494,6 +496,8 @@ def dense_light_weights(p, L, packed, rig: Rig, k: int, candidates: LightCandida
 
     D, n_face, cand, count, cand_dir = candidates.get(rig, k)
     base = np.zeros((rig.n_lights, 3), np.float64)
+    if n0 is not None and len(packed.uniform_dir):
+        raise InputError("the cosine prior weighs every light per surfel: pack the lights with mapped=True")
     if len(packed.uniform_dir):
         lb = light_weights(packed.uniform_dir, rig, k=k)
         for m in range(len(packed.uniform_dir)):
@@ -502,18 +506,51 @@ def dense_light_weights(p, L, packed, rig: Rig, k: int, candidates: LightCandida
     L3 = np.ascontiguousarray(L, np.float64) if L is not None else np.zeros((1, 3, 3))
     bad = _kf.light_dense(np.ascontiguousarray(p, np.float32), L3, L is not None, packed.kind,
                           packed.vec, packed.rgb, packed.att, base, D, k, n_face, cand, count,
-                          cand_dir, out)
+                          cand_dir, out, np.zeros((1, 3)) if n0 is None else np.ascontiguousarray(n0, np.float64),
+                          n0 is not None)
     if bad.any():
         raise InputError(f"light directions l contain zero-length or non-finite directions "
                          f"(surfel {int(np.argmax(bad))})")
     return out
 
 
-def dense_light_weights_ref(p, L, lights, env_dirs, env_rgb, rig: Rig, k: int) -> np.ndarray:
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    """Rows of x (n, 3) scaled to unit length."""
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-300)
+
+
+def env_prior_gain(n0, n_env, dirs, rgb, w_env, D) -> np.ndarray:
+    """The cosine prior of an environment as a whole (design §10), (n, 3) f4 per surfel and
+    channel: the map's irradiance at the surfel (its sampled lights dirs, rgb (M, 3), object
+    frame, seen by the unit normal n_env (n, 3) in that frame) over its blend w_env ((n or 1),
+    Lr, 3) of the acquisition lights' cosines at the rest normal n0 (n, 3) (D (Lr, 3) the
+    acquisition light directions), clamped like a light's gain."""
+    from srf._kernels.frame import PRIOR_MAX_GAIN, PRIOR_MIN_COS
+
+    e_new = np.maximum(n_env @ np.asarray(dirs, np.float64).T, 0.0) @ np.asarray(rgb, np.float64)
+    cos_d = np.maximum(np.asarray(n0, np.float64) @ np.asarray(D, np.float64).T, 0.0)  # (n, Lr)
+    w = np.asarray(w_env, np.float64)
+    e_blend = np.einsum("nj,njc->nc", cos_d, np.broadcast_to(w, (len(n0),) + w.shape[1:]))
+    total = w.sum(axis=1)  # the blend's intensity per channel, (n or 1, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(e_blend < PRIOR_MIN_COS * np.maximum(total, 1e-300), 1.0,
+                     np.minimum(e_new / np.maximum(e_blend, 1e-300), PRIOR_MAX_GAIN))
+    return g.astype(np.float32)
+
+
+def dense_light_weights_ref(p, L, lights, env_dirs, env_rgb, rig: Rig, k: int, n0=None) -> np.ndarray:
     """The NumPy formulation of :func:`dense_light_weights` (the reference), from the lights
     themselves: per new light its directions (``directions_at``), the map, :func:`light_weights`
     and the scatter into a float64 array; directional lights on the undeformed object (and an
-    environment's lights) weighted once for all surfels."""
+    environment's lights) weighted once for all surfels, except with the cosine prior (n0, the
+    unit rest normals), whose gain max(0, n0.l) / sum_j w_j max(0, n0.d_j) is per surfel and
+    light, and for an environment per surfel and channel (:func:`env_prior_gain`)."""
+    if n0 is not None and env_dirs is not None:
+        dense = dense_light_weights_ref(p, L, lights, None, None, rig, k, n0).astype(np.float64)
+        w_env = dense_light_weights_ref(p, L, [], env_dirs, env_rgb, rig, k).astype(np.float64)
+        n_env = n0 if L is None else unit_rows(np.einsum("nji,nj->ni", L, n0))
+        g = env_prior_gain(n0, n_env, env_dirs, env_rgb, w_env, rig.light_dir[0])
+        return (dense + w_env * g[:, None, :]).astype(np.float32)
     from srf._kernels import shading as _ks
     from srf.render.lights import DirectionalLight
     from srf.render.lookup import map_directions
@@ -522,15 +559,16 @@ def dense_light_weights_ref(p, L, lights, env_dirs, env_rgb, rig: Rig, k: int) -
     Lr = rig.n_lights
     dense = np.zeros((n * Lr, 3), np.float64)
     dirs_rgb, uniform_d, uniform_c = [], [], []
+    uniform_ok = L is None and n0 is None
     for light in lights:
-        if L is None and isinstance(light, DirectionalLight):
+        if uniform_ok and isinstance(light, DirectionalLight):
             d, c = light.directions_at(p[:1])
             uniform_d.append(d[0])
             uniform_c.append(c[0])
         else:
             dirs_rgb.append(light.directions_at(p))
     if env_dirs is not None:
-        if L is None:
+        if uniform_ok:
             uniform_d.extend(env_dirs)
             uniform_c.extend(env_rgb)
         else:
@@ -545,9 +583,22 @@ def dense_light_weights_ref(p, L, lights, env_dirs, env_rgb, rig: Rig, k: int) -
         dense += np.tile(acc, (n, 1))
     dense = dense.reshape(n, Lr, 3)
     for l_obj, rgb in dirs_rgb:
-        lb = light_weights(map_directions(L, np.asarray(l_obj, np.float64)), rig, k=k)
-        _ks.scatter_light_weights(dense, np.ascontiguousarray(lb.light, np.int32),
-                                  np.ascontiguousarray(lb.w, np.float32),
+        la = map_directions(L, np.asarray(l_obj, np.float64))
+        lb = light_weights(la, rig, k=k)
+        w = np.ascontiguousarray(lb.w, np.float32)
+        if n0 is not None:
+            from srf._kernels.frame import PRIOR_MAX_GAIN, PRIOR_MIN_COS
+
+            D = np.asarray(rig.light_dir[0], np.float64)
+            sel = lb.light >= 0
+            cd = np.maximum(np.einsum("nc,nkc->nk", n0, D[np.maximum(lb.light, 0)]), 0.0)
+            cb = np.sum(np.where(sel, w.astype(np.float64) * cd, 0.0), axis=1)
+            cn = np.maximum(np.einsum("nc,nc->n", n0, la), 0.0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                g = np.where(cb < PRIOR_MIN_COS, 1.0, np.minimum(cn / cb, PRIOR_MAX_GAIN))
+            # the gain goes on the intensities (the scatter takes float32 weights)
+            rgb = np.broadcast_to(rgb, (n, 3)).astype(np.float64) * g[:, None]
+        _ks.scatter_light_weights(dense, np.ascontiguousarray(lb.light, np.int32), w,
                                   np.ascontiguousarray(np.broadcast_to(rgb, (n, 3)), np.float32))
     return dense.astype(np.float32)
 

@@ -418,12 +418,13 @@ class Viewer:
             self.keys_md = g.add_markdown("")
 
         with tabs.add_tab("Render"):
-            from srf.render.options import LOOKUPS, SAMPLINGS, SHADE_AT, VIZ
+            from srf.render.options import LIGHT_PRIORS, LOOKUPS, SAMPLINGS, SHADE_AT, VIZ
 
             r = s.anim.scene.render
             self.lookup = g.add_dropdown("look-up", LOOKUPS, initial_value=r.lookup)
             self.sampling = g.add_dropdown("sampling", SAMPLINGS, initial_value=r.sampling)
             self.shade_at = g.add_dropdown("look-ups at", SHADE_AT, initial_value=r.shade_at)
+            self.light_prior = g.add_dropdown("light prior", LIGHT_PRIORS, initial_value=r.light_prior)
             self.viz = g.add_dropdown("visualization", ("off", *VIZ), initial_value=r.viz or "off")
             self.kc = g.add_slider("cameras blended", 1, 16, 1, r.k_cameras)
             self.kl = g.add_slider("lights blended", 1, 16, 1, r.k_lights)
@@ -437,6 +438,7 @@ class Viewer:
             self._bind(self.lookup, lambda v: s.set_value(("render", "lookup"), v), interactive=False)
             self._bind(self.sampling, lambda v: s.set_value(("render", "sampling"), v), interactive=False)
             self._bind(self.shade_at, lambda v: s.set_value(("render", "shade_at"), v), interactive=False)
+            self._bind(self.light_prior, lambda v: s.set_value(("render", "light_prior"), v), interactive=False)
             self._bind(self.viz, lambda v: s.set_value(("render", "viz"), None if v == "off" else v),
                        interactive=False)
             self._bind(self.kc, lambda v: s.set_value(("render", "k_cameras"), int(v)))
