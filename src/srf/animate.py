@@ -733,21 +733,19 @@ def _read_png(path: Path) -> np.ndarray:
         return np.asarray(im.convert("RGB"))
 
 
-def encode_video(anim: Animation, out_dir: Path) -> Path:
-    """H.264 MP4 of the PNG frames (yuv420p, plays everywhere), written to a temporary file and
-    renamed."""
+def write_video(path: Path, pngs: list[Path], fps: float) -> Path:
+    """H.264 MP4 (yuv420p, plays everywhere) of the PNG files ``pngs`` (one size), written to a
+    temporary file and renamed to ``path``."""
     import imageio_ffmpeg
 
-    W, H = anim.size
-    path = out_dir / f"{anim.scene.output.name}.mp4"
-    tmp = out_dir / f".{anim.scene.output.name}.tmp.mp4"
-    gen = imageio_ffmpeg.write_frames(str(tmp), (W, H), fps=anim.scene.output.fps, codec="libx264",
-                                      pix_fmt_out="yuv420p", quality=8, macro_block_size=1,
-                                      output_params=["-movflags", "+faststart"])
+    H, W = _read_png(pngs[0]).shape[:2]
+    tmp = path.with_name(f".{path.stem}.tmp.mp4")
+    gen = imageio_ffmpeg.write_frames(str(tmp), (W, H), fps=fps, codec="libx264", pix_fmt_out="yuv420p",
+                                      quality=8, macro_block_size=1, output_params=["-movflags", "+faststart"])
     try:
         gen.send(None)
-        for i in anim.frames:
-            gen.send(np.ascontiguousarray(_read_png(frame_paths(out_dir, i, ["png"])["png"])))
+        for p in pngs:
+            gen.send(np.ascontiguousarray(_read_png(p)))
         gen.close()
     except BaseException:
         gen.close()
@@ -755,6 +753,12 @@ def encode_video(anim: Animation, out_dir: Path) -> Path:
         raise
     os.replace(tmp, path)
     return path
+
+
+def encode_video(anim: Animation, out_dir: Path) -> Path:
+    """The clip's MP4 (``NAME.mp4``) of its PNG frames (:func:`write_video`)."""
+    return write_video(out_dir / f"{anim.scene.output.name}.mp4",
+                       [frame_paths(out_dir, i, ["png"])["png"] for i in anim.frames], anim.scene.output.fps)
 
 
 def write_contact_sheet(anim: Animation, out_dir: Path, count: int = 8, cols: int = 4, gap: int = 4) -> Path:
@@ -777,4 +781,4 @@ def write_contact_sheet(anim: Animation, out_dir: Path, count: int = 8, cols: in
 
 __all__ = ["SceneFile", "Animation", "AnimateResult", "load_scene", "validate_scene", "ldr_frame", "render_at",
            "median_exposure", "animate", "render_frame",
-           "write_frame", "encode_video", "write_contact_sheet", "line_of", "SrfError"]
+           "write_frame", "encode_video", "write_video", "write_contact_sheet", "line_of", "SrfError"]

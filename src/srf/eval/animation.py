@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -232,29 +231,6 @@ def write_plot(path: Path, records: list[dict], summary: dict, title: str) -> No
     plt.close(fig)
 
 
-def _write_video(path: Path, panels: list[Path], fps: float) -> Path:
-    import imageio_ffmpeg
-
-    from srf.animate import _read_png
-
-    first = _read_png(panels[0])
-    H, W = first.shape[:2]
-    tmp = path.with_name(f".{path.stem}.tmp.mp4")
-    gen = imageio_ffmpeg.write_frames(str(tmp), (W, H), fps=fps, codec="libx264", pix_fmt_out="yuv420p",
-                                      quality=8, macro_block_size=1, output_params=["-movflags", "+faststart"])
-    try:
-        gen.send(None)
-        for p in panels:
-            gen.send(np.ascontiguousarray(_read_png(p)))
-        gen.close()
-    except BaseException:
-        gen.close()
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)
-    return path
-
-
 def check_truth(scene_path) -> str:
     """The stage scene's name of the animation's store; StoreError (one line) when the store
     is an import of a real capture, which has no truth. Called before any frame is rendered."""
@@ -269,7 +245,7 @@ def animation_truth(scene_path, out_dir, exposure_ev: float, settings: TruthSett
     """Score the animation of ``scene_path`` against the stage's truth (module docstring);
     ``exposure_ev``: the clip's exposure (for the side-by-side). Returns the report (also
     written to ``out_dir/truth/truth.json``)."""
-    from srf.animate import _renderer, load_scene, render_frame
+    from srf.animate import _renderer, load_scene, render_frame, write_video
     from srf.settings import AcquireSettings
     from srf.eval.protocol import per_class_psnr, scene_of
     from srf.files import atomic, read_exr, write_exr, write_png, write_text
@@ -325,7 +301,7 @@ def animation_truth(scene_path, out_dir, exposure_ev: float, settings: TruthSett
     import shutil
 
     shutil.copyfile(panels[records.index(worst)], tdir / "worst.png")
-    video = _write_video(tdir / "side_by_side.mp4", panels,
+    video = write_video(tdir / "side_by_side.mp4", panels,
                          anim.scene.output.fps / max(1, settings.every))
     report = {"scene_file": str(anim.path), "store": anim.store_path, "scene": scene_name,
               "settings": {"spp": spp, "env_lights": settings.env_lights, "every": settings.every,
