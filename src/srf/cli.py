@@ -583,14 +583,18 @@ def eval_cmd(
     hold_out_lights: int = typer.Option(3, "--hold-out-lights", help="Acquisition lights per held-out view (its best-lit ones)."),
     leave_out_lights: Optional[str] = typer.Option(None, "--leave-out-lights", help="Any store: leave these acquisition lights (a:b[:step] or i,j,k) out of the blend and score views under them (the --hold-out views, or 8 spread over the rig)."),
     mesh_gt: Optional[Path] = typer.Option(None, "--mesh-gt", help="Any store: the impostor's error against this mesh (capture frame and units)."),
+    light_prior: str = typer.Option(RENDER.light_prior, "--light-prior", help=f"--suite: cosine | none: {option_doc('light_prior')}."),
 ):
     """Measure renders against ground truth: the virtual stage's (--suite), or the store's own
     held-out views and lights and a given mesh (--hold-out, --leave-out-lights, --mesh-gt) for any store (PSNR, SSIM, FLIP)."""
     from srf.errors import InputError
 
+    from srf.render import RenderOptions
+
     _output(json_out, suffixes=(".json",))
     _output(figures, folder=True)
     _output(markdown, suffixes=(".md",))
+    options = RenderOptions(light_prior=light_prior)  # a bad value: one line, exit 2
 
     if hold_out is not None or mesh_gt is not None or leave_out_lights is not None:
         from srf.eval import holdout as eh
@@ -619,7 +623,7 @@ def eval_cmd(
         if len(stores) != 1:
             raise InputError(f"the static suite takes one store, got {len(stores)}")
         with _LazyProgress() as prog:
-            recs = run_static_suite(stores[0], size=_parse_size(size), cases=cases or None,
+            recs = run_static_suite(stores[0], size=_parse_size(size), cases=cases or None, options=options,
                                     figure_dir=figures, progress=lambda c, d, t: prog.update("eval", d, t))
         if json_out is not None:
             write_report(recs, json_out)
@@ -629,7 +633,7 @@ def eval_cmd(
 
         with _LazyProgress() as prog:
             recs = ed.run_deform_suite(stores, size=_parse_size(size), warps=cases or None,
-                                       figure_dir=figures,
+                                       figure_dir=figures, options=options,
                                        progress=lambda c, d, t: prog.update("eval deform", d, t))
         if markdown is None and figures is not None:
             markdown = figures / "deform.md"

@@ -265,3 +265,25 @@ def test_captured_case_of_a_near_capture_is_its_lamp(near_store):
     # of the gap between the arm and the dress are sampled by no camera (pixels_unsampled)
     assert rec["render_vs_codes"]["psnr_db"] > 29.0
     assert rec["psnr_db"] > 24.0
+
+
+def test_cli_light_prior_reaches_the_suite(tiny_store, tmp_path):
+    """`srf eval --light-prior none|cosine` renders the suite with that prior (the two differ on
+    a new light, not on an acquisition light); a bad value is one line and exit 2."""
+    from typer.testing import CliRunner
+
+    from srf.cli import app
+
+    got = {}
+    for prior in ("none", "cosine"):
+        out = tmp_path / f"{prior}.json"
+        res = CliRunner().invoke(app, ["eval", str(tiny_store), "--suite", "static", "--case", "captured",
+                                       "--case", "novel_light", "--light-prior", prior, "--json", str(out)])
+        assert res.exit_code == 0, res.output
+        recs = {r["case"]: r for r in json.loads(out.read_text())["records"]}
+        assert recs["novel_light"]["options"]["light_prior"] == prior
+        got[prior] = recs
+    assert got["none"]["captured"]["psnr_db"] == pytest.approx(got["cosine"]["captured"]["psnr_db"], abs=1e-6)
+    assert abs(got["none"]["novel_light"]["psnr_db"] - got["cosine"]["novel_light"]["psnr_db"]) > 0.1
+    res = CliRunner().invoke(app, ["eval", str(tiny_store), "--suite", "static", "--light-prior", "quadratic"])
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1 and "light_prior" in res.output
