@@ -472,6 +472,18 @@ def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, coun
     return bad
 
 
+def prior_gain_ref(n0, l, d_sel, w, sel) -> np.ndarray:
+    """NumPy twin of :func:`_prior_gain` for n queries at once: unit rest normals n0 (n, 3),
+    light directions l (n, 3), the selected acquisition lights' directions d_sel (n, k, 3), their
+    weights w (n, k) and which of them count, sel (n, k) bool. Returns the gains (n,) f8."""
+    nn = np.asarray(n0, np.float64)
+    cd = np.maximum(np.einsum("nc,nkc->nk", nn, d_sel), 0.0)
+    cb = np.sum(np.where(sel, np.asarray(w, np.float64) * cd, 0.0), axis=1)
+    cn = np.maximum(np.einsum("nc,nc->n", nn, l), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(cb < PRIOR_MIN_COS, 1.0, np.minimum(cn / cb, PRIOR_MAX_GAIN))
+
+
 def light_dense_ref(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face=None, cand=None,
                     count=None, cand_dir=None, out=None, n0=None, prior=False):
     """NumPy twin of :func:`light_dense` (same arguments; the index arguments are not needed;
@@ -517,13 +529,7 @@ def light_dense_ref(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face=None, c
         w = np.where(ok[:, None], w, 0.0)
         sel = np.arange(k)[None, :] < np.minimum(m, k)[:, None]
         if prior:
-            nn = np.asarray(n0, np.float64)
-            cd = np.maximum(np.einsum("nc,nkc->nk", nn, Dt[order[:, :k]]), 0.0)
-            cb = np.sum(np.where(sel, w * cd, 0.0), axis=1)
-            cn = np.maximum(np.einsum("nc,nc->n", nn, l), 0.0)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                g = np.where(cb < PRIOR_MIN_COS, 1.0, np.minimum(cn / cb, PRIOR_MAX_GAIN))
-            w = w * g[:, None]
+            w = w * prior_gain_ref(n0, l, Dt[order[:, :k]], w, sel)[:, None]
         s, r = np.nonzero(sel & ok[:, None])
         np.add.at(acc, (s, order[s, r]), w[s, r, None] * e[s])
     if out is None:

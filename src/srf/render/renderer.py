@@ -671,4 +671,3 @@ class Renderer:
                                   cb.xy.reshape(-1, 1, 2))
         m.surfel = (m.surfel // kc).astype(np.int32)
         return m
-

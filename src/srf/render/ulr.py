@@ -587,15 +587,10 @@ def dense_light_weights_ref(p, L, lights, env_dirs, env_rgb, rig: Rig, k: int, n
         lb = light_weights(la, rig, k=k)
         w = np.ascontiguousarray(lb.w, np.float32)
         if n0 is not None:
-            from srf._kernels.frame import PRIOR_MAX_GAIN, PRIOR_MIN_COS
+            from srf._kernels.frame import prior_gain_ref
 
             D = np.asarray(rig.light_dir[0], np.float64)
-            sel = lb.light >= 0
-            cd = np.maximum(np.einsum("nc,nkc->nk", n0, D[np.maximum(lb.light, 0)]), 0.0)
-            cb = np.sum(np.where(sel, w.astype(np.float64) * cd, 0.0), axis=1)
-            cn = np.maximum(np.einsum("nc,nc->n", n0, la), 0.0)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                g = np.where(cb < PRIOR_MIN_COS, 1.0, np.minimum(cn / cb, PRIOR_MAX_GAIN))
+            g = prior_gain_ref(n0, la, D[np.maximum(lb.light, 0)], w, lb.light >= 0)
             # the gain goes on the intensities (the scatter takes float32 weights)
             rgb = np.broadcast_to(rgb, (n, 3)).astype(np.float64) * g[:, None]
         _ks.scatter_light_weights(dense, np.ascontiguousarray(lb.light, np.int32), w,
