@@ -221,7 +221,8 @@ def write_plot(path: Path, records: list[dict], summary: dict, title: str) -> No
     wf = [r["frame"] for r in records].index(summary["flip_worst_frame"])
     ax2.plot([t[wf]], [flip[wf]], "o", color="#c4501b", ms=5)
     ax2.set_ylabel("FLIP (lower is better)", color="#c4501b")
-    ax2.set_ylim(0, max(flip) * 1.25 if max(flip) > 0 else 1)
+    top = max(max(flip), summary["flip_median"] * WORST_OVER_MEDIAN)  # the target line shows too
+    ax2.set_ylim(0, top * 1.15 if top > 0 else 1)
     lines = ax.get_lines() + ax2.get_lines()[:2]
     ax.legend(lines, [x.get_label() for x in lines], loc="lower left", fontsize=8, framealpha=0.8)
     ax.set_title(title, fontsize=10)
