@@ -585,10 +585,14 @@ class AnimateResult:
     lights_inside: list[int] = dataclasses.field(default_factory=list)
 
 
-def store_identity(store) -> str:
-    """A digest of a store's creation time and stage records: it changes when the store is
-    acquired or built again, so frames rendered from an earlier build are not taken as done."""
-    doc = {"created": store.attrs.get("created"), "stages": store.attrs.get("stages")}
+def store_identity(store, stages: tuple[str, ...] | None = None) -> str:
+    """A digest of a store's creation time and stage records (all, or those named in
+    ``stages``): it changes when the store is acquired or built again, so frames rendered from an
+    earlier build are not taken as done."""
+    rec = store.attrs.get("stages") or {}
+    if stages is not None:
+        rec = {k: rec.get(k) for k in stages}
+    doc = {"created": store.attrs.get("created"), "stages": rec}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

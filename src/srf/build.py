@@ -36,7 +36,8 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
           hull_resolution: int | None = None, max_views: int | None = None,
           scheduler: str | None = None, workers: int | None = None,
           codec_psnr_db: float | None = None,
-          carve_tolerance: float | None = None) -> BuildResult:
+          carve_tolerance: float | None = None,
+          photo_consistency: bool | None = None) -> BuildResult:
     """Run the missing build stages of the store at ``path`` (all of them with ``force``).
 
     ``spacing_px`` (surfel spacing in acquisition pixels) and ``hull_resolution`` override the
@@ -47,7 +48,9 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
     this codec target (the store must keep its raw images). ``carve_tolerance`` in [0, 0.5): the
     fraction of the views that see a voxel it may lie outside the masks of and still be carved
     into the hull (srf.impostor.hull); recorded in the store's settings, and giving it rebuilds
-    the impostor.
+    the impostor. ``photo_consistency``: test the hull's visibility bits against the captures
+    (srf.impostor.consistency; the default for a new impostor); giving the other choice than the
+    store's impostor was built with rebuilds it.
     """
     from srf.cluster import check_cluster_args
 
@@ -66,7 +69,9 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
     if carve_tolerance is not None:
         carve_tolerance = _check_carve_tolerance(carve_tolerance)
     stages = store.attrs.get("stages", {})
-    if (force or target is not None or spacing_px is not None or hull_resolution is not None
+    built_pc = bool((stages.get("impostor", {}).get("photo_consistency") or {}).get("enabled", False))
+    pc_changed = photo_consistency is not None and bool(photo_consistency) != built_pc
+    if (force or pc_changed or target is not None or spacing_px is not None or hull_resolution is not None
             or carve_tolerance is not None
             or not stages.get("codes", {}).get("complete") or not stages.get("impostor", {}).get("complete")):
         store.check_writable()  # a build that cannot write would stop half-way
@@ -85,6 +90,8 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
         store.group.attrs["settings"] = s
         store.clear_stage("codes")
         store.group.attrs["codes_done"] = []
+    if pc_changed:
+        store.clear_stage("impostor")
     if spacing_px is not None or hull_resolution is not None or carve_tolerance is not None:
         s = store.settings
         if spacing_px is not None:
@@ -160,9 +167,16 @@ def build(path: str, force: bool = False, progress: ProgressFn | None = None,
                                          spacing_px=float(acq.surfel_spacing_px),
                                          bounds=store.attrs.get("bounds"),
                                          tolerance=float(acq.carve_tolerance))
+        pc: dict = {"enabled": False}
+        if photo_consistency is None or photo_consistency:
+            from srf.impostor.consistency import refine_visibility
+
+            surfels.vis_own, stats = refine_visibility(store, surfels)
+            pc = {"enabled": True, **stats}
         store.write_impostor(surfels, hv, hf)
         info: dict = {"complete": True, "surfels": int(len(surfels.p0)),
-                      "spacing": float(surfels.spacing), "hull_faces": int(len(hf))}
+                      "spacing": float(surfels.spacing), "hull_faces": int(len(hf)),
+                      "photo_consistency": pc}
         from srf.eval.impostor import mask_iou
 
         iou = mask_iou(store.rig, store.masks(), hv, hf)
@@ -275,6 +289,10 @@ def store_info(store: SrfStore) -> dict:
             d[k] = imp[k]
     if "seconds" in imp:
         d["impostor_seconds"] = imp["seconds"]
+    pc = imp.get("photo_consistency")
+    if isinstance(pc, dict) and pc.get("enabled") and pc.get("pairs"):
+        # the share of visible (surfel, camera) pairs a deformed frame does not blend (design §6)
+        d["photo_inconsistent_pairs"] = float(pc["dropped"]) / float(pc["pairs"])
     for k, v in list(d.items()):
         if isinstance(v, (np.floating, np.integer)):
             d[k] = v.item()

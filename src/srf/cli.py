@@ -313,6 +313,7 @@ def build(
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Dask scheduler address: compress views on that cluster."),
     workers: Optional[int] = typer.Option(None, "--workers", help="Compress views on a local Dask cluster of N processes."),
     codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help="Re-encode every view at this codec PSNR target in dB (needs the raw images)."),
+    photo_consistency: Optional[bool] = typer.Option(None, "--photo-consistency/--no-photo-consistency", help="Clear the visibility bits of cameras whose images disagree with the surfel's other cameras (they see another surface: the hull's error); on by default; the other choice rebuilds the impostor."),
 ):
     """Build the impostor (visual hull surfels with visibility) and the codes of a store."""
     from srf.build import build as run
@@ -324,7 +325,8 @@ def build(
 
         res = run(store, force=force, progress=cb, evaluate=not no_eval, spacing_px=spacing_px,
                   hull_resolution=hull_resolution, scheduler=scheduler, workers=workers,
-                  codec_psnr_db=codec_psnr, carve_tolerance=carve_tolerance)
+                  codec_psnr_db=codec_psnr, carve_tolerance=carve_tolerance,
+                  photo_consistency=photo_consistency)
     if res.stages_run:
         out.print("built " + ", ".join(f"{s} ({res.seconds[s]:.1f} s)" for s in res.stages_run),
                   highlight=False)

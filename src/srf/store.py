@@ -15,7 +15,7 @@ Layout (V views, L lights, H x W images, T pixel tile, K code components, N surf
     codes/rank, codes/wide (V,H/t,W/t,3) u1  per codec tile: rows used, rows with 8-bit coefficients
     codes/psnr_db, codes/raw_bytes, codes/code_bytes (V,)    per-view codec statistics
     progress/acquired (V,) u1                1 once every array of that view is written
-    impostor/p0 u0 v0 r0 (N,3) f4   impostor/vis (N, ceil(V/8)) u1
+    impostor/p0 u0 v0 r0 (N,3) f4   impostor/vis (N, ceil(V/8)) u1   impostor/vis_own (optional, as vis)
     impostor/hull_vertices (Nv,3) f4   impostor/hull_faces (F,3) i4
 
 Every chunk is zstd-compressed and carries a crc32c checksum, so corruption is detected on read.
@@ -46,7 +46,7 @@ SRF_FORMAT = 1
 _COMPRESSORS = (ZstdCodec(level=3), Crc32cCodec())
 
 RIG_ARRAYS = ("K", "R", "t", "size", "light_dir", "light_rgb")
-IMPOSTOR_ARRAYS = ("p0", "u0", "v0", "r0", "vis", "hull_vertices", "hull_faces")
+IMPOSTOR_ARRAYS = ("p0", "u0", "v0", "r0", "vis", "hull_vertices", "hull_faces", "vis_own")  # vis_own optional
 CODE_STATS = ("psnr_db", "raw_bytes", "code_bytes")
 
 
@@ -195,6 +195,8 @@ class SrfStore:
             for name in ("p0", "u0", "v0", "r0"):
                 self._check(f"impostor/{name}", (n, 3), ("float32",))
             self._check("impostor/vis", (n, (V + 7) // 8), ("uint8",))
+            if self.has("impostor/vis_own"):
+                self._check("impostor/vis_own", (n, (V + 7) // 8), ("uint8",))
             for name, dt in (("hull_vertices", "float32"), ("hull_faces", "int32")):
                 shape = self._require_array(f"impostor/{name}").shape
                 self._check(f"impostor/{name}", (shape[0] if shape else 0, 3), (dt,))
@@ -272,7 +274,8 @@ class SrfStore:
                 out += [(f"codes/{n}", self.group[f"codes/{n}"], coded) for n in CODE_ARRAYS]
                 out += [(f"codes/{n}", self.group[f"codes/{n}"], None) for n in CODE_STATS]
         if stages.get("impostor", {}).get("complete"):
-            out += [(f"impostor/{n}", self.group[f"impostor/{n}"], None) for n in IMPOSTOR_ARRAYS]
+            out += [(f"impostor/{n}", self.group[f"impostor/{n}"], None) for n in IMPOSTOR_ARRAYS
+                    if n != "vis_own" or self.has("impostor/vis_own")]
         return out
 
     def _member(self, name: str, kind: type, what: str):
@@ -631,6 +634,8 @@ class SrfStore:
             "hull_vertices": np.asarray(hull_vertices, np.float32),
             "hull_faces": np.asarray(hull_faces, np.int32),
         }
+        if getattr(surfels, "vis_own", None) is not None:
+            arrays["vis_own"] = surfels.vis_own
         for name, a in arrays.items():
             a = np.ascontiguousarray(a)
             chunks = (min(len(a), 1 << 16),) + a.shape[1:] if len(a) else a.shape
@@ -653,7 +658,8 @@ class SrfStore:
             n2 = np.einsum("ij,ij->i", arrays[name], arrays[name])
             if len(n2) and n2.min() <= 0:
                 raise StoreError(f"{self.path}: impostor/{name} surfel {int(np.argmin(n2))} has a zero tangent axis")
-        return Surfels(**arrays, vis=self.read("impostor/vis"), spacing=float(ig.attrs["spacing"]))
+        own = self.read("impostor/vis_own") if self.has("impostor/vis_own") else None
+        return Surfels(**arrays, vis=self.read("impostor/vis"), spacing=float(ig.attrs["spacing"]), vis_own=own)
 
     def hull(self) -> tuple[np.ndarray, np.ndarray]:
         """The visual hull's mesh: vertices (Nv, 3) f4, finite; faces (F, 3) i4 into them."""

@@ -125,8 +125,9 @@ def truth_frame(scene, anim, t: float, spp: int, store_settings: dict, env_light
 def _digest(anim, store, settings: TruthSettings, spp: int) -> str:
     from srf.animate import store_identity
 
-    # the store's identity too: acquired again (another model of the scene), its truth differs
-    doc = {"scene": anim.digest, "store": store_identity(store), "spp": spp,
+    # the acquisition's identity too: acquired again (another model of the scene), its truth
+    # differs; a rebuilt impostor or new codes do not change it
+    doc = {"scene": anim.digest, "store": store_identity(store, ("acquire",)), "spp": spp,
            "env_lights": settings.env_lights, "seed": settings.seed}
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 

@@ -33,7 +33,8 @@ class Surfels:
     p0 (N, 3) f4 rest positions; u0, v0 (N, 3) f4 orthogonal tangent axes of length = splat
     radius; r0 (N, 3) f4 Rodrigues vectors of R0 = [u0/|u0|, v0/|v0|, n0]; vis (N, ceil(V/8)) u1
     packed visibility bits (camera c: ``(vis[n, c >> 3] >> (c & 7)) & 1``) or None; spacing: the
-    sampling distance h.
+    sampling distance h; vis_own: the bits of the cameras that see the surfel's own surface (the
+    photo-consistent subset of vis, :mod:`srf.impostor.consistency`), same layout, or None.
     """
 
     p0: np.ndarray
@@ -42,6 +43,7 @@ class Surfels:
     r0: np.ndarray
     vis: np.ndarray | None
     spacing: float
+    vis_own: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.p0.shape[0])

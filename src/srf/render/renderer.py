@@ -75,6 +75,19 @@ class Frame:
 
 
 
+def _uniform(J, keep) -> bool:
+    """True when every kept surfel's Jacobian J (N, 3, 3) is the same matrix (to 1e-6
+    relative): the warp moves the object as a whole (identity, rigid or affine), keeping what
+    occludes what. Without Jacobians (None): False."""
+    if J is None:
+        return False
+    Jk = J if keep is None else J[keep]
+    if not len(Jk):
+        return True
+    J0 = Jk[0]
+    return bool(np.abs(Jk - J0).max() <= 1e-6 * max(1.0, float(np.abs(J0).max())))
+
+
 class Renderer:
     """Renders a built store. Keeps the surfels and a warm chunk cache across frames."""
 
@@ -89,6 +102,7 @@ class Renderer:
         self._keep_all = None  # (N,) all-True keep mask of the cull, made on first use
         self._light_cand = ulr.LightCandidates()  # kept across frames
         self._dense_buf = None  # the buffer of the dense light weights (_dense_out)
+        self._own_bits = False  # this frame blends over vis_own (set per frame by render)
         self.reconfigure(options if options is not None else RenderOptions())
 
     def reconfigure(self, options: RenderOptions) -> None:
@@ -116,10 +130,17 @@ class Renderer:
             sampling = "nearest" if px <= 0.5 else "bilinear"
         self.sampling = sampling
         # the cameras ULR chooses from: all views, or a subset (its own rig and visibility bits)
+        # a deformed frame takes only the cameras that see each surfel's own surface (vis_own,
+        # where the store has it): a hull surfel carries its samples to a new place, and a
+        # sample of another surface (an occluder beside it) would paint that surface there
+        own = self.surfels.vis_own
         self.ulr_rig, self.ulr_vis, self.view_map = self.rig, self.surfels.vis, None
+        self.ulr_vis_own = own
         if self.options.views is not None:
             self.ulr_rig, self.ulr_vis, self.view_map = ulr.restrict_views(
                 self.rig, self.surfels.vis, self.options.views)
+            if own is not None:
+                self.ulr_vis_own = ulr.restrict_views(self.rig, own, self.options.views)[1]
         # the lights ULR chooses from: all, or a subset (held-out lights) mapped back to the
         # store's indices before the look-ups
         self.light_rig, self.light_map = self.rig, None
@@ -342,6 +363,9 @@ class Renderer:
                 raise InputError(f"keep must have shape ({len(p)},), got {keep.shape}")
             kept = keep if kept is None else kept & keep
         a = self._active(camera, p, u, v, kept)
+        # the cameras a frame blends over (_camera_blend): the hull's bits, or each surfel's own
+        # where the object deforms (not merely moves as a whole)
+        self._own_bits = deformed is not None and self.ulr_vis_own is not None and not _uniform(J, kept)
         pa, ua, va = _kf.gather_rows(p, u, v, a)
         stats["surfels"] = len(p)
         stats["surfels_active"] = len(a)
@@ -460,7 +484,7 @@ class Renderer:
         ``execute_ops``, the frame's operations (keyed by active surfel) instead of the radiance
         (per-pixel look-ups execute them at the pixels' own points)."""
         opt = self.options
-        cb = self._camera_blend(a, v_acq, stats)
+        cb = self._camera_blend(a, v_acq, stats, deformed)
         stats["sampling"] = self.sampling
         if self.sampling == "nearest":
             # bilinear interpolation at a pixel center is exactly that pixel
@@ -529,16 +553,19 @@ class Renderer:
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
         return radiance, es.unsampled
 
-    def _camera_blend(self, a, v_acq, stats) -> ulr.CameraBlend:
+    def _camera_blend(self, a, v_acq, stats, deformed: bool = False) -> ulr.CameraBlend:
         """The ULR camera blend of the active surfels a (n,) with view directions v_acq (n, 3)
-        f8 (acquisition space), cameras as indices of the full rig; sets ms_camera_weights and
-        the view-extrapolation statistics (paper Fig. 12: surfels whose best camera looks at
-        them from more than EXTRAPOLATION_DEG away from the wanted direction)."""
+        f8 (acquisition space), cameras as indices of the full rig; sets ms_camera_weights, the
+        visibility bits used (``vis``: "hull", or "own" where the frame deforms the object, not
+        only moves it as a whole, and the store has them) and the view-extrapolation statistics (paper Fig. 12: surfels whose best camera
+        looks at them from more than EXTRAPOLATION_DEG away from the wanted direction)."""
         sf = self.surfels
         a = np.ascontiguousarray(a, np.int64)
         t0 = time.perf_counter()
+        use_own = deformed and self._own_bits
+        stats["vis"] = "own" if use_own else "hull"
         # the queries gathered in one pass, already in the layout camera_weights wants
-        p0a, visa = _kf.gather_query(sf.p0, np.ascontiguousarray(self.ulr_vis), a)
+        p0a, visa = _kf.gather_query(sf.p0, np.ascontiguousarray(self.ulr_vis_own if use_own else self.ulr_vis), a)
         cb = ulr.camera_weights(p0a, v_acq, self.ulr_rig, visa, k=self.options.k_cameras)
         if self.view_map is not None:
             cb.cam = np.where(cb.cam >= 0, self.view_map[np.maximum(cb.cam, 0)], -1).astype(np.int32)

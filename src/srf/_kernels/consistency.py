@@ -1,0 +1,162 @@
+"""Numba kernel of the visibility bits' photo-consistency test (srf.impostor.consistency), with
+its plain-NumPy twin ``pair_scores_ref``; the tests compare them.
+
+Per surfel (a CSR segment of its visible (surfel, camera) pairs): the reference colour is the
+per-channel weighted median over the tested pairs; each tested pair gets the score
+``max(darker / log_dark, chroma / chroma_tol, 0)`` with ``darker = log(ref_lum + floor) -
+log(lum + floor)`` (lum the mean of the channels) and ``chroma`` the distance of ``rgb + floor/3``
+from the cone of non-negative combinations of the reference colour and white (the surfel's own
+colour, brighter or darker, plus a highlight), over its length. A pair with a score
+above 1 disagrees; the surfel's ``min_cams`` lowest scores (all, with fewer pairs) are capped at 1
+so that they are kept. Untested pairs score 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import prange
+
+
+@numba.njit(cache=True, inline="always")
+def _wmedian(x, w, n, order):
+    """Weighted median of x[:n] with weights w[:n] (all > 0): the smallest value whose
+    cumulative weight (ascending) reaches half the total. order (>= n,) i8 scratch."""
+    o = np.argsort(x[:n], kind="mergesort")
+    tot = 0.0
+    for i in range(n):
+        tot += w[i]
+    acc = 0.0
+    for i in range(n):
+        acc += w[o[i]]
+        if acc >= 0.5 * tot:
+            return x[o[i]]
+    return x[o[n - 1]]
+
+
+@numba.njit(cache=True, inline="always")
+def _cone_residual(c0, c1, c2, e0, e1, e2, s3):
+    """Distance of c from the cone {a e + b w : a, b >= 0} (e the unit reference colour, w
+    the unit white (s3, s3, s3)) over |c|: a non-negative least-squares fit in two unknowns."""
+    cc = c0 * c0 + c1 * c1 + c2 * c2
+    ce = c0 * e0 + c1 * e1 + c2 * e2
+    cw = (c0 + c1 + c2) * s3
+    g = (e0 + e1 + e2) * s3
+    det = 1.0 - g * g
+    best = cc - max(ce, 0.0) ** 2  # on e alone
+    best = min(best, cc - max(cw, 0.0) ** 2)  # on white alone
+    if det > 1e-12:
+        a = (ce - g * cw) / det
+        b = (cw - g * ce) / det
+        if a >= 0.0 and b >= 0.0:
+            d0, d1, d2 = c0 - a * e0 - b * s3, c1 - a * e1 - b * s3, c2 - a * e2 - b * s3
+            best = min(best, d0 * d0 + d1 * d1 + d2 * d2)
+    return math.sqrt(max(best, 0.0)) / max(math.sqrt(cc), 1e-30)
+
+
+@numba.njit(cache=True, parallel=True)
+def pair_scores(start, rgb, weight, ok, floor, log_dark, chroma_tol, min_cams):
+    """Scores (P,) f4 of the pairs (module docstring). start (N + 1,) i8 CSR offsets; rgb
+    (P, 3) f4 colours; weight (P,) f4 >= 0; ok (P,) bool tested; floor, log_dark, chroma_tol
+    > 0; min_cams >= 0."""
+    N = start.shape[0] - 1
+    P = rgb.shape[0]
+    score = np.zeros(P, np.float32)
+    s3 = 1.0 / math.sqrt(3.0)
+    for s in prange(N):
+        a, b = start[s], start[s + 1]
+        n = b - a
+        if n == 0:
+            continue
+        xs = np.empty((3, n), np.float64)
+        ws = np.empty(n, np.float64)
+        order = np.empty(n, np.int64)
+        m = 0
+        wsum = 0.0
+        for i in range(a, b):
+            if ok[i]:
+                for k in range(3):
+                    xs[k, m] = rgb[i, k]
+                ws[m] = weight[i]
+                wsum += weight[i]
+                m += 1
+        if m > 0:
+            if wsum <= 0.0:  # every tested camera grazes: equal weights
+                for i in range(m):
+                    ws[i] = 1.0
+            r0 = _wmedian(xs[0], ws, m, order)
+            r1 = _wmedian(xs[1], ws, m, order)
+            r2 = _wmedian(xs[2], ws, m, order)
+            ref_lum = (r0 + r1 + r2) / 3.0
+            f3 = floor / 3.0
+            q0, q1, q2 = r0 + f3, r1 + f3, r2 + f3
+            qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+            e0, e1, e2 = q0 / qn, q1 / qn, q2 / qn
+            for i in range(a, b):
+                if not ok[i]:
+                    continue
+                c0, c1, c2 = rgb[i, 0] + f3, rgb[i, 1] + f3, rgb[i, 2] + f3
+                lum = (rgb[i, 0] + rgb[i, 1] + rgb[i, 2]) / 3.0
+                darker = math.log(max(ref_lum, 0.0) + floor) - math.log(max(lum, 0.0) + floor)
+                chroma = _cone_residual(c0, c1, c2, e0, e1, e2, s3)
+                score[i] = max(darker / log_dark, chroma / chroma_tol, 0.0)
+        # keep the min_cams most consistent pairs
+        keep = min(min_cams, n)
+        below = 0
+        for i in range(a, b):
+            if score[i] <= 1.0:
+                below += 1
+        if below < keep:
+            o = np.argsort(score[a:b], kind="mergesort")
+            for i in range(keep):
+                j = a + o[i]
+                if score[j] > 1.0:
+                    score[j] = 1.0
+    return score
+
+
+def _cone_residual_ref(c, e, w):
+    """NumPy twin of :func:`_cone_residual` (scipy's NNLS on the 3 x 2 system)."""
+    from scipy.optimize import nnls
+
+    _, r = nnls(np.stack([e, w], axis=1), c)
+    return r / max(np.linalg.norm(c), 1e-30)
+
+
+def pair_scores_ref(start, rgb, weight, ok, floor, log_dark, chroma_tol, min_cams):
+    """NumPy twin of :func:`pair_scores` (a loop over surfels, each vectorized)."""
+    P = len(rgb)
+    score = np.zeros(P, np.float32)
+    white = np.ones(3) / np.sqrt(3.0)
+    for s in range(len(start) - 1):
+        a, b = int(start[s]), int(start[s + 1])
+        if b == a:
+            continue
+        sl = slice(a, b)
+        t = np.flatnonzero(ok[sl]) + a
+        if len(t):
+            x = rgb[t].astype(np.float64)
+            w = weight[t].astype(np.float64)
+            if w.sum() <= 0:
+                w = np.ones_like(w)
+            ref = np.empty(3)
+            for k in range(3):
+                o = np.argsort(x[:, k], kind="mergesort")
+                cw = np.cumsum(w[o])
+                ref[k] = x[o[np.searchsorted(cw, 0.5 * cw[-1])], k]
+            q = ref + floor / 3.0
+            e = q / np.linalg.norm(q)
+            c = x + floor / 3.0
+            chroma = np.array([_cone_residual_ref(ci, e, white) for ci in c])
+            darker = np.log(max(ref.mean(), 0.0) + floor) - np.log(np.maximum(x.mean(axis=1), 0.0) + floor)
+            score[t] = np.maximum(np.maximum(darker / log_dark, chroma / chroma_tol), 0.0)
+        keep = min(min_cams, b - a)
+        if np.count_nonzero(score[sl] <= 1.0) < keep:
+            o = np.argsort(score[sl], kind="mergesort")[:keep] + a
+            score[o] = np.minimum(score[o], 1.0)
+    return score
+
+
+__all__ = ["pair_scores", "pair_scores_ref"]
