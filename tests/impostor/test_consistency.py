@@ -184,8 +184,9 @@ def test_build_without_photo_consistency_keeps_the_hull_bits(store_copy):
 
 
 def test_frames_that_deform_blend_over_the_own_bits(demo_store):
-    """Undeformed, rigidly moved and identity frames use the hull's bits (what each ray sees
-    stays in front of what it saw); the arm lift uses vis_own, and its render changes."""
+    """Undeformed and identity frames use the hull's bits everywhere; the arm lift uses vis_own
+    for the surfels it moves apart from their surroundings (the arm's root and what lies beside
+    the arm), not for the base, and its render changes there."""
     from srf.render import Renderer, RenderOptions
     from srf.render.lights import PointLight
     from srf.rig import Camera
@@ -197,14 +198,52 @@ def test_frames_that_deform_blend_over_the_own_bits(demo_store):
     cam = Camera.orbit(40, 20, 3.6, 32, 96, 96)
     lights = [PointLight(position=(1.6, -1.2, 1.4), rgb=(9.0, 7.0, 5.0))]
     sf = r.surfels
-    assert r.render(cam, lights).stats["vis"] == "hull"
-    eye = np.broadcast_to(np.eye(3), (len(sf.p0), 3, 3))
-    assert r.render(cam, lights, deformed=(sf.p0, sf.u0, sf.v0, eye)).stats["vis"] == "hull"
-    bent = r.deform(parse_warp("skin:rig=doll,arm=left,angle=110"), 0.0)
-    f_own = r.render(cam, lights, deformed=bent)
-    assert f_own.stats["vis"] == "own"
+    assert r.render(cam, lights).stats["surfels_own_bits"] == 0
+    eye = np.ascontiguousarray(np.broadcast_to(np.eye(3), (len(sf.p0), 3, 3)))
+    assert r.render(cam, lights, deformed=(sf.p0, sf.u0, sf.v0, eye)).stats["surfels_own_bits"] == 0
+    lift = r.deform(parse_warp("skin:rig=doll,arm=left,angle=110"), 0.0)
+    f_own = r.render(cam, lights, deformed=lift)
+    n = f_own.stats["surfels_own_bits"]
+    assert 0 < n < 0.2 * f_own.stats["surfels_active"]
+    flagged = np.flatnonzero(r._own_bits)
+    assert np.all(sf.p0[flagged, 2] > -0.3)  # near the arm (z 0.25 .. -0.07), none on the base
     own, r.ulr_vis_own = r.ulr_vis_own, None  # as a store without vis_own
-    f_hull = r.render(cam, lights, deformed=bent)
+    f_hull = r.render(cam, lights, deformed=lift)
     r.ulr_vis_own = own
-    assert f_hull.stats["vis"] == "hull"
+    assert f_hull.stats["surfels_own_bits"] == 0
     assert not np.array_equal(f_own.rgb, f_hull.rgb)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_moved_apart_kernel_matches_twin_and_laws(seed):
+    from srf._kernels.consistency import moved_apart, moved_apart_ref
+
+    rng = np.random.default_rng(seed)
+    N = 3000
+    p0 = rng.uniform(-1, 1, (N, 3)).astype(np.float32)
+    nbr = pc.motion_neighbours(p0)
+    a = np.sort(rng.choice(N, 2000, replace=False)).astype(np.int64)
+    h = 0.01
+    # a rigid motion and a smooth twist move nothing apart; a cut (half the points displaced) does
+    Q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    Q *= np.sign(np.linalg.det(Q))
+    rigid = (p0.astype(np.float64) @ Q.T + 0.3).astype(np.float32)
+    J = np.ascontiguousarray(np.broadcast_to(Q, (N, 3, 3)))
+    assert not moved_apart(rigid, p0, J, nbr, a, h, 0.5).any()
+    th = 0.2 * p0[:, 2].astype(np.float64)
+    c, s_ = np.cos(th), np.sin(th)
+    x, y, z = (p0[:, k].astype(np.float64) for k in range(3))
+    tw = np.stack([c * x - s_ * y, s_ * x + c * y, z], axis=1).astype(np.float32)
+    Jt = np.zeros((N, 3, 3))
+    Jt[:, 0, 0], Jt[:, 0, 1], Jt[:, 0, 2] = c, -s_, -0.2 * (s_ * x + c * y)
+    Jt[:, 1, 0], Jt[:, 1, 1], Jt[:, 1, 2] = s_, c, 0.2 * (c * x - s_ * y)
+    Jt[:, 2, 2] = 1.0
+    assert not moved_apart(tw, p0, Jt, nbr, a, h, 0.5).any()
+    cut = p0.copy()
+    cut[p0[:, 0] > 0.5, 1] += 0.5
+    eye = np.ascontiguousarray(np.broadcast_to(np.eye(3), (N, 3, 3)))
+    got = moved_apart(cut, p0, eye, nbr, a, h, 0.5)
+    np.testing.assert_array_equal(got, moved_apart_ref(cut, p0, eye, nbr, a, h, 0.5))
+    np.testing.assert_array_equal(moved_apart(tw, p0, Jt, nbr, a, h, 0.01), moved_apart_ref(tw, p0, Jt, nbr, a, h, 0.01))
+    near_cut = np.abs(p0[a, 0] - 0.5) < 0.05
+    assert got[near_cut].mean() > 0.9 and not got[np.abs(p0[a, 0] - 0.5) > 1.0].any()  # beyond the reach

@@ -9,6 +9,13 @@ from the cone of non-negative combinations of the reference colour and white (th
 colour, brighter or darker, plus a highlight), over its length. A pair with a score
 above 1 disagrees; the surfel's ``min_cams`` lowest scores (all, with fewer pairs) are capped at 1
 so that they are kept. Untested pairs score 0.
+
+``moved_apart`` (twin ``moved_apart_ref``): which surfels a deformation moves apart from their
+surroundings (srf.render.Renderer: those blend over the photo-consistent bits). For surfel s
+with deformed position p_s, Jacobian J_s and rest neighbours n: ``max_n |(p_n - p_s) - J_s (p0_n -
+p0_s)| / max(|p0_n - p0_s|, h)`` above ``thr``: what the first-order motion of the surfel does
+not explain (an arm lifted away from the belt beside it; a smooth twist or bend leaves about
+|p0_n - p0_s| |grad J|, a few hundredths).
 """
 
 from __future__ import annotations
@@ -159,4 +166,45 @@ def pair_scores_ref(start, rgb, weight, ok, floor, log_dark, chroma_tol, min_cam
     return score
 
 
-__all__ = ["pair_scores", "pair_scores_ref"]
+@numba.njit(cache=True, parallel=True)
+def moved_apart(p, p0, J, nbr, a, h, thr):
+    """(n,) bool for the active surfels a (n,) i8 (module docstring): p (N, 3) f4 deformed
+    positions, p0 (N, 3) f4 rest positions, J (N, 3, 3) f8 Jacobians, nbr (N, K) i4 rest
+    neighbours (-1 padding), h > 0 the surfel spacing, thr > 0."""
+    n = a.shape[0]
+    K = nbr.shape[1]
+    out = np.zeros(n, np.bool_)
+    for i in prange(n):
+        s = a[i]
+        worst = 0.0
+        for k in range(K):
+            m = nbr[s, k]
+            if m < 0 or m == s:
+                continue
+            d0 = p0[m, 0] - p0[s, 0]
+            d1 = p0[m, 1] - p0[s, 1]
+            d2 = p0[m, 2] - p0[s, 2]
+            e0 = (p[m, 0] - p[s, 0]) - (J[s, 0, 0] * d0 + J[s, 0, 1] * d1 + J[s, 0, 2] * d2)
+            e1 = (p[m, 1] - p[s, 1]) - (J[s, 1, 0] * d0 + J[s, 1, 1] * d1 + J[s, 1, 2] * d2)
+            e2 = (p[m, 2] - p[s, 2]) - (J[s, 2, 0] * d0 + J[s, 2, 1] * d1 + J[s, 2, 2] * d2)
+            r = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) / max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2), h)
+            if r > worst:
+                worst = r
+        out[i] = worst > thr
+    return out
+
+
+def moved_apart_ref(p, p0, J, nbr, a, h, thr):
+    """NumPy twin of :func:`moved_apart`."""
+    p, p0, J = np.asarray(p, np.float64), np.asarray(p0, np.float64), np.asarray(J, np.float64)
+    nb = nbr[a]  # (n, K)
+    valid = (nb >= 0) & (nb != a[:, None])
+    m = np.where(valid, nb, a[:, None])
+    d0 = p0[m] - p0[a][:, None]
+    e = (p[m] - p[a][:, None]) - np.einsum("nij,nkj->nki", J[a], d0)
+    r = np.linalg.norm(e, axis=2) / np.maximum(np.linalg.norm(d0, axis=2), h)
+    r = np.where(valid, r, 0.0)
+    return r.max(axis=1, initial=0.0) > thr
+
+
+__all__ = ["moved_apart", "moved_apart_ref", "pair_scores", "pair_scores_ref"]

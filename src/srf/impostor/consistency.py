@@ -20,6 +20,17 @@ reference (an occluder's shadowed side, a crease, the background at an edge). It
 but every surfel keeps its ``MIN_CAMERAS`` most consistent cameras (all of them when it has no
 more). Pairs whose sample is mostly outside the view's mask, or whose irradiance is negligible,
 are not tested (and kept).
+
+Which surfels of a frame take these bits (``moved_apart``, srf.render.Renderer): those that the
+deformation moves apart from their surroundings. A smooth warp (twist, bend, sway) moves a
+neighbourhood together, occluder and occluded alike, and each ray's sample stays right for the
+lumigraph, as for the undeformed object: there the hull's bits keep the cameras whose samples
+are merely misregistered by the hull (a textured surface's neighbouring texels), which the nearest
+views need. An arm lifted away from the belt beside it is what the first-order motion of the belt's
+surfels does not explain. The test looks at ``MOTION_NEIGHBOURS`` rest neighbours among every
+``MOTION_SUBSAMPLE``-th surfel (a reach of several surfel spacings, across the gap between an arm and
+the body) and takes the own bits where the unexplained motion exceeds ``MOVED_APART`` of the
+distance.
 """
 
 from __future__ import annotations
@@ -45,6 +56,14 @@ MIN_COVERAGE = 0.5
 #: Colours are compared above this fraction of the 99th percentile of all sampled values (a
 #: floor that keeps the log and the chroma of near-black samples from deciding anything).
 FLOOR = 0.01
+
+
+#: Rest neighbours per surfel for the local-motion test, among every MOTION_SUBSAMPLE-th surfel.
+MOTION_NEIGHBOURS = 16
+MOTION_SUBSAMPLE = 16
+#: Unexplained motion, as a fraction of the neighbour's rest distance, above which a surfel blends
+#: over its own bits.
+MOVED_APART = 0.5
 
 
 @dataclass
@@ -145,5 +164,22 @@ def refine_visibility(store, surfels: Surfels, progress=None) -> tuple[np.ndarra
     return pack_bits(vis), stats
 
 
-__all__ = ["CHROMA_TOLERANCE", "DARK_RATIO", "MIN_CAMERAS", "PairSamples", "irradiance", "refine_visibility",
+def motion_neighbours(p0: np.ndarray, seed: int = 0) -> np.ndarray:
+    """(N, K) i4 rest neighbours of each surfel for the local-motion test: the
+    ``MOTION_NEIGHBOURS`` nearest among a fixed random ``1 / MOTION_SUBSAMPLE`` of the surfels (all
+    of them for small sets)."""
+    from scipy.spatial import cKDTree
+
+    N = len(p0)
+    if N < 2:
+        return np.full((N, 0), -1, np.int32)
+    m = max(min(N, MOTION_NEIGHBOURS + 1), N // MOTION_SUBSAMPLE)
+    sub = np.sort(np.random.default_rng(seed).choice(N, m, replace=False))
+    k = min(MOTION_NEIGHBOURS, m)
+    _, j = cKDTree(np.asarray(p0, np.float64)[sub]).query(np.asarray(p0, np.float64), k=k)
+    return sub[np.asarray(j).reshape(N, k)].astype(np.int32)
+
+
+__all__ = ["CHROMA_TOLERANCE", "DARK_RATIO", "MIN_CAMERAS", "MOTION_NEIGHBOURS", "MOTION_SUBSAMPLE", "MOVED_APART",
+           "PairSamples", "irradiance", "motion_neighbours", "refine_visibility",
            "sample_pairs"]

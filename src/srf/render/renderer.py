@@ -102,7 +102,8 @@ class Renderer:
         self._keep_all = None  # (N,) all-True keep mask of the cull, made on first use
         self._light_cand = ulr.LightCandidates()  # kept across frames
         self._dense_buf = None  # the buffer of the dense light weights (_dense_out)
-        self._own_bits = False  # this frame blends over vis_own (set per frame by render)
+        self._own_bits = None  # (N,) bool: surfels of this frame that blend over vis_own (render)
+        self._motion_nbr = None  # rest neighbours of the local-motion test, made on first use
         self.reconfigure(options if options is not None else RenderOptions())
 
     def reconfigure(self, options: RenderOptions) -> None:
@@ -364,8 +365,11 @@ class Renderer:
             kept = keep if kept is None else kept & keep
         a = self._active(camera, p, u, v, kept)
         # the cameras a frame blends over (_camera_blend): the hull's bits, or each surfel's own
-        # where the object deforms (not merely moves as a whole)
-        self._own_bits = deformed is not None and self.ulr_vis_own is not None and not _uniform(J, kept)
+        # where the deformation moves it apart from its surroundings (not where the object
+        # moves as a whole, or a neighbourhood moves together)
+        self._own_bits = None
+        if deformed is not None and self.ulr_vis_own is not None and J is not None and not _uniform(J, kept):
+            self._own_bits = self._moved_apart(p, J, a)
         pa, ua, va = _kf.gather_rows(p, u, v, a)
         stats["surfels"] = len(p)
         stats["surfels_active"] = len(a)
@@ -553,19 +557,38 @@ class Renderer:
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
         return radiance, es.unsampled
 
+    def _moved_apart(self, p, J, a) -> np.ndarray:
+        """(N,) bool: the active surfels a (n,) that the deformation (positions p (N, 3),
+        Jacobians J (N, 3, 3)) moves apart from their surroundings
+        (srf._kernels.consistency.moved_apart); they blend over their own bits."""
+        from srf._kernels.consistency import moved_apart
+        from srf.impostor.consistency import MOVED_APART, motion_neighbours
+
+        sf = self.surfels
+        if self._motion_nbr is None:
+            self._motion_nbr = motion_neighbours(sf.p0)
+        out = np.zeros(len(sf.p0), bool)
+        a = np.ascontiguousarray(a, np.int64)
+        out[a] = moved_apart(np.ascontiguousarray(p, np.float32), sf.p0, np.ascontiguousarray(J, np.float64),
+                             self._motion_nbr, a, float(sf.spacing), float(MOVED_APART))
+        return out
+
     def _camera_blend(self, a, v_acq, stats, deformed: bool = False) -> ulr.CameraBlend:
         """The ULR camera blend of the active surfels a (n,) with view directions v_acq (n, 3)
         f8 (acquisition space), cameras as indices of the full rig; sets ms_camera_weights, the
-        visibility bits used (``vis``: "hull", or "own" where the frame deforms the object, not
-        only moves it as a whole, and the store has them) and the view-extrapolation statistics (paper Fig. 12: surfels whose best camera
+        count of surfels blended over their own visibility bits (``surfels_own_bits``: those the
+        deformation moves apart from their surroundings, where the store has the bits) and the
+        view-extrapolation statistics (paper Fig. 12: surfels whose best camera
         looks at them from more than EXTRAPOLATION_DEG away from the wanted direction)."""
         sf = self.surfels
         a = np.ascontiguousarray(a, np.int64)
         t0 = time.perf_counter()
-        use_own = deformed and self._own_bits
-        stats["vis"] = "own" if use_own else "hull"
         # the queries gathered in one pass, already in the layout camera_weights wants
-        p0a, visa = _kf.gather_query(sf.p0, np.ascontiguousarray(self.ulr_vis_own if use_own else self.ulr_vis), a)
+        p0a, visa = _kf.gather_query(sf.p0, np.ascontiguousarray(self.ulr_vis), a)
+        own = self._own_bits[a] if deformed and self._own_bits is not None else None
+        stats["surfels_own_bits"] = int(np.count_nonzero(own)) if own is not None else 0
+        if stats["surfels_own_bits"]:
+            visa[own] = self.ulr_vis_own[a[own]]
         cb = ulr.camera_weights(p0a, v_acq, self.ulr_rig, visa, k=self.options.k_cameras)
         if self.view_map is not None:
             cb.cam = np.where(cb.cam >= 0, self.view_map[np.maximum(cb.cam, 0)], -1).astype(np.int32)
