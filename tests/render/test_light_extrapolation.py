@@ -19,6 +19,9 @@ from srf.rig import Rig, get_preset
 from srf.store import SrfStore
 
 COS = float(np.cos(np.radians(LIGHT_EXTRAPOLATION_DEG)))
+# what the cosine prior must gain over linear blending (measured: side 16.85 against 10.33 dB,
+# back 18.86 against 0.29 dB)
+MARGIN_DB = {"side": 4.0, "back": 10.0}
 
 
 def _unit(x):
@@ -122,3 +125,37 @@ def test_light_subset_on_per_view_sets(fixed):
     np.testing.assert_array_equal(full, same)
     without = Renderer(st, RenderOptions(lights=tuple(i for i in range(st.n_lights) if i != j)))
     assert np.abs(without.render(st.rig.camera(v), light).rgb - full).max() > 1e-3
+
+
+@pytest.mark.parametrize("where", ["side", "back"])
+def test_cosine_prior_extrapolates_camera_fixed_lights(fixed, where):
+    """Lights fixed to the cameras cover a cone around each view. A new light from the side or
+    from behind the object lies outside every set the surfels blend from: linear blending
+    shades them with the nearest (frontal) lights, as if lit from the front; the cosine prior
+    scales each blend by the surfel's cosine to the new light over the blend's (design §11), so
+    the side light shades the side it faces, and a light from behind leaves the front dark.
+    Scored against the stage's render of the same view and light."""
+    from srf.capture.scenes import builtin_scene
+    from srf.capture.stage import DirectionalLights, LightStage
+    from srf.metrics import exposure_of, psnr_masked
+    from srf.render.options import RenderOptions
+    from srf.viz import to_ldr
+
+    st = fixed
+    cam = st.rig.camera(0)
+    c = _unit(st.rig.centers[0])
+    side = _unit(np.cross(c, [0.0, 0.0, 1.0]))
+    d = _unit(side + 0.2 * c) if where == "side" else _unit(-c + 0.3 * side)
+    truth = LightStage(builtin_scene("doll"), spp=2).render(cam, DirectionalLights(d[None]), combine=True)
+    m = truth.mask > 0.5
+    k = exposure_of(truth.images, truth.mask)
+    g = to_ldr(truth.images, k)
+    got = {}
+    for prior in ("cosine", "none"):
+        f = Renderer(st, RenderOptions(light_prior=prior)).render(cam, [DirectionalLight(d)])
+        got[prior] = (psnr_masked(g, to_ldr(f.rgb, k), m), float(f.rgb[m].mean()), f.stats)
+    if where == "side":  # the frame statistics count the surfels it extrapolates for
+        assert got["cosine"][2]["surfels_light_extrapolated"] > 0.3 * got["cosine"][2]["surfels_active"]
+    assert got["cosine"][0] > got["none"][0] + MARGIN_DB[where]
+    if where == "back":  # the front is dark in the truth: linear blending lights it
+        assert got["cosine"][1] < 0.5 * got["none"][1]

@@ -131,12 +131,15 @@ def test_per_view_dense_path_equals_the_raw_operations(per_view_store, monkeypat
 
     cam = Camera.orbit(40, 20, 3.6, 32, 64, 64)
     lights = [PointLight((1.6, -1.2, 1.4), (9.0, 7.0, 5.0)), DirectionalLight((0.3, -0.4, 0.8), (0.5, 0.4, 0.3))]
-    dense = Renderer(per_view_store).render(cam, lights)
-    monkeypatch.setattr(rmod, "DENSE_CAMS_MAX_LIGHTS", 0)
-    raw = Renderer(per_view_store).render(cam, lights)
-    peak = raw.rgb.max()
-    assert peak > 0 and np.abs(dense.rgb - raw.rgb).max() < 1e-5 * peak
-    assert dense.stats["merged_ops"] == raw.stats["merged_ops"]
+    for prior in ("cosine", "none"):  # with the cosine prior, the gains of both paths agree too
+        opts = RenderOptions(light_prior=prior)
+        monkeypatch.setattr(rmod, "DENSE_CAMS_MAX_LIGHTS", 16)
+        dense = Renderer(per_view_store, opts).render(cam, lights)
+        monkeypatch.setattr(rmod, "DENSE_CAMS_MAX_LIGHTS", 0)
+        raw = Renderer(per_view_store, opts).render(cam, lights)
+        peak = raw.rgb.max()
+        assert peak > 0 and np.abs(dense.rgb - raw.rgb).max() < 1e-5 * peak
+        assert dense.stats["merged_ops"] == raw.stats["merged_ops"]
 
     rng = np.random.default_rng(5)
     m, N, V, L, k = 3, 400, 6, 11, 4
@@ -146,6 +149,12 @@ def test_per_view_dense_path_equals_the_raw_operations(per_view_store, monkeypat
     sets = rng.integers(-1, V, size=(N, 3)).astype(np.int32)
     D = rng.normal(size=(V, L, 3))
     D = np.ascontiguousarray(np.swapaxes(D / np.linalg.norm(D, axis=2, keepdims=True), 1, 2))
-    got = light_dense_cams(l, e, sets, D, k, np.zeros((N, 3, L, 3), np.float32))
+    got = light_dense_cams(l, e, sets, D, k, np.zeros((N, 3, L, 3), np.float32), np.zeros((0, 3)), False)
     np.testing.assert_allclose(got, light_dense_cams_ref(l, e, sets, D, k), rtol=1e-5, atol=1e-6)
     assert np.all(got[sets < 0] == 0) and np.any(got > 0)
+    # the cosine prior's gains per (query, slot): the kernel against the twin, and it changes things
+    n0 = rng.normal(size=(N, 3))
+    n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
+    pri = light_dense_cams(l, e, sets, D, k, np.zeros((N, 3, L, 3), np.float32), n0, True)
+    np.testing.assert_allclose(pri, light_dense_cams_ref(l, e, sets, D, k, n0, True), rtol=1e-5, atol=1e-6)
+    assert np.abs(pri - got).max() > 0.1 and np.all(pri[sets < 0] == 0)

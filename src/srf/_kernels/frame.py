@@ -36,9 +36,12 @@ import numba
 import numpy as np
 from numba import prange
 
-from srf._kernels.ulr import (
+from srf._kernels.ulr import (  # noqa: F401 (the prior's names are re-exported)
     LL_MAX,
     LL_MIN,
+    PRIOR_MAX_GAIN,
+    PRIOR_MIN_COS,
+    _prior_gain,
     _angle_ref,
     _rank_lights,
     _take_ranked,
@@ -336,30 +339,6 @@ def light_candidates(D, n_face, k):
     cand = np.take_along_axis(cand, order, axis=1)
     cand_dir = np.ascontiguousarray(np.transpose(Dp[:, cand], (1, 0, 2)))
     return np.ascontiguousarray(cand, np.int32), np.ascontiguousarray(count, np.int32), cand_dir
-
-
-#: The cosine prior's gain is at most this (a new light far brighter on the surfel than the
-#: blend of its acquisition lights: their own gain would be unbounded near the horizon) ...
-PRIOR_MAX_GAIN = 4.0
-#: ... and it is left at 1 where the blended cosine is below this (all of the blended lights at
-#: or below the surfel's horizon: nothing to shape).
-PRIOR_MIN_COS = 1e-3
-
-
-@numba.njit(cache=True, inline="always")
-def _prior_gain(nx, ny, nz, lx, ly, lz, D, sc, m, k, wb):
-    """The cosine prior's gain of one new light: max(0, n.l) over the blend of the max(0, n.d_j)
-    of its k weighted acquisition lights, clamped (PRIOR_MAX_GAIN, PRIOR_MIN_COS)."""
-    cb = 0.0
-    for r in range(min(m, k)):
-        j = sc[r]
-        c = nx * D[0, j] + ny * D[1, j] + nz * D[2, j]
-        if c > 0.0:
-            cb += np.float64(np.float32(wb[r])) * c
-    if cb < PRIOR_MIN_COS:
-        return 1.0
-    cn = max(0.0, nx * lx + ny * ly + nz * lz)
-    return min(cn / cb, PRIOR_MAX_GAIN)
 
 
 @numba.njit(cache=True, parallel=True, error_model="numpy")

@@ -623,8 +623,32 @@ def light_select(l, D, sets, k):
     return light, w
 
 
+#: The cosine prior's gain is at most this (a new light far brighter on the surfel than the
+#: blend of its acquisition lights: their own gain would be unbounded near the horizon) ...
+PRIOR_MAX_GAIN = 4.0
+#: ... and it is left at 1 where the blended cosine is below this (all of the blended lights at
+#: or below the surfel's horizon: nothing to shape).
+PRIOR_MIN_COS = 1e-3
+
+
+@numba.njit(cache=True, inline="always")
+def _prior_gain(nx, ny, nz, lx, ly, lz, D, sc, m, k, wb):
+    """The cosine prior's gain of one new light: max(0, n.l) over the blend of the max(0, n.d_j)
+    of its k weighted acquisition lights, clamped (PRIOR_MAX_GAIN, PRIOR_MIN_COS)."""
+    cb = 0.0
+    for r in range(min(m, k)):
+        j = sc[r]
+        c = nx * D[0, j] + ny * D[1, j] + nz * D[2, j]
+        if c > 0.0:
+            cb += np.float64(np.float32(wb[r])) * c
+    if cb < PRIOR_MIN_COS:
+        return 1.0
+    cn = max(0.0, nx * lx + ny * ly + nz * lz)
+    return min(cn / cb, PRIOR_MAX_GAIN)
+
+
 @numba.njit(cache=True, parallel=True, error_model="numpy")
-def light_dense_cams(l, e, sets, D, k, out):
+def light_dense_cams(l, e, sets, D, k, out, n0, prior):
     """Per (query, selected camera) dense light weights of several new lights, for light sets
     that differ per view: the light selection of :func:`light_select` for every new light and
     camera, its weights times the light's intensity accumulated over the camera's set.
@@ -632,7 +656,11 @@ def light_dense_cams(l, e, sets, D, k, out):
     l (m, N, 3) f8 directions toward m new lights at N queries (acquisition frame; a zero row
     is skipped); e (m, N, 3) f4 their intensities at the queries; sets (N, kc) i4 the light set
     of each slot (-1: none); D (S, 3, L) f8 as for light_select; out (N, kc, L, 3) f4, zeroed
-    by the caller, receives ``sum_j e[j, n] * w_light(j, n, slot)`` at the selected lights.
+    by the caller, receives ``sum_j e[j, n] * g * w_light(j, n, slot)`` at the selected lights;
+    with ``prior``, g is the cosine prior's gain of the light over that slot's blend
+    (:func:`_prior_gain`; n0 (N, 3) f8 unit rest normals, acquisition space), else 1 (n0 is
+    not read). Per view, so a light outside a camera's set is scaled by the surfel's own
+    cosine to it: the blend of the set's nearest lights does not shade it from their side.
     """
     m, N = l.shape[0], l.shape[1]
     kc = sets.shape[1]
@@ -659,17 +687,23 @@ def light_dense_cams(l, e, sets, D, k, out):
                         continue
                     mm = _rank_lights(lx, ly, lz, Ds, all_ids, L, False, kk, kb, sk, sc)
                     _weigh_lights(lx, ly, lz, Ds, sc, mm, k, pen, wb)
+                    g = 1.0
+                    if prior:
+                        g = _prior_gain(n0[n, 0], n0[n, 1], n0[n, 2], lx, ly, lz, Ds, sc, mm, k, wb)
                     for q in range(min(mm, k)):
                         jj = sc[q]
                         wq = np.float32(wb[q])  # rounded as light_select stores the weights
+                        if prior:
+                            wq = np.float32(np.float64(wq) * g)
                         out[n, i, jj, 0] += ex * wq
                         out[n, i, jj, 1] += ey * wq
                         out[n, i, jj, 2] += ez * wq
     return out
 
 
-def light_dense_cams_ref(l, e, sets, D, k):
-    """NumPy twin of :func:`light_dense_cams` (returns a new array), from :func:`light_select_ref`."""
+def light_dense_cams_ref(l, e, sets, D, k, n0=None, prior=False):
+    """NumPy twin of :func:`light_dense_cams` (returns a new array), from :func:`light_select_ref`
+    and, with ``prior``, the gains of :func:`prior_gain_cams_ref`."""
     m, N = l.shape[0], l.shape[1]
     kc, L = sets.shape[1], D.shape[2]
     out = np.zeros((N, kc, L, 3), np.float64)
@@ -678,9 +712,29 @@ def light_dense_cams_ref(l, e, sets, D, k):
         lj = np.where(live[:, None], l[j], 1.0)
         light, w = light_select_ref(lj, D, sets, k)
         w = np.where(live[:, None, None], w, 0.0)
+        if prior:
+            w = (w * prior_gain_cams_ref(n0, lj, D, sets, light, w)[..., None]).astype(np.float32)
         nn, ii, qq = np.nonzero(light >= 0)
         np.add.at(out, (nn, ii, light[nn, ii, qq]), w[nn, ii, qq, None] * np.asarray(e[j], np.float64)[nn])
     return out.astype(np.float32)
+
+
+def prior_gain_cams_ref(n0, l, D, sets, light, w) -> np.ndarray:
+    """The cosine prior's gains (N, kc) f8 of one new light per (query, camera slot): unit rest
+    normals n0 (N, 3), the light's directions l (N, 3) (acquisition frame), D (S, 3, L) the light
+    sets, sets (N, kc) each slot's set, light (N, kc, k) i4 and w (N, kc, k) the slot's selected
+    lights (-1: none) and weights (:func:`light_select_ref`). As :func:`_prior_gain`:
+    ``max(0, n0.l) / sum_q w_q max(0, n0.d_q)``, at most PRIOR_MAX_GAIN, 1 where the blended
+    cosine is below PRIOR_MIN_COS."""
+    nn = np.asarray(n0, np.float64)
+    ok = light >= 0
+    Dt = np.swapaxes(np.asarray(D, np.float64), 1, 2)  # (S, L, 3)
+    d = Dt[np.maximum(sets, 0)[:, :, None], np.maximum(light, 0)]  # (N, kc, k, 3)
+    cd = np.maximum(np.einsum("nc,nikc->nik", nn, d), 0.0)
+    cb = np.sum(np.where(ok, np.asarray(w, np.float32).astype(np.float64) * cd, 0.0), axis=2)
+    cn = np.maximum(np.einsum("nc,nc->n", nn, np.asarray(l, np.float64)), 0.0)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(cb < PRIOR_MIN_COS, 1.0, np.minimum(cn / cb, PRIOR_MAX_GAIN))
 
 
 def _take_ranked(key, kk):

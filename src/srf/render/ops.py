@@ -243,23 +243,30 @@ def ops_from_dense(cam, w, xy, dense) -> ShadingOps:
                       rgb=(dense[s_rep, j_rep] * wc[:, None]).astype(np.float32))
 
 
-def ops_per_camera(sources, L, rig, cam, w, xy, k: int, p0=None, light_map=None) -> ShadingOps:
+def ops_per_camera(sources, L, rig, cam, w, xy, k: int, p0=None, light_map=None, n0=None) -> ShadingOps:
     """Operations where every view has its own light set: light weights per selected camera.
 
     sources: per new light (l_obj (n, 3) object-space unit directions toward it, rgb (n, 3)
     its intensity at each surfel); L (n, 3, 3) the direction maps or None; rig the store's rig;
     cam, w (n, kc), xy (n, kc, 2) the camera blends; k lights per query; p0 (n, 3) the surfels'
     rest positions (near acquisition lights: weights times their gains r^2); light_map (L_rig,)
-    i4 the store's index of each of the rig's lights (a rig of some of them), or None."""
+    i4 the store's index of each of the rig's lights (a rig of some of them), or None; n0 (n, 3)
+    unit rest normals: the cosine prior's gain per (surfel, camera) over its weights
+    (:func:`srf._kernels.ulr.prior_gain_cams_ref`; directional acquisition lights), or None."""
+    from srf._kernels.ulr import prior_gain_cams_ref
     from srf.render import ulr
     from srf.render.lookup import map_directions
 
     idx = np.arange(len(cam), dtype=np.int32)
+    D = np.swapaxes(rig.light_dir, 1, 2) if n0 is not None else None
     parts = []
     for l_obj, rgb in sources:
-        lb = ulr.light_weights(map_directions(L, np.asarray(l_obj, np.float64)), rig, cams=cam, k=k,
-                               p0=p0).radiometric()
+        l_acq = map_directions(L, np.asarray(l_obj, np.float64))
+        lb = ulr.light_weights(l_acq, rig, cams=cam, k=k, p0=p0).radiometric()
         li, lw = lb.for_cameras(cam.shape[1])
+        if n0 is not None and p0 is None:
+            g = prior_gain_cams_ref(n0, l_acq, D, cam, li, lw)
+            lw = (lw * g[..., None]).astype(np.float32)
         if light_map is not None:
             li = np.where(li >= 0, np.asarray(light_map)[np.maximum(li, 0)], -1).astype(li.dtype)
         parts.append(collect_ops(idx, cam, w, xy, li, lw, np.asarray(rgb, np.float32)))

@@ -542,7 +542,7 @@ class Renderer:
                 # the baseline executes the raw (surfel, camera, light) operations one by one
                 frame_ops = ops.ops_from_dense(cb.cam, cb.w, cb.xy, dense)
         else:
-            frame_ops = self._ops_per_camera(pa, L, lights, env_dirs, env_rgb, cb, stats)
+            frame_ops = self._ops_per_camera(a, pa, L, lights, env_dirs, env_rgb, cb, stats)
         # the light weights are timed on their own
         stats["ms_ops"] = 1e3 * (time.perf_counter() - t0) - stats.get("ms_light_weights", 0.0)
         self._light_extrapolation(a, pa, L, lights, cb, stats)
@@ -690,19 +690,22 @@ class Renderer:
                         for d, c in zip(env_dirs, env_rgb)]
         return sources
 
-    def _ops_per_camera(self, pa, L, lights, env_dirs, env_rgb, cb, stats):
+    def _ops_per_camera(self, a, pa, L, lights, env_dirs, env_rgb, cb, stats):
         """Operations where every view has its own light set. Up to DENSE_CAMS_MAX_LIGHTS new
         lights in the sorted order: merged operations straight from dense weights per (surfel,
         selected camera) (:func:`srf._kernels.ulr.light_dense_cams`); else (an environment's
-        samples, the naive order) the raw operations of :func:`srf.render.ops.ops_per_camera`."""
+        samples, the naive order) the raw operations of :func:`srf.render.ops.ops_per_camera`.
+        With the cosine prior, each new light's weights over a camera's set are scaled by the
+        prior's gain over that set (an environment's samples too, one by one)."""
         from srf._kernels import ulr as _ku
         from srf.render.lookup import map_directions
 
         t0 = time.perf_counter()
         sources = self._sources(pa, lights, env_dirs, env_rgb)
         rig, k = self.light_rig, self.options.k_lights
+        n0 = self._prior_normals(a)
         if self.options.order != "sorted" or len(sources) > DENSE_CAMS_MAX_LIGHTS:
-            out = ops.ops_per_camera(sources, L, rig, cb.cam, cb.w, cb.xy, k, light_map=self.light_map)
+            out = ops.ops_per_camera(sources, L, rig, cb.cam, cb.w, cb.xy, k, light_map=self.light_map, n0=n0)
             stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
             return out
         n, kc = cb.cam.shape
@@ -713,7 +716,8 @@ class Renderer:
         dense = self._dense_out(n * kc, rig.n_lights).reshape(n, kc, rig.n_lights, 3)
         dense.fill(0.0)
         _ku.light_dense_cams(np.ascontiguousarray(l), np.ascontiguousarray(e), np.ascontiguousarray(cb.cam, np.int32),
-                             np.ascontiguousarray(np.swapaxes(rig.light_dir, 1, 2)), k, dense)
+                             np.ascontiguousarray(np.swapaxes(rig.light_dir, 1, 2)), k, dense,
+                             np.ascontiguousarray(n0 if n0 is not None else np.zeros((0, 3))), n0 is not None)
         dense = self._all_lights(dense)
         stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
         # each (surfel, slot) a row of its own: one op per row, entries its lit lights
