@@ -286,3 +286,16 @@ def test_verify_a_view_without_wide_rows(store_copy):
     assert (rank == 0).any() and rank.any()  # some tiles outside the object: absent from the shard
     s._put_view("codes/wide", 0, np.zeros_like(s.read("codes/wide", 0)))
     SrfStore.open(store_copy, require=("codes",)).verify()
+
+
+def test_read_view_reads_what_zarr_reads(tiny_store):
+    """A view of every per-view array, read directly from its shards, equals zarr's read (values,
+    dtype, shape), and so do the codes the store assembles from them."""
+    from srf.codec import CODE_ARRAYS
+
+    st = SrfStore.open(tiny_store)
+    names = [f"codes/{n}" for n in CODE_ARRAYS] + ["masks", "images"]
+    for name in names:
+        for v in (0, st.n_views // 2, st.n_views - 1):
+            a, b = st.read(name, v), st.read_view(name, v)
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), (name, v)

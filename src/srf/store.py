@@ -315,6 +315,27 @@ class SrfStore:
         except Exception as e:
             raise StoreError(f"{self.path}: cannot read '{name}' ({summary(e)})") from None
 
+    def read_view(self, name: str, v: int) -> np.ndarray:
+        """``array[v]`` of an array whose first axis is the view (chunks of one view each), read
+        directly from its shards where the layout allows (:mod:`srf.shardio`: about 4 times
+        faster than zarr for a view's codes), else through zarr. Same values and errors as
+        :meth:`read`."""
+        from srf import shardio
+
+        r = None if is_url(self.path) else shardio.ChunkReader.open(Path(self.path) / name, label=name)
+        if r is None or r.chunk[0] != 1 or not 0 <= int(v) < r.shape[0]:
+            return self.read(name, v)
+        try:
+            shape, chunk = r.shape[1:], r.chunk[1:]
+            out = np.empty(shape, r.dtype)
+            for idx in np.ndindex(*(-(-s // c) for s, c in zip(shape, chunk))):
+                sl = tuple(slice(i * c, min((i + 1) * c, s)) for i, c, s in zip(idx, chunk, shape))
+                block = r.read((int(v), *idx))[0]
+                out[sl] = block[tuple(slice(0, q.stop - q.start) for q in sl)]
+            return out.astype(r.dtype.newbyteorder("="), copy=False)
+        finally:
+            r.close()
+
     def has(self, name: str) -> bool:
         """True when the store holds ``name``; StoreError when its metadata cannot be read."""
         try:
@@ -495,7 +516,7 @@ class SrfStore:
 
     def mask(self, v: int) -> np.ndarray:
         """(H, W) float32 coverage of view v, in [0, 1]."""
-        m = self.read("masks", v).astype(np.float32)
+        m = self.read_view("masks", v).astype(np.float32)
         integrity.check_finite(self.path, f"masks (coverage) of view {v},", m, 0.0, 1.0)
         return m
 
@@ -573,7 +594,7 @@ class SrfStore:
 
         try:
             return ViewCode.from_arrays(
-                {name: self.read(f"codes/{name}", v) for name in CODE_ARRAYS},
+                {name: self.read_view(f"codes/{name}", v) for name in CODE_ARRAYS},
                 tile=self.code_tile,
                 psnr_db=float(self.read("codes/psnr_db", v)),
                 raw_bytes=int(self.read("codes/raw_bytes", v)),
