@@ -81,11 +81,18 @@ def _uniform(J, keep) -> bool:
     occludes what. Without Jacobians (None): False."""
     if J is None:
         return False
-    Jk = J if keep is None else J[keep]
-    if not len(Jk):
+    first = 0 if keep is None else int(np.argmax(keep))
+    if not len(J) or (keep is not None and not keep[first]):
         return True
-    J0 = Jk[0]
-    return bool(np.abs(Jk - J0).max() <= 1e-6 * max(1.0, float(np.abs(J0).max())))
+    J0 = J[first]
+    tol = 1e-6 * max(1.0, float(np.abs(J0).max()))
+    # a deforming warp shows on a sparse sample already (no full pass over every Jacobian)
+    probe = slice(first, None, 97)
+    d = np.abs(J[probe] - J0).max(axis=(1, 2))
+    if np.any(d[keep[probe]] > tol if keep is not None else d > tol):
+        return False
+    Jk = J if keep is None else J[keep]
+    return bool(np.abs(Jk - J0).max() <= tol)
 
 
 class Renderer:

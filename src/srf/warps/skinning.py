@@ -158,8 +158,20 @@ class Skin(Warp):
         return out
 
     def weights(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Blend weights at rest points x (N, 3): (w_bones (N, B), grad (N, B, 3), w_root (N,))."""
+        """Blend weights at rest points x (N, 3): (w_bones (N, B), grad (N, B, 3), w_root (N,)).
+        They depend on x alone: the last points' weights are kept, so an animation whose skin
+        warp sees the rest surfels every frame computes them once."""
         x = _points(x)
+        last = getattr(self, "_last_weights", None)
+        if last is not None and last[0].shape == x.shape and np.array_equal(last[0], x):
+            return last[1]
+        out = self._weights(x)
+        for a in out:
+            a.flags.writeable = False  # shared with the next call
+        self._last_weights = (x.copy(), out)
+        return out
+
+    def _weights(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n, B = len(x), len(self._bones)
         f = np.empty((n, B))
         gf = np.empty((n, B, 3))
