@@ -176,3 +176,48 @@ def test_max_rank_is_recorded_and_recomputed(store_copy):
     again = SrfStore.open(store_copy, require=("codes",))
     assert "max_rank" not in again.stage("codes") and again.max_rank() == want
     assert rsource.CodeChunkSource(again).geometry.k_eff == want
+
+
+@pytest.mark.parametrize("name", ARRAYS)
+def test_direct_writes_read_back_as_zarr_writes(tiny_store, tmp_path, name):
+    """A view written by write_outer_chunk into a copy of an array reads back (through zarr and
+    directly) as the same view written by zarr, with the same inner chunks left out; an all-zero
+    view's file exists with every chunk; a random view (no chunk of fill values) too."""
+    import shutil
+
+    src = zarr.open_array(str(tiny_store / name), mode="r")
+    views = {"stored": np.asarray(src[1]), "zero": np.zeros(src.shape[1:], src.dtype),
+             "random": np.random.default_rng(0).integers(1, 100, src.shape[1:]).astype(src.dtype)}
+    for label, view in views.items():
+        paths = {}
+        for how in ("zarr", "direct"):
+            dst = tmp_path / label / how
+            shutil.copytree(tiny_store / name, dst)
+            if how == "zarr":
+                with zarr.config.set({"array.write_empty_chunks": not np.any(view)}):
+                    zarr.open_array(str(dst), mode="r+")[0] = view
+            else:
+                assert shardio.write_outer_chunk(dst, (0,) * src.ndim, view[None])
+            paths[how] = dst
+        a, b = (zarr.open_array(str(paths[h]), mode="r") for h in ("zarr", "direct"))
+        np.testing.assert_array_equal(np.asarray(b[0]), view)
+        np.testing.assert_array_equal(np.asarray(a[...]), np.asarray(b[...]))  # the other views untouched
+        ra, rb = shardio.ChunkReader.open(paths["zarr"]), shardio.ChunkReader.open(paths["direct"])
+        outer = (0,) * src.ndim
+        sa, sb = ra._shard(outer, outer), rb._shard(outer, outer)
+        assert (sa is None) == (sb is None)
+        if sa is not None and sa[2] is not None:  # the same inner chunks left out
+            np.testing.assert_array_equal(sa[2][:, 0] == 2**64 - 1, sb[2][:, 0] == 2**64 - 1)
+        for coords in np.ndindex(*[len(g) for g in _grid(rb)][: 1] + [len(g) for g in _grid(rb)][1:]):
+            if coords[0] != 0:
+                break
+            np.testing.assert_array_equal(ra.read(coords), rb.read(coords))
+
+
+def test_direct_write_refuses_other_layouts(store_copy):
+    g = zarr.open_group(str(store_copy), mode="a")
+    g.create_array("gz", shape=(2, 4), dtype="i2", chunks=(1, 4),
+                   compressors=(zarr.codecs.GzipCodec(), zarr.codecs.Crc32cCodec()))
+    assert not shardio.write_outer_chunk(store_copy / "gz", (0, 0), np.ones((1, 4), "i2"))
+    with pytest.raises(ValueError):
+        shardio.write_outer_chunk(store_copy / "masks", (0, 0, 0), np.ones((1, 3, 3), "f2"))

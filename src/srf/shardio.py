@@ -22,6 +22,13 @@ with zarr's.
 
 Callers gather a batch's frames (:meth:`ChunkReader.frame`) and decompress them together on
 zstd's own threads (:func:`decompress_many`).
+
+Writes (:func:`write_outer_chunk`) produce the same files for the same layouts: zarr's array API
+spends about 0.3 ms of bookkeeping per inner chunk there too, 40 % of a demo acquisition. Inner
+chunks that hold only the fill value are left out (marked in the index) as zarr leaves them out,
+except in a chunk file that holds nothing else (zarr's ``write_empty_chunks``, which srf sets
+for such views so that every view's file exists). The file is written beside its place and
+renamed into it.
 """
 
 from __future__ import annotations
@@ -39,7 +46,7 @@ import zstandard
 
 from srf.errors import StoreError
 
-__all__ = ["ChunkReader"]
+__all__ = ["ChunkReader", "write_outer_chunk"]
 
 _EMPTY_INT = 2**64 - 1  # index entry of an inner chunk never written
 _UNSEEN = object()
@@ -393,3 +400,82 @@ def _fd_cap() -> int:
     if soft == getattr(__import__("resource"), "RLIM_INFINITY", -1) or soft <= 0:
         soft = 8192
     return max(4, min(512, soft // 16))
+
+
+def _compressor(level: int) -> "zstandard.ZstdCompressor":
+    c = getattr(_LOCAL, "c", None)
+    if c is None or _LOCAL.c_level != level:
+        c = _LOCAL.c = zstandard.ZstdCompressor(level=level)
+        _LOCAL.c_level = level
+    return c
+
+
+def _encode_chunk(block: np.ndarray, level: int, crc: bool) -> bytes:
+    frame = _compressor(level).compress(np.ascontiguousarray(block).tobytes())
+    return frame + _crc.crc32c(frame).to_bytes(4, "little") if crc else frame
+
+
+def write_outer_chunk(array_dir: str | os.PathLike, outer: tuple[int, ...], data: np.ndarray) -> bool:
+    """Write the chunk file of the outer chunk at grid coordinates ``outer`` of the local zarr v3
+    array at ``array_dir``, holding ``data`` (that chunk's region of the array, shape the outer
+    chunk's clipped at the array's edge), in the array's own layout. False (nothing written)
+    for a layout :class:`ChunkReader` does not read or a zstd codec it cannot match; the caller
+    then writes through zarr."""
+    r = ChunkReader.open(array_dir)
+    if r is None:
+        return False
+    meta = json.loads((Path(array_dir) / "zarr.json").read_text())
+    codecs = meta["codecs"]
+    inner = codecs[0]["configuration"]["codecs"] if codecs[0]["name"] == "sharding_indexed" else codecs
+    zs = [c for c in inner if c.get("name") == "zstd"]
+    if len(zs) != 1 or (zs[0].get("configuration") or {}).get("checksum"):
+        return False
+    level = int((zs[0].get("configuration") or {}).get("level", 0))
+    outer = tuple(int(o) for o in outer)
+    lo = [o * c for o, c in zip(outer, r._outer)]
+    want = tuple(min(c, s - l) for c, s, l in zip(r._outer, r.shape, lo))
+    data = np.asarray(data, r.dtype)
+    if data.shape != want:
+        raise ValueError(f"outer chunk {list(outer)} of {r.label} has shape {want}, got {data.shape}")
+
+    def block(idx):
+        sl = tuple(slice(i * c, min((i + 1) * c, w)) for i, c, w in zip(idx, r.chunk, want))
+        b = data[sl]
+        if b.shape != r.chunk:  # a partial chunk at the array's edge, filled
+            full = np.full(r.chunk, r.fill, r.dtype)
+            full[tuple(slice(0, x) for x in b.shape)] = b
+            b = full
+        return b
+
+    if r._per_shard is None:
+        blob = _encode_chunk(block((0,) * len(want)), level, r._crc)
+    else:
+        n = int(np.prod(r._per_shard))
+        index = np.full((n, 2), _EMPTY_INT, "<u8")
+        frames, off = [], 0
+        any_data = bool(np.any(data != r.fill))
+        for i, idx in enumerate(np.ndindex(*r._per_shard)):
+            if any(a * c >= w for a, c, w in zip(idx, r.chunk, want)):
+                continue  # outside the array
+            b = block(idx)
+            if any_data and not np.any(b != r.fill):
+                continue  # left out, as zarr leaves out a chunk of fill values
+            f = _encode_chunk(b, level, r._crc)
+            index[i] = (off, len(f))
+            frames.append(f)
+            off += len(f)
+        ib = index.tobytes()
+        tail = ib + _crc.crc32c(ib).to_bytes(4, "little")
+        if r._index_at_end:
+            blob = b"".join(frames) + tail
+        else:
+            index[index[:, 0] != _EMPTY_INT, 0] += len(tail)
+            ib = index.tobytes()
+            blob = ib + _crc.crc32c(ib).to_bytes(4, "little") + b"".join(frames)
+    path = Path(r._file(outer))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(blob)
+    os.replace(tmp, path)
+    return True

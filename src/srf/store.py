@@ -554,8 +554,16 @@ class SrfStore:
         written (opening checks it): zarr skips a chunk that holds only the fill value, so a view
         that is all zero is written with empty chunks kept (any other view's shard is written
         anyway, its empty inner chunks marked in the index at no cost)."""
+        from srf import shardio
+
+        arr = self.group[name]
+        chunks = tuple(arr.chunks) if not getattr(arr, "shards", None) else tuple(arr.shards)
+        # one view is one chunk file: written directly (the same file zarr writes, 5x faster)
+        if (not is_url(self.path) and chunks[0] == 1 and tuple(chunks[1:]) == tuple(arr.shape[1:])
+                and shardio.write_outer_chunk(Path(self.path) / name, (int(v),) + (0,) * (arr.ndim - 1), np.asarray(a)[None])):
+            return
         with zarr.config.set({"array.write_empty_chunks": not np.any(a)}):
-            self.group[name][v] = a
+            arr[v] = a
 
     def write_code(self, v: int, code) -> None:
         """Write one view's codec output (a :class:`srf.codec.ViewCode`)."""
