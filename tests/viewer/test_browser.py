@@ -12,6 +12,8 @@ import os
 import shutil
 import socket
 
+import time
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -169,6 +171,12 @@ def test_light_changes_the_image(page, viewer):
     before = _canvas(page)
     x, y, z = _row_inputs(page, "light 1", "position").all()
     _type(x, -1.6)
+    # the server's echo of the first edit re-sends the whole vector: type the second after it,
+    # or the echo can overwrite it with the old value (seen once under load)
+    t0 = time.time()
+    while viewer.session.doc["light"][0]["position"][0] != -1.6 and time.time() - t0 < 30:
+        time.sleep(0.05)
+    page.wait_for_timeout(200)
     _type(y, 1.2)
     _wait_frame(page, n)
     assert viewer.scheduler.wait_idle(60)
