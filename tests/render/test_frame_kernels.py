@@ -207,14 +207,18 @@ def _sources(rng, D):
             np.asarray(att, np.float64))
 
 
+def _light_case(light_rig, k, seed, n):
+    """A light_dense case: (rng, D, the index tables, Lr, n random surfel positions, sources)."""
+    rng = np.random.default_rng(seed)
+    D, *tab = _light_args(light_rig, k)
+    p = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+    return rng, D, tab, D.shape[1], p, _sources(rng, D)
+
+
 @pytest.mark.parametrize("k", [1, 3, 4, 11, 12, 20])  # 11 = L - 1 (all kept), 12 = L, 20 > L
 def test_light_dense_kernel_matches_numpy_twin(light_rig, k):
-    rng = np.random.default_rng(10 + k)
-    D, *tab = _light_args(light_rig, k)
-    Lr = D.shape[1]
     n = 600
-    p = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
-    kind, vec, rgb, att = _sources(rng, D)
+    rng, D, tab, Lr, p, (kind, vec, rgb, att) = _light_case(light_rig, k, 10 + k, n)
     p[0] = vec[4]  # exactly at the fifth (point) light
     base = rng.uniform(0, 1, (Lr, 3)) * (rng.random((Lr, 1)) < 0.3)
     Lrot = rotations(rng, n)
@@ -380,12 +384,8 @@ def test_light_dense_cosine_prior(light_rig, k):
     """The cosine prior (kernel and twin agree): a Lambertian surfel's blend of its acquisition
     lights' cosines equals its cosine at the new light (gain within its clamp), a light on an
     acquisition light keeps its weights, and a light below the horizon adds nothing."""
-    rng = np.random.default_rng(3 + k)
-    D, *tab = _light_args(light_rig, k)
-    Lr = D.shape[1]
     n = 400
-    p = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
-    kind, vec, rgb, att = _sources(rng, D)
+    rng, D, tab, Lr, p, (kind, vec, rgb, att) = _light_case(light_rig, k, 3 + k, n)
     n0 = np.asarray([unit(x) for x in rng.normal(size=(n, 3))])
     Lrot = rotations(rng, n)
     base = np.zeros((Lr, 3))

@@ -149,6 +149,8 @@ class Renderer:
                 self.rig, self.surfels.vis, self.options.views)
             if own is not None:
                 self.ulr_vis_own = ulr.restrict_views(self.rig, own, self.options.views)[1]
+        # the surfels whose own bits differ from the hull's: the only ones the choice concerns
+        self._own_differs = None if self.ulr_vis_own is None else np.any(self.ulr_vis_own != self.ulr_vis, axis=1)
         # the lights ULR chooses from: all, or a subset (held-out lights) mapped back to the
         # store's indices before the look-ups
         self.light_rig, self.light_map = self.rig, None
@@ -565,9 +567,10 @@ class Renderer:
         return radiance, es.unsampled
 
     def _moved_apart(self, p, J, a) -> np.ndarray:
-        """(N,) bool: the active surfels a (n,) that the deformation (positions p (N, 3),
-        Jacobians J (N, 3, 3)) moves apart from their surroundings
-        (srf._kernels.consistency.moved_apart); they blend over their own bits."""
+        """(N,) bool: the active surfels a (n,) whose own bits differ from the hull's and that
+        the deformation (positions p (N, 3), Jacobians J (N, 3, 3)) moves apart from their
+        surroundings (srf._kernels.consistency.moved_apart); they blend over their own bits (for
+        the others both sets are the same, so they are not tested)."""
         from srf._kernels.consistency import moved_apart
         from srf.impostor.consistency import MOVED_APART, motion_neighbours
 
@@ -575,7 +578,7 @@ class Renderer:
         if self._motion_nbr is None:
             self._motion_nbr = motion_neighbours(sf.p0)
         out = np.zeros(len(sf.p0), bool)
-        a = np.ascontiguousarray(a, np.int64)
+        a = np.ascontiguousarray(np.asarray(a)[self._own_differs[a]], np.int64)
         out[a] = moved_apart(np.ascontiguousarray(p, np.float32), sf.p0, np.ascontiguousarray(J, np.float64),
                              self._motion_nbr, a, float(sf.spacing), float(MOVED_APART))
         return out
@@ -583,8 +586,9 @@ class Renderer:
     def _camera_blend(self, a, v_acq, stats, deformed: bool = False) -> ulr.CameraBlend:
         """The ULR camera blend of the active surfels a (n,) with view directions v_acq (n, 3)
         f8 (acquisition space), cameras as indices of the full rig; sets ms_camera_weights, the
-        count of surfels blended over their own visibility bits (``surfels_own_bits``: those the
-        deformation moves apart from their surroundings, where the store has the bits) and the
+        count of surfels blended over their own visibility bits (``surfels_own_bits``: those whose
+        own bits differ from the hull's and that the deformation moves apart from their
+        surroundings, where the store has the bits) and the
         view-extrapolation statistics (paper Fig. 12: surfels whose best camera
         looks at them from more than EXTRAPOLATION_DEG away from the wanted direction)."""
         sf = self.surfels
