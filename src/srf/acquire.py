@@ -140,7 +140,7 @@ def acquire(
         mitsuba_scene = Path(mitsuba_scene)
         if not mitsuba_scene.is_file():
             raise StoreError(f"{mitsuba_scene}: no such Mitsuba scene file")
-        from srf.capture.mesh import file_digest
+        from srf.files import file_digest
 
         the_scene = None
         scene_attrs = {"name": mitsuba_scene.stem, "builtin": False,

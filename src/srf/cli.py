@@ -243,7 +243,7 @@ def import_cmd(
     mask_threshold: Optional[float] = typer.Option(None, "--mask-threshold", help="Threshold of derived masks (captures without masks), a fraction of the view's bright level (default 0.05)."),
     keep_raw: bool = typer.Option(False, "--keep-raw", help="Also store the raw float16 images."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store or partial import."),
-    codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help=f"Codec PSNR target in dB (default {TARGET_PSNR_DB:g})."),
+    codec_psnr: Optional[float] = typer.Option(None, "--codec-psnr", help=f"Codec PSNR target in dB (default: the one the capture records, srf exports the store's, else {TARGET_PSNR_DB:g})."),
     light_positions: Optional[Path] = typer.Option(None, "--light-positions", help="openillumination: the LED positions file (light_pos.npy, (N, 3); default: found in the capture folder or the two above it)."),
     scene: Optional[str] = typer.Option(None, "--scene", help="The builtin scene the capture shows (an export of a stage store), so that srf eval --suite static scores the import against the stage's truth."),
 ):

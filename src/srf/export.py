@@ -23,9 +23,10 @@ import numpy as np
 
 from srf import codec
 from srf.errors import InputError
-from srf.files import write_exr, write_text
+from srf.files import file_digest, write_exr, write_text
 from srf.ingest import images as imgio
 from srf.ingest.diligent import CALIB, GL_TO_CV, KK_TO_SRF
+from srf.ingest.folder import RECORD_FILE
 from srf.ingest.frame import Frame
 from srf.store import SrfStore
 
@@ -193,14 +194,33 @@ def _folder(src: _Source, out: Path, image_type: str, scale: float, progress) ->
     doc = {"srf_capture": 1, "name": rig.name, "units": src.units, "color": {"encoding": "linear"}}
     if shared:
         doc["lights"] = light_set(0)
+    doc.update(_record(src))
+    doc["cameras"] = cameras
+    write_text(out / "capture.json", json.dumps(doc, indent=1) + "\n")
+
+
+def _record(src: _Source) -> dict:
+    """The store's box, build settings and scene: capture.json's keys in the folder layout, the
+    export record beside the other layouts (``srf.ingest.folder.RECORD_FILE``), so that an
+    import carves its hull as the store's was."""
+    doc = {}
     if src.bounds() is not None:
         doc["bounds"] = src.bounds()
     st = src.store.settings
     doc["settings"] = {k: st[k] for k in ("hull_resolution", "surfel_spacing_px") if k in st}
     if src.scene() is not None:  # the stage's truth applies to the import
         doc["scene"] = src.scene()
-    doc["cameras"] = cameras
-    write_text(out / "capture.json", json.dumps(doc, indent=1) + "\n")
+    if "target_psnr_db" in st:  # decoded codes encoded again: keep the store's detail
+        doc["codec_psnr_db"] = float(st["target_psnr_db"])
+    return doc
+
+
+def _write_record(src: _Source, folder: Path, files: dict[str, Path]) -> None:
+    """The export record beside a layout's ``files`` (name -> the file's path now; the names
+    are relative to ``folder``, where the importer finds them)."""
+    doc = {"srf_export": 1, "files": {name: file_digest(p) for name, p in files.items()}, "units": src.units,
+           **_record(src)}
+    write_text(folder / RECORD_FILE, json.dumps(doc, indent=1) + "\n")
 
 
 def _diligent(src: _Source, out: Path, scale: float, progress) -> None:
@@ -227,6 +247,7 @@ def _diligent(src: _Source, out: Path, scale: float, progress) -> None:
     obj.mkdir(parents=True, exist_ok=True)
     tmp = obj / (CALIB + ".tmp")
     scipy.io.savemat(str(tmp), mat)
+    _write_record(src, obj, {CALIB: tmp})
     tmp.replace(obj / CALIB)
 
 
@@ -258,4 +279,7 @@ def _nerf(src: _Source, out: Path, progress) -> None:
     if same:
         doc["camera_angle_x"] = float(2.0 * np.arctan(0.5 * src.W / K[0, 0, 0]))
     doc["frames"] = frames
-    write_text(out / "transforms_train.json", json.dumps(doc, indent=1) + "\n")
+    tmp = out / "transforms_train.json.tmp"
+    write_text(tmp, json.dumps(doc, indent=1) + "\n")
+    _write_record(src, out, {"transforms_train.json": tmp})
+    tmp.replace(out / "transforms_train.json")

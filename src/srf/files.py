@@ -7,6 +7,7 @@ that fails is an InputError with one line.
 
 from __future__ import annotations
 
+import hashlib
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -39,6 +40,15 @@ def read_text(path: str | Path, what: str) -> str:
         raise InputError(f"cannot read {what} {p}: {e.strerror or e}") from None
     except UnicodeDecodeError:
         raise InputError(f"{what} {p} is not UTF-8 text") from None
+
+
+def file_digest(path: str | Path) -> str:
+    """The SHA-256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def read_json(path: str | Path, what: str):

@@ -15,7 +15,8 @@ from srf.errors import InputError, StoreError
 from srf.export import export_store
 from srf.ingest.frame import Frame
 from srf.ingest.pipeline import import_capture, parse_subset
-from srf.render.lights import DirectionalLight
+from srf.ingest.folder import RECORD_FILE
+from srf.render.lights import DirectionalLight, PointLight
 from srf.render.renderer import Renderer
 from srf.store import SrfStore, partial_path
 
@@ -57,37 +58,93 @@ def _case_psnr(store: SrfStore, truth: SrfStore, v: int, light: int) -> float:
     return _psnr(gt[m], got[m], float(np.percentile(gt[m], 99.5)))
 
 
-@pytest.mark.parametrize("layout, tol_db", [("folder", 0.5), ("dmv", 1.0)])
-def test_round_trip(tiny, layout, tol_db):
+#: the codec target of the round trips' imports: the import encodes decoded codes again, and at
+#: the store's own target (40.5 dB) that second encoding alone moves the tiny doll's renders by
+#: up to 1.5 dB; 55 dB keeps it below the 0.1 dB the round trip must hold
+ROUND_TRIP_PSNR_DB = 55.0
+
+
+def _light(store: SrfStore, v: int, j: int):
+    rig = store.rig
+    return PointLight(rig.light_pos[v, j], rig.light_rgb[v, j]) if rig.near else DirectionalLight(rig.light_dir[v, j])
+
+
+def assert_renders_equal(a: SrfStore, b: SrfStore, pairs, tol_db: float = 0.1, pair_db: float = 0.2) -> None:
+    """Renders of b (an import of a's export) of acquisition views under acquisition lights score
+    against a's decoded images as a's own renders do: within tol_db on the mean over the pairs,
+    pair_db each (five pixels move one pair of the near doll by 0.12 dB, whatever the codec
+    target of the import: 55 or 60 dB)."""
+    ra, rb = Renderer(a), Renderer(b)
+    offs = []
+    for v, j in pairs:
+        gt, m = _decoded(a, v)[j], a.mask(v) > 0
+        peak = float(np.percentile(gt[m], 99.5))
+        pa = _psnr(gt[m], ra.render(a.rig.camera(v), [_light(a, v, j)]).rgb[m], peak)
+        pb = _psnr(gt[m], rb.render(b.rig.camera(v), [_light(b, v, j)]).rgb[m], peak)
+        offs.append(pb - pa)
+    assert abs(np.mean(offs)) <= tol_db and np.max(np.abs(offs)) <= pair_db, (pairs, offs)
+
+
+@pytest.mark.parametrize("layout", ["folder", "dmv"])
+def test_round_trip(tiny, layout):
     """Export then import gives the same cameras and lights (in the capture's frame), the same
-    images within codec tolerance, and a store that renders its captured images as well as the
-    original renders its own (folder: within 0.5 dB, it carries the bounds and build settings;
-    diligent-mv carries neither and holds 8-bit masks: 1 dB). The renders reproduce their codes
-    to about 33 dB here, so the codes' second encoding alone moves them by tenths of a dB."""
+    images within codec tolerance, the store's box and build settings (capture.json, or the
+    export record beside the diligent-mv files), so the hull of the same box, and renders that score
+    against the original images within 0.1 dB of the original's."""
     d, path = tiny
     out = d / f"re-{layout}.srf"
-    res = import_capture(d / layout, out)
+    res = import_capture(d / layout, out, codec_psnr_db=ROUND_TRIP_PSNR_DB)
     assert res.format == ("folder" if layout == "folder" else "diligent-mv")
+    build(str(out))  # the build settings come with the capture
     a = SrfStore.open(path, require=("impostor",))
-    st = a.settings
-    build(str(out), spacing_px=st["surfel_spacing_px"], hull_resolution=st["hull_resolution"])
     b = SrfStore.open(out, require=("impostor",))
+    for key in ("surfel_spacing_px", "hull_resolution"):
+        assert b.settings[key] == a.settings[key]
+    assert b.attrs["scene"]["name"] == "doll" and b.attrs["scene"]["builtin"]
+    np.testing.assert_allclose(b.attrs["bounds"], a.attrs["bounds"], atol=1e-9)
     ra, rb = a.rig, _capture_rig(b)
     np.testing.assert_allclose(rb.K, ra.K, atol=1e-9)
     np.testing.assert_allclose(rb.R, ra.R, atol=1e-9)
     np.testing.assert_allclose(rb.t, ra.t, atol=1e-7)
     np.testing.assert_allclose(rb.light_dir, ra.light_dir, atol=1e-7)  # diligent: camera-frame lights
-    # the object is inside the store's frame (the stage's frame, kept)
-    lo, hi = (np.asarray(x) for x in b.attrs["bounds"])
-    assert np.all(lo >= -1.25) and np.all(hi <= 1.25)
     for v in (0, 7, 23):
         x, y = _decoded(a, v), _decoded(b, v)
-        assert _psnr(x, y, float(np.percentile(x, 99.5))) > 38.0, v
-    # each store's render against its own captured images: the imported geometry and
-    # calibration register as the original's (the images themselves differ by the second
-    # encoding, checked above; look-ups at pixels reproduce each store's codes)
-    for v, light in ((7, 3), (0, 0), (13, 5)):
-        assert abs(_case_psnr(b, b, v, light) - _case_psnr(a, a, v, light)) <= tol_db, (v, light)
+        assert _psnr(x, y, float(np.percentile(x, 99.5))) > 45.0, v
+    if layout == "folder":  # float masks: the same hull (diligent-mv's 8-bit masks move a few surfels)
+        assert len(b.surfels().p0) == len(a.surfels().p0)
+    assert_renders_equal(a, b, ((7, 3), (0, 0), (13, 5), (20, 9)))
+
+
+def test_export_record(tiny, tmp_path):
+    """The record beside a diligent-mv export applies while the files it was written with are
+    unchanged; once the calibration is edited it is ignored with a warning (the box is found
+    again); a malformed record is refused in one line."""
+    import scipy.io
+
+    d, path = tiny
+    src = tmp_path / "dmv"
+    shutil.copytree(d / "dmv", src)
+    rec = next(src.rglob(RECORD_FILE))
+    doc = json.loads(rec.read_text())
+    assert doc["srf_export"] == 1 and doc["scene"] == "doll" and set(doc["files"]) == {"Calib_Results.mat"}
+    res = import_capture(src, tmp_path / "a.srf")
+    assert not any(RECORD_FILE in w for w in res.warnings)
+    s = SrfStore.open(res.path, require=())
+    assert s.attrs["scene"]["name"] == "doll" and s.attrs["import"]["scene"] == "doll"
+    assert s.attrs["import"]["units"] == "scene units"  # not the layout's millimetres
+    # the store's codec target (its images are decoded codes), unless --codec-psnr says otherwise
+    assert doc["codec_psnr_db"] == SrfStore.open(path, require=()).settings["target_psnr_db"]
+    assert s.settings["target_psnr_db"] == doc["codec_psnr_db"]
+    matp = rec.parent / "Calib_Results.mat"
+    mat = {k: v for k, v in scipy.io.loadmat(str(matp)).items() if not k.startswith("__")}
+    scipy.io.savemat(str(matp), mat)  # the same calibration written again: other bytes
+    res = import_capture(src, tmp_path / "b.srf")
+    assert any(RECORD_FILE in w and "changed" in w for w in res.warnings), res.warnings
+    assert SrfStore.open(res.path, require=()).attrs["scene"]["builtin"] is False
+    rec.write_text(json.dumps({**doc, "bounds": [[0, 0, 0], [1, 1]]}))
+    with pytest.raises(InputError, match=RECORD_FILE) as e:
+        import_capture(src, tmp_path / "c.srf")
+    assert "\n" not in str(e.value) and not (tmp_path / "c.srf").exists()
 
 
 def test_odd_size_and_units(tiny, tmp_path):

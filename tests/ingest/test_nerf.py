@@ -16,9 +16,8 @@ from srf.errors import InputError
 from srf.export import export_store
 from srf.ingest.frame import Frame
 from srf.ingest.pipeline import import_capture
-from srf.render.lights import PointLight
-from srf.render.renderer import Renderer
 from srf.store import SrfStore
+from tests.ingest.test_import import ROUND_TRIP_PSNR_DB, assert_renders_equal
 
 
 @pytest.fixture(scope="module")
@@ -35,30 +34,23 @@ def _psnr(gt, x, m):
     return 10 * np.log10(peak**2 / float(np.mean((gt[m] - x[m]) ** 2)))
 
 
-def _law(store, truth, v, j):
-    m = truth.mask(v) > 0
-    gt = codec.decode_view(truth.code(v), truth.mask(v))[j]
-    got = Renderer(store).render(store.rig.camera(v), [PointLight(store.rig.light_pos[v, j],
-                                                                  store.rig.light_rgb[v, j])]).rgb
-    return _psnr(gt, got, m)
-
-
 def test_round_trip(near):
     """Export to nerf and import back: the same cameras and point lights, images within codec
-    tolerance, masks from the alpha channel, and renders under acquisition point lights that
-    reproduce their images as the original's do (within 0.5 dB: the layout carries no bounds, so the hull is carved
-    in a box found again)."""
+    tolerance, masks from the alpha channel, the store's box and build settings from the export
+    record, and renders under acquisition point lights that score against the original images
+    within 0.1 dB of the original's."""
     d = near
     doc = json.loads((d / "nerf" / "transforms_train.json").read_text())
     assert "camera_angle_x" in doc and len(doc["frames"]) == 24 * 12
     assert not doc["frames"][0]["file_path"].endswith(".exr")  # NeRF paths omit the extension
-    res = import_capture(d / "nerf", d / "back.srf")
+    res = import_capture(d / "nerf", d / "back.srf", codec_psnr_db=ROUND_TRIP_PSNR_DB)
     assert res.format == "nerf"
     a = SrfStore.open(d / "n.srf", require=("impostor",))
-    st = a.settings
-    build(str(res.path), spacing_px=st["surfel_spacing_px"], hull_resolution=st["hull_resolution"])
+    build(str(res.path))
     b = SrfStore.open(res.path, require=("impostor",))
     assert b.attrs["import"]["masks"] == "alpha"
+    for key in ("surfel_spacing_px", "hull_resolution"):
+        assert b.settings[key] == a.settings[key]
     rb = Frame.from_attrs(b.attrs["import"]["frame"]).rig_to_capture(b.rig)
     np.testing.assert_allclose(rb.K, a.rig.K, atol=1e-9)
     np.testing.assert_allclose(rb.R, a.rig.R, atol=1e-9)
@@ -67,10 +59,8 @@ def test_round_trip(near):
     for v in (0, 11):
         np.testing.assert_allclose(b.mask(v), a.mask(v), atol=1e-3)
         x, y = codec.decode_view(a.code(v), a.mask(v)), codec.decode_view(b.code(v), b.mask(v))
-        assert _psnr(x, y, np.ones(x.shape, bool)) > 38.0
-    # each against its own images (they differ by the second encoding, checked above)
-    for v, j in ((7, 3), (13, 5)):
-        assert abs(_law(b, b, v, j) - _law(a, a, v, j)) < 0.5, (v, j)
+        assert _psnr(x, y, np.ones(x.shape, bool)) > 45.0
+    assert_renders_equal(a, b, ((7, 3), (0, 0), (13, 5), (20, 9)))
 
 
 def test_splits_and_intrinsics(near, tmp_path):

@@ -33,7 +33,6 @@ colour), unsupported extensions and features are warnings in :attr:`LoadedMesh.w
 from __future__ import annotations
 
 import base64
-import hashlib
 import io
 import json
 import math
@@ -47,6 +46,7 @@ from srf.capture.maps import MaterialMaps, SurfaceMaps, srgb_to_linear, uv_tange
 from srf.capture.materials import PBR, Material
 from srf.capture.scenes import SCENE_RADIUS, Scene, any_tangents, orthogonal_tangents, vertex_normals
 from srf.errors import InputError
+from srf.files import file_digest
 
 FORMATS = {".glb": "gltf", ".gltf": "gltf", ".obj": "obj", ".ply": "ply"}
 #: glTF extensions the stage renders
@@ -66,14 +66,6 @@ class LoadedMesh:
     scene: Scene
     info: dict
     warnings: list[str] = field(default_factory=list)
-
-
-def file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def load_mesh(path, up: str = "y", scale: str | float = "auto") -> LoadedMesh:

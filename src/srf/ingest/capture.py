@@ -53,6 +53,8 @@ class Capture(ABC):
     #: the builtin scene the capture shows, where it records one (srf's own exports of stage
     #: stores): the evaluation suites then score the import against the stage's truth
     scene: str | None = None
+    #: the codec target the capture asks for (srf's exports: the exported store's), dB
+    codec_psnr_db: float | None = None
 
     format: ClassVar[str] = ""
 

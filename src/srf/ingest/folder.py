@@ -28,19 +28,24 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from srf.errors import InputError, RigError, short_repr
-from srf.files import read_text
+from srf.files import file_digest, read_text
 from srf.ingest import images as imgio
 from srf.ingest import radiometry
 from srf.ingest.capture import Capture, View, opengl_to_opencv, orthonormalize, per_unit_intensity, soft_threshold
 from srf.rig import MAX_IMAGE_SIDE, MAX_LIGHTS, MAX_VIEWS, Rig
+from srf.settings import CODEC_PSNR_RANGE
 
 FILE = "capture.json"
 FORMAT_VERSION = 1
+#: srf's record beside an export in another layout (diligent-mv, nerf), whose own files have no
+#: place for the object's box, the build settings or the scene (:func:`apply_record`)
+RECORD_FILE = "srf_capture.json"
 
 Num = Annotated[float, Field(allow_inf_nan=False, strict=False)]
 Vec3 = tuple[Num, Num, Num]
 Mat3 = tuple[Vec3, Vec3, Vec3]
 Row4 = tuple[Num, Num, Num, Num]
+CodecTarget = Annotated[float, Field(ge=CODEC_PSNR_RANGE[0], le=CODEC_PSNR_RANGE[1], allow_inf_nan=False)]
 
 
 class _Model(BaseModel):
@@ -108,15 +113,32 @@ class CaptureSpec(_Model):
     bounds: Optional[tuple[Vec3, Vec3]] = None  # the object's box (lo, hi), capture units
     settings: BuildSettings = BuildSettings()
     scene: Optional[str] = None  # the builtin scene shown (srf's exports of stage stores)
+    codec_psnr_db: Optional[CodecTarget] = None  # the import's codec target (srf's exports: the store's)
     cameras: Annotated[list[CameraSpec], Field(min_length=1, max_length=MAX_VIEWS)]
 
 
-def parse(path: Path) -> CaptureSpec:
-    """capture.json -> CaptureSpec; InputError naming the file and the first bad key."""
-    text = read_text(path, "capture file")
+class ExportRecord(_Model):
+    """What ``srf export`` records beside a diligent-mv or nerf layout (:data:`RECORD_FILE`):
+    the keys of capture.json that those layouts cannot hold."""
+
+    srf_export: Literal[1]
+    #: SHA-256 of the layout's files it was written with (relative path -> hex): a record whose
+    #: capture was edited since (cameras moved into other units) no longer applies
+    files: dict[str, str]
+    units: Optional[str] = None
+    bounds: Optional[tuple[Vec3, Vec3]] = None  # the object's box (lo, hi), capture units
+    settings: BuildSettings = BuildSettings()
+    scene: Optional[str] = None
+    codec_psnr_db: Optional[CodecTarget] = None
+
+
+def parse(path: Path, model: type[_Model] = CaptureSpec, what: str = "capture file"):
+    """capture.json -> CaptureSpec (or another ``model``); InputError naming the file and the
+    first bad key."""
+    text = read_text(path, what)
     try:
         doc = json.loads(text)
-        return CaptureSpec.model_validate(doc)
+        return model.model_validate(doc)
     except ValidationError as e:
         # an image entry is a file name or a bracket: report the bracket's own error, not the
         # union's "should be a string"
@@ -228,13 +250,7 @@ class FolderCapture(Capture):
         kinds = {"given" if c.mask else "background plates" if c.background else "threshold" for c in spec.cameras}
         cap = cls(root=root, rig=rig, units=spec.units, mask_source=" and ".join(sorted(kinds)),
                   warnings=warnings, details={"encoding": spec.color.encoding})
-        if spec.bounds is not None:
-            lo, hi = (np.asarray(b, np.float64) for b in spec.bounds)
-            if not np.all(hi > lo):
-                raise InputError(f"{root / FILE}: bounds must be [lo, hi] with hi > lo on every axis")
-            cap.bounds = (lo, hi)
-        cap.settings = spec.settings.model_dump(exclude_none=True)
-        cap.scene = spec.scene
+        _apply(cap, spec, root / FILE)
         cap.spec = spec
         cap.response = response
         return cap
@@ -318,6 +334,40 @@ class FolderCapture(Capture):
 RESPONSE_METHODS = ("debevec", "robertson")
 #: At most this many brackets (with the most common exposure times) feed the calibration.
 RESPONSE_BRACKETS = 8
+
+
+def _apply(cap: Capture, spec: "CaptureSpec | ExportRecord", path: Path) -> None:
+    """The box, build settings and scene of a capture file or an export record -> ``cap``."""
+    if spec.bounds is not None:
+        lo, hi = (np.asarray(b, np.float64) for b in spec.bounds)
+        if not np.all(hi > lo):
+            raise InputError(f"{path}: bounds must be [lo, hi] with hi > lo on every axis")
+        cap.bounds = (lo, hi)
+    cap.settings = spec.settings.model_dump(exclude_none=True)
+    cap.scene = spec.scene
+    cap.codec_psnr_db = spec.codec_psnr_db
+
+
+def apply_record(cap: Capture) -> Capture:
+    """Read srf's export record (:data:`RECORD_FILE`) beside a capture of another layout, where
+    there is one: an export of a store then imports with the store's own box, build settings and
+    scene, so that the hull is carved as the store's was (a box found again from the masks moves
+    it, and the renders with it). Returns ``cap``."""
+    path = cap.root / RECORD_FILE
+    if not path.is_file():
+        return cap
+    rec = parse(path, ExportRecord, "srf export record")
+    for name, digest in rec.files.items():
+        f = cap.root / name
+        if not f.is_file() or file_digest(f) != digest:
+            cap.warnings.append(f"{path}: ignored ({name} changed since srf export wrote it); the object's box "
+                                "is found from the cameras and the masks")
+            return cap
+    _apply(cap, rec, path)
+    if rec.units is not None:
+        cap.units = rec.units
+    cap.details["srf_export_record"] = RECORD_FILE
+    return cap
 
 
 def _response_from_brackets(root: Path, spec: CaptureSpec, method: str) -> np.ndarray:

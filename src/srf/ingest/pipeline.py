@@ -25,7 +25,7 @@ from srf.errors import InputError, RigError, StoreError
 from srf.ingest.capture import Capture, mask_from_images
 from srf.ingest.diligent import CALIB, DiligentCapture
 from srf.ingest.folder import FILE as FOLDER_FILE
-from srf.ingest.folder import FolderCapture
+from srf.ingest.folder import FolderCapture, apply_record
 from srf.ingest.frame import Frame, frame_for, object_bounds
 from srf.ingest.nerf import NerfCapture
 from srf.ingest.openillumination import OpenIlluminationCapture
@@ -94,8 +94,9 @@ def open_capture(src: str | Path, fmt: str = "auto", light_positions: str | Path
     if light_positions is not None:
         if fmt != "openillumination":
             raise InputError(f"--light-positions applies to openillumination captures; {root} is {fmt}")
-        return OpenIlluminationCapture.open(root, light_positions=Path(light_positions))
-    return FORMATS[fmt].open(root)
+        return apply_record(OpenIlluminationCapture.open(root, light_positions=Path(light_positions)))
+    cap = FORMATS[fmt].open(root)
+    return cap if fmt == "folder" else apply_record(cap)
 
 
 def parse_subset(spec: str | None, n: int, what: str) -> np.ndarray:
@@ -207,10 +208,15 @@ def import_capture(
     mask_threshold = MASK_THRESHOLD if mask_threshold is None else float(mask_threshold)
     if not (0.0 < mask_threshold < 1.0):
         raise InputError(f"--mask-threshold must be in (0, 1), got {mask_threshold:g}")
-    target = check_codec_psnr(codec_psnr_db) if codec_psnr_db is not None else codec.TARGET_PSNR_DB
+    if codec_psnr_db is not None:
+        check_codec_psnr(codec_psnr_db)
     if out.exists() and not overwrite:  # before the capture is read
         raise StoreError(f"{out} already exists (use --overwrite to replace it)")
     cap = open_capture(src, fmt, light_positions=light_positions)
+    # an export of a store asks for that store's codec target: its images are decoded codes, and
+    # a lower target would lose detail the store kept
+    target = check_codec_psnr(next(x for x in (codec_psnr_db, cap.codec_psnr_db, codec.TARGET_PSNR_DB)
+                                   if x is not None))
     if scene is None and cap.scene is not None:
         # a capture's own record of its scene (srf's folder exports) holds while its box is in
         # the stage's frame; one moved into other units since is a capture of its own
