@@ -252,13 +252,56 @@ def test_rank_r_input_is_reproduced_with_r_rows():
     assert two.rank.max() == 2 and two.psnr_db < 35.0
 
 
-def test_first_argmin_upto_is_the_first_running_minimizer():
-    rng = np.random.default_rng(3)
-    f = rng.integers(0, 5, size=(7, 3, 12)).astype(np.float64)  # ties on purpose
-    fmin = np.minimum.accumulate(f, axis=2)
-    got = codec._first_argmin_upto(f, fmin)
-    for i, c, r in np.ndindex(7, 3, 12):
-        assert got[i, c, r] == int(np.argmin(f[i, c, : r + 1]))
+def _allocation_inputs(seed: int, n: int = 9, K: int = 12):
+    """Random inputs of the rate allocation, with ties on purpose (integer gains)."""
+    rng = np.random.default_rng(seed)
+    g8 = rng.integers(0, 5, size=(n, 3, K)).astype(np.float64)
+    g4 = g8 - rng.integers(0, 2, size=(n, 3, K))
+    zero = np.zeros((n, 3, 1))
+    c8 = np.concatenate([zero, np.cumsum(g8, axis=2)], axis=2)
+    c4 = np.concatenate([zero, np.cumsum(g4, axis=2)], axis=2)
+    total = c8[:, :, -1] + rng.integers(0, 3, size=(n, 3))
+    npx = rng.integers(1, 64, n).astype(np.float64)
+    row_cost = rng.integers(1, 30, n).astype(np.float64)
+    tile_cost = np.full(n, 10.0)
+    fl = rng.uniform(0.0, 4.0, (n, 3))
+    return total, c8, c4, npx, row_cost, tile_cost, fl
+
+
+@pytest.mark.parametrize("has_floor", [False, True])
+def test_allocation_kernel_matches_its_twin(has_floor):
+    """One price of the encoder's search: the kernel and its NumPy twin agree bit for bit, and
+    each color component's w is the first minimizer of f over w <= r (the running minimum's)."""
+    for seed in range(6):
+        total, c8, c4, npx, row_cost, tile_cost, fl = _allocation_inputs(seed)
+        for lam in (0.0, 0.003, 0.05, 0.4, 3.0):
+            got = kern.allocate_at(lam, total, c8, c4, npx, row_cost, tile_cost, 2.0, fl, has_floor)
+            ref = kern.allocate_at_ref(lam, total, c8, c4, npx, row_cost, tile_cost, 2.0, fl, has_floor)
+            for g, e in zip(got, ref):
+                np.testing.assert_array_equal(g, e)
+            R, r, w, _ = got
+            assert np.all(r <= R[:, None]) and np.all(w <= r)
+            f = c4 - c8 + lam * 0.5 * npx[:, None, None] * np.arange(c8.shape[2])
+            for i, c in np.ndindex(r.shape):
+                assert w[i, c] == int(np.argmin(f[i, c, : r[i, c] + 1]))
+
+
+def test_allocation_search_is_the_same_with_either_solver():
+    """The whole Lagrangian search gives the same allocation with the kernel or the twin."""
+    total, c8, c4, npx, row_cost, tile_cost, fl = _allocation_inputs(11, n=20, K=16)
+    g8, g4 = np.diff(c8, axis=2), np.diff(c4, axis=2)
+    for floor in (None, fl):
+        err0 = float(np.maximum(kern.allocate_at(0.0, total, c8, c4, npx, row_cost, tile_cost, 2.0,
+                                                 np.zeros_like(fl) if floor is None else fl, floor is not None)[3],
+                                0.0).sum())
+        for frac in (0.02, 0.2, 0.6):
+            budget = frac * float(total.sum())
+            a = codec._allocate(total, g8, g4, npx, row_cost, tile_cost, budget, floor)
+            b = codec._allocate(total, g8, g4, npx, row_cost, tile_cost, budget, floor, kernel=kern.allocate_at_ref)
+            for x, y in zip(a, b):
+                np.testing.assert_array_equal(x, y)
+            assert a[3] <= budget or a[3] == err0  # the budget, or every useful row when out of reach
+        assert err0 < 0.2 * float(total.sum())  # the larger budgets are within reach
 
 
 def _noisy_view(seed=5):

@@ -272,14 +272,7 @@ def _check_inputs(images, mask, tile, k_max, target_psnr_db):
     return images, mask, int(tile), int(k_max)
 
 
-def _first_argmin_upto(f, fmin):
-    """(n, 3, K + 1) int: for each r, the first w <= r where f reaches its running minimum."""
-    # the running minimum drops exactly where f first reaches a new minimum: carry that index
-    new = np.concatenate([np.ones(f.shape[:2] + (1,), bool), fmin[:, :, 1:] < fmin[:, :, :-1]], axis=2)
-    return np.maximum.accumulate(np.where(new, np.arange(f.shape[2])[None, None, :], 0), axis=2)
-
-
-def _allocate(total, g8, g4, n_pix, row_cost, tile_cost, budget, floor=None):
+def _allocate(total, g8, g4, n_pix, row_cost, tile_cost, budget, floor=None, kernel=_k.allocate_at):
     """Rate allocation over the tiles of a view (Lagrangian rate-distortion search).
 
     total (n, 3) f8: energy of each tile's color components; g8, g4 (n, 3, K) f8: error removed
@@ -293,7 +286,8 @@ def _allocate(total, g8, g4, n_pix, row_cost, tile_cost, budget, floor=None):
     misses it). ``floor`` (n, 3) f8: error each color component may keep for free (its share of
     the tile's Monte Carlo noise energy): only the error above it counts, so no bytes go into
     fitting noise, and a noisy tile does not use up the budget of the clean ones. Returns R
-    (n,), r (n, 3), w (n, 3) ints and the model's total (counted) error.
+    (n,), r (n, 3), w (n, 3) ints and the model's total (counted) error. ``kernel``: one price's
+    solution, :func:`srf._kernels.codec.allocate_at` or its NumPy twin (the same bits).
     """
     n, _, K = g8.shape
     if n == 0:
@@ -302,32 +296,18 @@ def _allocate(total, g8, g4, n_pix, row_cost, tile_cost, budget, floor=None):
     zero = np.zeros((n, 3, 1))
     c8 = np.concatenate([zero, np.cumsum(g8, axis=2)], axis=2)  # (n, 3, K + 1)
     c4 = np.concatenate([zero, np.cumsum(g4, axis=2)], axis=2)
-    k = np.arange(K + 1)
-    npx = n_pix[:, None, None].astype(np.float64)
-
-    fl = None if floor is None else np.asarray(floor, np.float64)[:, :, None]
+    npx = np.ascontiguousarray(n_pix, np.float64)
+    row_cost = np.ascontiguousarray(row_cost, np.float64)
+    tile_cost = np.ascontiguousarray(tile_cost, np.float64)
+    fl = np.zeros((n, 3)) if floor is None else np.ascontiguousarray(floor, np.float64)
+    total = np.ascontiguousarray(total, np.float64)
 
     def solve(lam):
-        # bytes of (r, w): npx (w + (r - w) / 2) + scale bytes r; error: total - c8[w] - (c4[r] - c4[w])
-        f = c4 - c8 + lam * 0.5 * npx * k  # the part that depends on w alone
-        fmin = np.minimum.accumulate(f, axis=2)
-        if fl is None:
-            J = total[:, :, None] - c4 + lam * (0.5 * npx + _SCALE_BYTES) * k + fmin  # best w <= r
-        else:  # the counted error is the part above the floor (w chosen as without it)
-            ws = _first_argmin_upto(f, fmin)
-            e_r = total[:, :, None] - c4 + fmin - lam * 0.5 * npx * ws
-            J = np.maximum(e_r - fl, 0.0) + lam * ((0.5 * npx + _SCALE_BYTES) * k + 0.5 * npx * ws)
-        Jb = np.minimum.accumulate(J, axis=2)  # best r <= R per color component
-        R = np.argmin(Jb.sum(axis=1) + lam * (row_cost[:, None] * k + tile_cost[:, None] * (k > 0)), axis=1)
-        r = np.argmin(np.where(k[None, None, :] <= R[:, None, None], J, np.inf), axis=2)
-        # w: the first minimizer of f over w <= r (recover it from the running minimum)
-        fm_r = np.take_along_axis(fmin, r[:, :, None], axis=2)
-        w = np.argmax((f <= fm_r) & (k[None, None, :] <= r[:, :, None]), axis=2)
-        tk = lambda c, i: np.take_along_axis(c, i[:, :, None], axis=2)[:, :, 0]  # noqa: E731
-        err = total - tk(c8, w) - (tk(c4, r) - tk(c4, w))
-        if fl is not None:
-            err = err - fl[:, :, 0]
-        return r.max(axis=1), r, w, float(np.maximum(err, 0.0).sum())
+        # per tile and color component: bytes of (r, w) are npx (w + (r - w) / 2) + scale bytes r,
+        # the error total - c8[w] - (c4[r] - c4[w]); the best w <= r is a running minimum
+        R, r, w, err = kernel(lam, total, c8, c4, npx, row_cost, tile_cost, float(_SCALE_BYTES), fl,
+                              floor is not None)
+        return R, r, w, float(np.maximum(err, 0.0).sum())
 
     sol = solve(0.0)
     if sol[3] > budget:

@@ -322,3 +322,101 @@ def quantize_ref(C, qmax):
     q = np.where(s[:, None, :] > 0, q, 0.0)
     err = ((C - q * s[:, None, :]) ** 2).sum(axis=1)
     return q.astype(np.int32), s, err
+
+
+# --------------------------------------------------------------------------------------------
+# rate allocation: one price of the encoder's Lagrangian search (srf.codec._allocate)
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def allocate_at(lam, total, c8, c4, npx, row_cost, tile_cost, scale_bytes, fl, has_floor):
+    """The best (R, r, w) of every tile at price ``lam`` per byte, and its error.
+
+    total (n, 3) f8; c8, c4 (n, 3, K + 1) f8 cumulative error removed by the first k rows at 8 /
+    4 bits; npx, row_cost, tile_cost (n,) f8; scale_bytes: bytes of a row's scale; fl (n, 3) f8
+    the free error (used when has_floor). Returns R (n,) i8, r, w (n, 3) i8 and err (n, 3) f8
+    (the counted error of each color component, not clamped). The arithmetic is that of the
+    NumPy twin :func:`allocate_at_ref`, operation for operation, so both give the same bits.
+    """
+    n = total.shape[0]
+    K1 = c8.shape[2]
+    R = np.zeros(n, np.int64)
+    r = np.zeros((n, 3), np.int64)
+    w = np.zeros((n, 3), np.int64)
+    err = np.zeros((n, 3), np.float64)
+    f = np.empty((3, K1))
+    fmin = np.empty((3, K1))
+    J = np.empty((3, K1))
+    Jb = np.empty((3, K1))
+    for b in range(n):
+        a = lam * 0.5 * npx[b]
+        for c in range(3):
+            ws = 0
+            for k in range(K1):
+                f[c, k] = c4[b, c, k] - c8[b, c, k] + a * k
+                if k == 0:
+                    fmin[c, k] = f[c, k]
+                elif f[c, k] < fmin[c, k - 1]:
+                    fmin[c, k] = f[c, k]
+                    ws = k
+                else:
+                    fmin[c, k] = fmin[c, k - 1]
+                if has_floor:
+                    e_r = total[b, c] - c4[b, c, k] + fmin[c, k] - a * ws
+                    J[c, k] = max(e_r - fl[b, c], 0.0) + lam * ((0.5 * npx[b] + scale_bytes) * k + 0.5 * npx[b] * ws)
+                else:
+                    J[c, k] = total[b, c] - c4[b, c, k] + lam * (0.5 * npx[b] + scale_bytes) * k + fmin[c, k]
+                Jb[c, k] = J[c, k] if k == 0 else min(Jb[c, k - 1], J[c, k])
+        best = np.inf
+        Rb = 0
+        for k in range(K1):
+            v = Jb[0, k] + Jb[1, k] + Jb[2, k] + lam * (row_cost[b] * k + tile_cost[b] * (1.0 if k > 0 else 0.0))
+            if v < best:
+                best = v
+                Rb = k
+        R[b] = Rb
+        for c in range(3):
+            rc = 0
+            for k in range(1, Rb + 1):
+                if J[c, k] < J[c, rc]:
+                    rc = k
+            wc = 0
+            for k in range(rc + 1):
+                if f[c, k] <= fmin[c, rc]:
+                    wc = k
+                    break
+            r[b, c] = rc
+            w[b, c] = wc
+            e = total[b, c] - c8[b, c, wc] - (c4[b, c, rc] - c4[b, c, wc])
+            if has_floor:
+                e = e - fl[b, c]
+            err[b, c] = e
+    return R, r, w, err
+
+
+def allocate_at_ref(lam, total, c8, c4, npx, row_cost, tile_cost, scale_bytes, fl, has_floor):
+    """NumPy twin of :func:`allocate_at` (the encoder's search before the kernel)."""
+    K1 = c8.shape[2]
+    k = np.arange(K1)
+    npx = npx[:, None, None]
+    f = c4 - c8 + lam * 0.5 * npx * k  # the part that depends on w alone
+    fmin = np.minimum.accumulate(f, axis=2)
+    if not has_floor:
+        J = total[:, :, None] - c4 + lam * (0.5 * npx + scale_bytes) * k + fmin  # best w <= r
+    else:  # the counted error is the part above the floor (w chosen as without it)
+        new = np.concatenate([np.ones(f.shape[:2] + (1,), bool), fmin[:, :, 1:] < fmin[:, :, :-1]], axis=2)
+        ws = np.maximum.accumulate(np.where(new, k[None, None, :], 0), axis=2)  # where the minimum last dropped
+        e_r = total[:, :, None] - c4 + fmin - lam * 0.5 * npx * ws
+        J = np.maximum(e_r - fl[:, :, None], 0.0) + lam * ((0.5 * npx + scale_bytes) * k + 0.5 * npx * ws)
+    Jb = np.minimum.accumulate(J, axis=2)  # best r <= R per color component
+    tot = Jb[:, 0] + Jb[:, 1] + Jb[:, 2]
+    R = np.argmin(tot + lam * (row_cost[:, None] * k + tile_cost[:, None] * (k > 0)), axis=1)
+    r = np.argmin(np.where(k[None, None, :] <= R[:, None, None], J, np.inf), axis=2)
+    fm_r = np.take_along_axis(fmin, r[:, :, None], axis=2)
+    w = np.argmax((f <= fm_r) & (k[None, None, :] <= r[:, :, None]), axis=2)  # first minimizer over w <= r
+    tk = lambda c, i: np.take_along_axis(c, i[:, :, None], axis=2)[:, :, 0]  # noqa: E731
+    err = total - tk(c8, w) - (tk(c4, r) - tk(c4, w))
+    if has_floor:
+        err = err - fl
+    return R.astype(np.int64), r.astype(np.int64), w.astype(np.int64), err
