@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -174,7 +175,7 @@ def acquire(
     radius = float(np.linalg.norm(the_scene.vertices, axis=1).max()) if the_scene is not None else 1.0
     rig.check_sees(np.zeros(3), radius)
     budget.check_memory(f"acquiring {rig.n_lights} lights of {rig.width}x{rig.height} pixels a view",
-                        budget.acquire_bytes(rig.n_lights, rig.width, rig.height, settings.spp))
+                        budget.acquire_bytes(rig.n_lights, rig.width, rig.height, settings.spp, views=2))
     budget.check_work(f"acquiring {rig.n_views} views of {rig.width}x{rig.height} pixels",
                       budget.acquire_seconds(rig.n_views, rig.width, rig.height, settings.spp), force)
     if out.exists():
@@ -238,8 +239,18 @@ def acquire(
             progress(int(done.sum()) + rendered, rig.n_views)
 
     if scheduler is None and workers is None:
-        for v in todo:
-            wrote(int(v), capture_view(stage, rig, int(v), settings, encode))
+        # the next view renders while a thread encodes the last (the encoder's NumPy and the
+        # stage's ray casting each leave a core idle much of the time)
+        with ThreadPoolExecutor(1) as pool:
+            pending = None
+            for v in todo:
+                img = render_for_capture(stage, rig, int(v))
+                fut = pool.submit(encode_capture, img, settings, encode)
+                if pending is not None:
+                    wrote(pending[0], pending[1].result())
+                pending = (int(v), fut)
+            if pending is not None:
+                wrote(pending[0], pending[1].result())
     elif len(todo):
         from distributed import as_completed
 
@@ -301,12 +312,21 @@ class CapturedView:
 def capture_view(stage, rig: Rig, v: int, settings: AcquireSettings, encode: bool) -> CapturedView:
     """Render view v of ``rig`` under its lights at unit intensity with ``stage`` (either
     backend) and encode it; the codec target drops to the view's noise floor (a Mitsuba capture)."""
+    return encode_capture(render_for_capture(stage, rig, v), settings, encode)
+
+
+def render_for_capture(stage, rig: Rig, v: int):
+    """View v of ``rig`` rendered by ``stage`` under its lights at unit intensity (a StageImage)."""
     cam = rig.camera(v)
     # a reflectance image is the radiance per unit light intensity (docs/rig.md): the rig's
     # light_rgb describes the scanner's lamps, the renderer applies the new lights' own
     lights = (PointLights(rig.light_pos[v], np.ones_like(rig.light_rgb[v])) if rig.near
               else DirectionalLights(rig.light_dir[v], np.ones_like(rig.light_rgb[v])))
-    img = stage.render(cam, lights)
+    return stage.render(cam, lights)
+
+
+def encode_capture(img, settings: AcquireSettings, encode: bool) -> CapturedView:
+    """A rendered view (:func:`render_for_capture`) kept as float16 raw and encoded."""
     rays = int(img.stats.get("primary_rays", 0)) + int(img.stats.get("shadow_rays", 0)) + int(img.stats.get("samples", 0))
     # the codes are made from the float16 raw a store keeps, so `srf build` reproduces them
     raw = img.images.astype(np.float16)

@@ -119,10 +119,11 @@ def render_bytes(width: int, height: int, n_surfels: int = 0, cache_mb: float = 
             + _RENDER_PER_PIXEL * float(width) * float(height))
 
 
-def acquire_bytes(n_lights: int, width: int, height: int, spp: int) -> float:
-    """Peak bytes of acquiring one view (views are acquired one at a time)."""
+def acquire_bytes(n_lights: int, width: int, height: int, spp: int, views: int = 1) -> float:
+    """Peak bytes of acquiring ``views`` views at once (srf acquire renders one view while it
+    encodes the last: 2)."""
     px = float(width) * float(height)
-    return _ACQ_BASE + _ACQ_PER_IMAGE_VALUE * n_lights * px * 3 + _ACQ_PER_SAMPLE * px * spp * spp
+    return _ACQ_BASE + views * (_ACQ_PER_IMAGE_VALUE * n_lights * px * 3 + _ACQ_PER_SAMPLE * px * spp * spp)
 
 
 def build_bytes(n_views: int, n_lights: int, width: int, height: int, hull_resolution: int) -> float:
