@@ -42,7 +42,7 @@ def test_presets_have_the_documented_sizes(name):
     tt = p.turntable
     V = len(tt.camera_elevations_deg) * tt.steps
     L = len(tt.light_elevations_deg) * tt.light_rotations
-    expected = {"tiny": (24, 12, 64), "demo": (150, 30, 128), "doll": (432, 60, 512), "mug": (36, 18, 128)}[name]
+    expected = {"tiny": (24, 12, 64), "demo": (150, 30, 256), "doll": (432, 60, 512), "mug": (36, 18, 128)}[name]
     assert (V, L, tt.width) == expected
     if name != "doll":  # the doll rig is big; constructing it is covered by its shape formula
         rig = p.rig()

@@ -59,9 +59,10 @@ def test_info_reports_the_required_figures(tiny_store):
 def test_demo_store_meets_the_issue_figures(demo_store):
     """The acceptance figures of the capture issue, on the `demo` preset of the doll."""
     d = store_info(SrfStore.open(demo_store))
-    assert (d["views"], d["lights"], d["height"], d["width"]) == (150, 30, 128, 128)
+    assert (d["views"], d["lights"], d["height"], d["width"]) == (150, 30, 256, 256)
     # the demo preset chooses its codec target for quality (51 dB: captured at 36 dB); about
-    # 7 : 1 is accepted there; the 10 : 1 floor applies to the doll preset (about 21 : 1 at 51 dB)
+    # 7 : 1 is accepted there (10.8 : 1 at 256 px); the 10 : 1 floor applies to the doll preset
+    # (about 21 : 1 at 51 dB)
     assert d["compression_ratio"] >= 6.5
     assert d["codec_psnr_db"] >= 50.9 and d["codec_psnr_min_db"] >= 50.9
     assert d["vis_agreement"] >= 0.95

@@ -654,11 +654,13 @@ PRESETS: dict[str, Preset] = {
         "demo",
         TurntableSpec(
             name="demo", camera_elevations_deg=(-10.0, 10.0, 30.0, 50.0, 70.0), steps=30,
-            width=128, height=128,
+            width=256, height=256,
             light_elevations_deg=(-15.0, 20.0, 55.0), light_rotations=10,
         ),
-        # 51 dB: `captured` at 36 dB needs it (about 7 : 1 on the payload, a few MB of store)
-        spp=2, hull_resolution=128, surfel_spacing_px=0.3, tile=16, codec_psnr_db=51.0,
+        # 51 dB: `captured` at 36 dB needs it (about 11 : 1 on the payload, 30 MB of store); 256 px
+        # so that the 512 px clip magnifies the captures 2x, not 4x; 0.6 px surfels: as many as
+        # 0.3 px at 128 (look-ups at pixels sample the captures at each pixel's own point)
+        spp=2, hull_resolution=128, surfel_spacing_px=0.6, tile=16, codec_psnr_db=51.0,
     ),
     "doll": Preset(
         "doll",

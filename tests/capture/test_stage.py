@@ -254,7 +254,7 @@ def test_rigid_motion_commutes_with_rendering(doll):
 
 
 def test_doll_frontal_view_shows_every_material_class(doll_stage, doll):
-    cam = Camera.orbit(0.0, 10.0, 4.0, 32, 128, 128)  # the demo rig's geometry, facing the doll
+    cam = Camera.orbit(0.0, 10.0, 4.0, 32, 128, 128)  # the demo rig's geometry (at 128 px), facing the doll
     res = doll_stage.render(cam, DirectionalLights([1.0, 0.2, 0.6]))
     classes = np.array([m.material_class for m in doll.materials])
     ids, counts = np.unique(res.material[res.material >= 0], return_counts=True)
