@@ -26,6 +26,8 @@ import numba
 import numpy as np
 from numba import prange
 
+from srf._kernels.pool import run_ranges
+
 
 @numba.njit(cache=True, inline="always")
 def _wmedian(x, w, n, order):
@@ -166,15 +168,11 @@ def pair_scores_ref(start, rgb, weight, ok, floor, log_dark, chroma_tol, min_cam
     return score
 
 
-@numba.njit(cache=True, parallel=True)
-def moved_apart(p, p0, J, nbr, a, h, thr):
-    """(n,) bool for the active surfels a (n,) i8 (module docstring): p (N, 3) f4 deformed
-    positions, p0 (N, 3) f4 rest positions, J (N, 3, 3) f8 Jacobians, nbr (N, K) i4 rest
-    neighbours (-1 padding), h > 0 the surfel spacing, thr > 0."""
-    n = a.shape[0]
+@numba.njit(cache=True, nogil=True)
+def _moved_apart_range(i0, i1, p, p0, J, nbr, a, h, thr, out):
+    """Surfels i0 <= i < i1 of :func:`moved_apart` into out."""
     K = nbr.shape[1]
-    out = np.zeros(n, np.bool_)
-    for i in prange(n):
+    for i in range(i0, i1):
         s = a[i]
         worst = 0.0
         for k in range(K):
@@ -191,6 +189,14 @@ def moved_apart(p, p0, J, nbr, a, h, thr):
             if r > worst:
                 worst = r
         out[i] = worst > thr
+
+
+def moved_apart(p, p0, J, nbr, a, h, thr):
+    """(n,) bool for the active surfels a (n,) i8 (module docstring): p (N, 3) f4 deformed
+    positions, p0 (N, 3) f4 rest positions, J (N, 3, 3) f8 Jacobians, nbr (N, K) i4 rest
+    neighbours (-1 padding), h > 0 the surfel spacing, thr > 0."""
+    out = np.zeros(a.shape[0], np.bool_)
+    run_ranges(_moved_apart_range, 0, a.shape[0], p, p0, J, nbr, a, h, thr, out)
     return out
 
 

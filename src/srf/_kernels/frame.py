@@ -34,8 +34,8 @@ import math
 
 import numba
 import numpy as np
-from numba import prange
 
+from srf._kernels.pool import run_ranges
 from srf._kernels.ulr import (  # noqa: F401 (the prior's names are re-exported)
     LL_MAX,
     LL_MIN,
@@ -67,21 +67,11 @@ _DEG = 180.0 / np.pi
 # --------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def cull_flags(p, u, v, C, R, t, K, width, height, keep):
-    """Which surfels face the camera and project near its image.
-
-    p, u, v (N, 3) f4 object-space positions and tangent axes; C (3,) f8 the camera center,
-    R (3, 3), t (3,) f8 its pose (x_cam = R x + t), K (3, 3) f8 its intrinsics; width, height
-    the image size (px); keep (N,) bool surfels that may be rendered at all (all True when the
-    frame has no such mask). Returns (N,) bool: keep, ``(u x v) . (C - p) > 0`` (front
-    facing), z > 1e-6 and the projection inside the image grown by the margin
-    ``2 + K[0, 0] max(|u|, |v|) / z`` (px, the splat's radius), as ``Renderer._active``.
-    """
-    N = p.shape[0]
-    out = np.zeros(N, np.bool_)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _cull_range(i0, i1, p, u, v, C, R, t, K, width, height, keep, out):
+    """Surfels i0 <= i < i1 of :func:`cull_flags` into out."""
     k00, k01, k02, k11, k12 = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-    for i in prange(N):
+    for i in range(i0, i1):
         if not keep[i]:
             continue
         # u x v in float32 (np.cross of the f4 axes), the dot in float64
@@ -107,6 +97,20 @@ def cull_flags(p, u, v, C, R, t, K, width, height, keep):
         r = np.float64(max(np.float32(ru), np.float32(rv)))
         margin = 2.0 + k00 * r / max(z, 1e-9)
         out[i] = x > -margin and x < width + margin and y > -margin and y < height + margin
+
+
+def cull_flags(p, u, v, C, R, t, K, width, height, keep):
+    """Which surfels face the camera and project near its image.
+
+    p, u, v (N, 3) f4 object-space positions and tangent axes; C (3,) f8 the camera center,
+    R (3, 3), t (3,) f8 its pose (x_cam = R x + t), K (3, 3) f8 its intrinsics; width, height
+    the image size (px); keep (N,) bool surfels that may be rendered at all (all True when the
+    frame has no such mask). Returns (N,) bool: keep, ``(u x v) . (C - p) > 0`` (front
+    facing), z > 1e-6 and the projection inside the image grown by the margin
+    ``2 + K[0, 0] max(|u|, |v|) / z`` (px, the splat's radius), as ``Renderer._active``.
+    """
+    out = np.zeros(p.shape[0], np.bool_)
+    run_ranges(_cull_range, 0, p.shape[0], p, u, v, C, R, t, K, width, height, keep, out)
     return out
 
 
@@ -129,7 +133,17 @@ def cull_flags_ref(p, u, v, C, R, t, K, width, height, keep):
     return np.asarray(keep, bool) & front & inside
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, nogil=True)
+def _gather_rows_range(i0, i1, p, u, v, a, pa, ua, va):
+    """Rows i0 <= i < i1 of :func:`gather_rows` into pa, ua, va."""
+    for i in range(i0, i1):
+        s = a[i]
+        for c in range(3):
+            pa[i, c] = p[s, c]
+            ua[i, c] = u[s, c]
+            va[i, c] = v[s, c]
+
+
 def gather_rows(p, u, v, a):
     """(p[a], u[a], v[a]): rows a (n,) i8 of the (N, 3) arrays p, u, v, as new contiguous
     arrays (n, 3) of their dtype."""
@@ -137,12 +151,7 @@ def gather_rows(p, u, v, a):
     pa = np.empty((n, 3), p.dtype)
     ua = np.empty((n, 3), u.dtype)
     va = np.empty((n, 3), v.dtype)
-    for i in prange(n):
-        s = a[i]
-        for c in range(3):
-            pa[i, c] = p[s, c]
-            ua[i, c] = u[s, c]
-            va[i, c] = v[s, c]
+    run_ranges(_gather_rows_range, 0, n, p, u, v, a, pa, ua, va)
     return pa, ua, va
 
 
@@ -151,21 +160,26 @@ def gather_rows_ref(p, u, v, a):
     return p[a], u[a], v[a]
 
 
-@numba.njit(cache=True, parallel=True)
-def gather_query(p0, vis, a):
-    """The camera-weight queries of the active surfels a (n,) i8: their rest positions
-    p0[a] (n, 3) as float64 (p0 (N, 3) f4, acquisition space) and packed visibility rows
-    vis[a] (n, B) u1, new contiguous arrays."""
-    n = a.shape[0]
+@numba.njit(cache=True, nogil=True)
+def _gather_query_range(i0, i1, p0, vis, a, pa, va):
+    """Rows i0 <= i < i1 of :func:`gather_query` into pa, va."""
     B = vis.shape[1]
-    pa = np.empty((n, 3))
-    va = np.empty((n, B), np.uint8)
-    for i in prange(n):
+    for i in range(i0, i1):
         s = a[i]
         for c in range(3):
             pa[i, c] = np.float64(p0[s, c])
         for c in range(B):
             va[i, c] = vis[s, c]
+
+
+def gather_query(p0, vis, a):
+    """The camera-weight queries of the active surfels a (n,) i8: their rest positions
+    p0[a] (n, 3) as float64 (p0 (N, 3) f4, acquisition space) and packed visibility rows
+    vis[a] (n, B) u1, new contiguous arrays."""
+    n = a.shape[0]
+    pa = np.empty((n, 3))
+    va = np.empty((n, vis.shape[1]), np.uint8)
+    run_ranges(_gather_query_range, 0, n, p0, vis, a, pa, va)
     return pa, va
 
 
@@ -236,22 +250,11 @@ def _map_unit(Li, x0, x1, x2):
     return y0 / yn, y1 / yn, y2 / yn
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def rotation_view(u0, v0, a, u, v, p, C):
-    """The rotation look-up and the view directions of the active surfels.
-
-    u0, v0 (N, 3) f4 rest tangent axes (acquisition space) of all surfels; a (n,) i8 the active
-    ones; u, v, p (n, 3) f4 their deformed axes and positions (object space); C (3,) f8 the
-    eye. Returns L (n, 3, 3) f8 ``R0 M^T`` (srf.render.lookup.lookup_rotation: R0 the rest frame, M
-    the deformed one), v_obj (n, 3) f8 unit directions toward the eye (object space) and
-    v_acq (n, 3) f8 = L v_obj renormalized (acquisition space).
-    """
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _rotation_view_blocks(b0, b1, u0, v0, a, u, v, p, C, L, v_obj, v_acq):
+    """Blocks b0 <= b < b1 of _BLOCK surfels of :func:`rotation_view` into L, v_obj, v_acq."""
     n = a.shape[0]
-    L = np.empty((n, 3, 3))
-    v_obj = np.empty((n, 3))
-    v_acq = np.empty((n, 3))
-    nblk = (n + _BLOCK - 1) // _BLOCK
-    for b in prange(nblk):
+    for b in range(b0, b1):
         R0 = np.empty((3, 3))
         M = np.empty((3, 3))
         for i in range(b * _BLOCK, min(n, (b + 1) * _BLOCK)):
@@ -266,6 +269,22 @@ def rotation_view(u0, v0, a, u, v, p, C):
             _view(C, p, i, v_obj[i])
             v_acq[i, 0], v_acq[i, 1], v_acq[i, 2] = _map_unit(L[i], v_obj[i, 0], v_obj[i, 1],
                                                               v_obj[i, 2])
+
+
+def rotation_view(u0, v0, a, u, v, p, C):
+    """The rotation look-up and the view directions of the active surfels.
+
+    u0, v0 (N, 3) f4 rest tangent axes (acquisition space) of all surfels; a (n,) i8 the active
+    ones; u, v, p (n, 3) f4 their deformed axes and positions (object space); C (3,) f8 the
+    eye. Returns L (n, 3, 3) f8 ``R0 M^T`` (srf.render.lookup.lookup_rotation: R0 the rest frame, M
+    the deformed one), v_obj (n, 3) f8 unit directions toward the eye (object space) and
+    v_acq (n, 3) f8 = L v_obj renormalized (acquisition space).
+    """
+    n = a.shape[0]
+    L = np.empty((n, 3, 3))
+    v_obj = np.empty((n, 3))
+    v_acq = np.empty((n, 3))
+    run_ranges(_rotation_view_blocks, 0, (n + _BLOCK - 1) // _BLOCK, u0, v0, a, u, v, p, C, L, v_obj, v_acq)
     return L, v_obj, v_acq
 
 
@@ -289,7 +308,16 @@ def rotation_view_ref(u0, v0, a, u, v, p, C):
     return L, v_obj, _map_unit_ref(L, v_obj)
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _view_dirs_range(i0, i1, p, C, L, has_L, v_obj, v_acq):
+    """Surfels i0 <= i < i1 of :func:`view_dirs` into v_obj, v_acq."""
+    for i in range(i0, i1):
+        _view(C, p, i, v_obj[i])
+        if has_L:
+            v_acq[i, 0], v_acq[i, 1], v_acq[i, 2] = _map_unit(L[i], v_obj[i, 0], v_obj[i, 1],
+                                                              v_obj[i, 2])
+
+
 def view_dirs(p, C, L, has_L):
     """View directions of surfels p (n, 3) f4 toward the eye C (3,) f8: v_obj (n, 3) f8 unit,
     object space, and v_acq (n, 3) f8 = L v_obj renormalized with the maps L (n, 3, 3) f8 where
@@ -297,11 +325,7 @@ def view_dirs(p, C, L, has_L):
     n = p.shape[0]
     v_obj = np.empty((n, 3))
     v_acq = np.empty((n, 3)) if has_L else v_obj
-    for i in prange(n):
-        _view(C, p, i, v_obj[i])
-        if has_L:
-            v_acq[i, 0], v_acq[i, 1], v_acq[i, 2] = _map_unit(L[i], v_obj[i, 0], v_obj[i, 1],
-                                                              v_obj[i, 2])
+    run_ranges(_view_dirs_range, 0, n, p, C, L, bool(has_L), v_obj, v_acq)
     return v_obj, v_acq
 
 
@@ -341,46 +365,18 @@ def light_candidates(D, n_face, k):
     return np.ascontiguousarray(cand, np.int32), np.ascontiguousarray(count, np.int32), cand_dir
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count, cand_dir,
-                out, n0, prior):
-    """Per-surfel RGB weights over the shared acquisition lights of a set of new lights.
-
-    p (n, 3) f4 surfel positions (object space); L (n, 3, 3) f8 per-surfel maps object ->
-    acquisition space, applied (and the result renormalized) where has_L, else not read.
-    New lights, in order, S of them: kind (S,) i4 POINT or DIRECTIONAL; vec (S, 3) f8 the point
-    light's position (object space) or the directional light's unit direction toward the light
-    (object space, as the caller rounds it); rgb (S, 3) f8 the point light's intensity, or the
-    directional light's (float32 values: the old path's); att (S, 3) f8 a point light's
-    attenuation (c, lin, q): A(d) = 1 / (c + lin d + q d^2). base (Lr, 3) f8 weights every
-    surfel starts from (the lights with one acquisition-space direction for all surfels).
-    D (3, Lr) f8 the acquisition light directions; k lights per query; n_face, cand (G, Kc) i4,
-    count (G,) i4 and cand_dir (G, 3, Kc) f8 the light candidates of D for k of each cube-map
-    cell of the direction index, and their directions (:func:`light_candidates`); out
-    (n, Lr, 3) f4 C-contiguous receives the weights (every entry is written: it may be a
-    reused buffer, which spares the page faults of a fresh 30 MB array every frame). n0 (n, 3)
-    f8 the surfels' unit rest normals (acquisition space), read where ``prior``.
-
-    Per surfel and light: l and the intensity e as ``PointLight.directions_at`` gives them
-    (float32; a surfel at the light itself has l = 0, e = 0), l mapped through L, the k best
-    acquisition lights and their ULR weights w (float32), and ``dense[j] += w_j e`` (float64
-    sums, as the scatter of the old path). With ``prior`` (the cosine prior, design §10) every
-    w_j of the light is multiplied by its gain g = max(0, n0.l) / sum_j w_j max(0, n0.d_j)
-    (:func:`_prior_gain`): a Lambertian surfel's blend then equals its cosine at l, and at an
-    acquisition light (w = 1 there) g = 1, so captured images are reproduced. A zero-length direction (|l|^2 < 1e-24) contributes
-    nothing if its intensity is 0 and is flagged otherwise; so is a non-finite one.
-    Returns bad (n,) bool (the flagged surfels).
-    """
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count,
+                        cand_dir, out, n0, prior, bad):
+    """Blocks b0 <= b < b1 of _BLOCK surfels of :func:`light_dense` into out and bad."""
     n = p.shape[0]
     S = kind.shape[0]
     Lr = D.shape[1]
     kk = k + 1
     dense_f = out.reshape((n, Lr * 3))
     base_f = np.ascontiguousarray(base).reshape(Lr * 3)
-    bad = np.zeros(n, np.bool_)
     all_ids = np.arange(Lr).astype(cand.dtype)
-    nblk = (n + _BLOCK - 1) // _BLOCK
-    for b in prange(nblk):
+    for b in range(b0, b1):
         acc = np.empty(Lr * 3)
         kb = np.empty(Lr)
         sk = np.empty(kk)
@@ -448,6 +444,41 @@ def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, coun
             row = dense_f[s]
             for e in range(Lr * 3):
                 row[e] = np.float32(acc[e])
+
+
+def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count, cand_dir,
+                out, n0, prior):
+    """Per-surfel RGB weights over the shared acquisition lights of a set of new lights.
+
+    p (n, 3) f4 surfel positions (object space); L (n, 3, 3) f8 per-surfel maps object ->
+    acquisition space, applied (and the result renormalized) where has_L, else not read.
+    New lights, in order, S of them: kind (S,) i4 POINT or DIRECTIONAL; vec (S, 3) f8 the point
+    light's position (object space) or the directional light's unit direction toward the light
+    (object space, as the caller rounds it); rgb (S, 3) f8 the point light's intensity, or the
+    directional light's (float32 values: the old path's); att (S, 3) f8 a point light's
+    attenuation (c, lin, q): A(d) = 1 / (c + lin d + q d^2). base (Lr, 3) f8 weights every
+    surfel starts from (the lights with one acquisition-space direction for all surfels).
+    D (3, Lr) f8 the acquisition light directions; k lights per query; n_face, cand (G, Kc) i4,
+    count (G,) i4 and cand_dir (G, 3, Kc) f8 the light candidates of D for k of each cube-map
+    cell of the direction index, and their directions (:func:`light_candidates`); out
+    (n, Lr, 3) f4 C-contiguous receives the weights (every entry is written: it may be a
+    reused buffer, which spares the page faults of a fresh 30 MB array every frame). n0 (n, 3)
+    f8 the surfels' unit rest normals (acquisition space), read where ``prior``.
+
+    Per surfel and light: l and the intensity e as ``PointLight.directions_at`` gives them
+    (float32; a surfel at the light itself has l = 0, e = 0), l mapped through L, the k best
+    acquisition lights and their ULR weights w (float32), and ``dense[j] += w_j e`` (float64
+    sums, as the scatter of the old path). With ``prior`` (the cosine prior, design §10) every
+    w_j of the light is multiplied by its gain g = max(0, n0.l) / sum_j w_j max(0, n0.d_j)
+    (:func:`_prior_gain`): a Lambertian surfel's blend then equals its cosine at l, and at an
+    acquisition light (w = 1 there) g = 1, so captured images are reproduced. A zero-length direction (|l|^2 < 1e-24) contributes
+    nothing if its intensity is 0 and is flagged otherwise; so is a non-finite one.
+    Returns bad (n,) bool (the flagged surfels).
+    """
+    n = p.shape[0]
+    bad = np.zeros(n, np.bool_)
+    run_ranges(_light_dense_blocks, 0, (n + _BLOCK - 1) // _BLOCK, p, L, has_L, kind, vec, rgb, att, base,
+               D, k, n_face, cand, count, cand_dir, out, n0, prior, bad)
     return bad
 
 
@@ -522,19 +553,10 @@ def light_dense_ref(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face=None, c
 # --------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def extrapolation(C, p0, a, cam0, v, thr_deg):
-    """View extrapolation of the camera blend (paper Fig. 12).
-
-    C (V, 3) f8 camera centers; p0 (N, 3) f4 rest positions (acquisition space); a (n,) i8
-    the active surfels; cam0 (n,) i4 their best camera (-1: none); v (n, 3) f8 the wanted view
-    directions (acquisition space); thr_deg the threshold (degrees). The angle of surfel i is
-    that between C[cam0[i]] - p0[a[i]] and v[i]. Returns (n_seen, n_above, max_deg): the
-    surfels with a camera, those whose angle exceeds thr_deg, the largest angle (0 if none).
-    """
-    n = a.shape[0]
-    ang = np.full(n, -1.0)
-    for i in prange(n):
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _extrapolation_range(i0, i1, C, p0, a, cam0, v, ang):
+    """Surfels i0 <= i < i1 of :func:`extrapolation`: their angles (degrees; -1: no camera)."""
+    for i in range(i0, i1):
         c = cam0[i]
         if c < 0:
             continue
@@ -546,6 +568,12 @@ def extrapolation(C, p0, a, cam0, v, thr_deg):
         nv = math.sqrt(v[i, 0] * v[i, 0] + v[i, 1] * v[i, 1] + v[i, 2] * v[i, 2])
         cs = (dx * v[i, 0] + dy * v[i, 1] + dz * v[i, 2]) / max(nd * nv, 1e-30)
         ang[i] = math.acos(min(max(cs, -1.0), 1.0)) * _DEG
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _extrapolation_stats(ang, thr_deg):
+    """(n_seen, n_above, max_deg) of :func:`extrapolation` from the angles."""
+    n = ang.shape[0]
     n_seen = 0
     n_above = 0
     mx = 0.0
@@ -558,6 +586,20 @@ def extrapolation(C, p0, a, cam0, v, thr_deg):
             if x > mx:
                 mx = x
     return n_seen, n_above, mx
+
+
+def extrapolation(C, p0, a, cam0, v, thr_deg):
+    """View extrapolation of the camera blend (paper Fig. 12).
+
+    C (V, 3) f8 camera centers; p0 (N, 3) f4 rest positions (acquisition space); a (n,) i8
+    the active surfels; cam0 (n,) i4 their best camera (-1: none); v (n, 3) f8 the wanted view
+    directions (acquisition space); thr_deg the threshold (degrees). The angle of surfel i is
+    that between C[cam0[i]] - p0[a[i]] and v[i]. Returns (n_seen, n_above, max_deg): the
+    surfels with a camera, those whose angle exceeds thr_deg, the largest angle (0 if none).
+    """
+    ang = np.full(a.shape[0], -1.0)
+    run_ranges(_extrapolation_range, 0, a.shape[0], C, p0, a, cam0, v, ang)
+    return _extrapolation_stats(ang, thr_deg)
 
 
 def extrapolation_ref(C, p0, a, cam0, v, thr_deg):
@@ -573,30 +615,15 @@ def extrapolation_ref(C, p0, a, cam0, v, thr_deg):
     return int(seen.sum()), int(np.count_nonzero(ang > thr_deg)), float(ang.max())
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def light_extrapolation(kind, vec, pa, Lm, u0, v0, a, set_of, D, P, p0, near, cos_thr, order):
-    """Light extrapolation of the light blend: new lights far from every acquisition light.
-
-    kind (m,) i4 per new light 1 (point: position vec[j], object space) or 0 (directional:
-    unit direction vec[j] toward it); pa (n, 3) f4 the active surfels' positions (object
-    space); Lm (n, 3, 3) f8 the maps object -> acquisition space, or (0, 3, 3) (none); u0, v0
-    (N, 3) f4 rest tangent axes (the rest normal u0 x v0); a (n,) i8 the active surfels;
-    set_of (n,) i4 the light set each surfel's blend draws from (its best camera's, 0 for a
-    shared set; -1: none); D (S, L, 3) f8 the sets' light directions; P (S, L, 3) f8 their
-    positions and p0 (N, 3) f4 the rest positions, read when ``near`` (directions
-    normalize(P - p0)); cos_thr the cosine of the threshold angle; order (S, m, L) i4 the
-    order each set's lights are tried in for each new light (nearest first: the search stops
-    at the first light within the threshold, so a good order makes it one or two tries; any
-    permutation gives the same result). Only lights above the surfel's tangent plane count (one
-    below shades nothing). Returns (n_above, max_deg): the surfels some new light of which lies
-    farther than the threshold from every light of the set, and the largest such angle (0 if
-    none).
-    """
-    m, n = kind.shape[0], pa.shape[0]
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _light_extrapolation_range(i0, i1, kind, vec, pa, Lm, u0, v0, a, set_of, D, P, p0, near, cos_thr, order,
+                               worst):
+    """Surfels i0 <= i < i1 of :func:`light_extrapolation`: the smallest best-cosine over each
+    one's new lights into worst (left at 2.0 where none counts)."""
+    m = kind.shape[0]
     L = D.shape[1]
     mapped = Lm.shape[0] > 0
-    worst = np.full(n, 2.0)  # the smallest best-cosine over the surfel's new lights
-    for i in prange(n):
+    for i in range(i0, i1):
         s = set_of[i]
         if s < 0:
             continue
@@ -638,6 +665,12 @@ def light_extrapolation(kind, vec, pa, Lm, u0, v0, a, set_of, D, P, p0, near, co
                         break
             if best < worst[i]:
                 worst[i] = best
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _light_extrapolation_stats(worst, cos_thr):
+    """(n_above, max_deg) of :func:`light_extrapolation` from the best cosines."""
+    n = worst.shape[0]
     n_above = 0
     mx = 0.0
     for i in range(n):
@@ -647,6 +680,30 @@ def light_extrapolation(kind, vec, pa, Lm, u0, v0, a, set_of, D, P, p0, near, co
             if x > mx:
                 mx = x
     return n_above, mx
+
+
+def light_extrapolation(kind, vec, pa, Lm, u0, v0, a, set_of, D, P, p0, near, cos_thr, order):
+    """Light extrapolation of the light blend: new lights far from every acquisition light.
+
+    kind (m,) i4 per new light 1 (point: position vec[j], object space) or 0 (directional:
+    unit direction vec[j] toward it); pa (n, 3) f4 the active surfels' positions (object
+    space); Lm (n, 3, 3) f8 the maps object -> acquisition space, or (0, 3, 3) (none); u0, v0
+    (N, 3) f4 rest tangent axes (the rest normal u0 x v0); a (n,) i8 the active surfels;
+    set_of (n,) i4 the light set each surfel's blend draws from (its best camera's, 0 for a
+    shared set; -1: none); D (S, L, 3) f8 the sets' light directions; P (S, L, 3) f8 their
+    positions and p0 (N, 3) f4 the rest positions, read when ``near`` (directions
+    normalize(P - p0)); cos_thr the cosine of the threshold angle; order (S, m, L) i4 the
+    order each set's lights are tried in for each new light (nearest first: the search stops
+    at the first light within the threshold, so a good order makes it one or two tries; any
+    permutation gives the same result). Only lights above the surfel's tangent plane count (one
+    below shades nothing). Returns (n_above, max_deg): the surfels some new light of which lies
+    farther than the threshold from every light of the set, and the largest such angle (0 if
+    none).
+    """
+    worst = np.full(pa.shape[0], 2.0)  # the smallest best-cosine over the surfel's new lights
+    run_ranges(_light_extrapolation_range, 0, pa.shape[0], kind, vec, pa, Lm, u0, v0, a, set_of, D, P, p0,
+               near, cos_thr, order, worst)
+    return _light_extrapolation_stats(worst, cos_thr)
 
 
 def light_extrapolation_ref(kind, vec, pa, Lm, u0, v0, a, set_of, D, P, p0, near, cos_thr, order=None):

@@ -46,9 +46,9 @@ import math
 
 import numba
 import numpy as np
-from numba import prange
 
 from srf._kernels.codec import _row_coefs, unpack_slots
+from srf._kernels.pool import run_ranges
 
 # --------------------------------------------------------------------------------------------
 # bilinear corners and fragments
@@ -72,19 +72,10 @@ def _corner_weight(q, fy, fx):
     return wy * wx
 
 
-@numba.njit(cache=True, parallel=True)
-def op_fragments(cam, x, y, H, W, T, nty, ntx):
-    """Split each op's bilinear footprint by chunk.
-
-    cam (M,) i4, x, y (M,) f4 (finite). Returns chunk (M, 4) i4 (-1 padding), mask (M, 4) u1
-    (bit q set: corner q belongs to that fragment) and count (M,) i4, fragments in order of their
-    first corner. Positions with x - 0.5 or y - 0.5 outside (-1, W) x (-1, H) give no fragment.
-    """
-    M = cam.shape[0]
-    chunk = np.full((M, 4), -1, np.int32)
-    mask = np.zeros((M, 4), np.uint8)
-    count = np.zeros(M, np.int32)
-    for m in prange(M):
+@numba.njit(cache=True, nogil=True)
+def _op_fragments_range(m0, m1, cam, x, y, H, W, T, nty, ntx, chunk, mask, count):
+    """Ops m0 <= m < m1 of :func:`op_fragments` into chunk, mask, count."""
+    for m in range(m0, m1):
         xs = np.float64(x[m]) - 0.5
         ys = np.float64(y[m]) - 0.5
         if not (xs > -1.0 and xs < W and ys > -1.0 and ys < H):
@@ -108,6 +99,20 @@ def op_fragments(cam, x, y, H, W, T, nty, ntx):
             else:
                 mask[m, found] |= 1 << q
         count[m] = n
+
+
+def op_fragments(cam, x, y, H, W, T, nty, ntx):
+    """Split each op's bilinear footprint by chunk.
+
+    cam (M,) i4, x, y (M,) f4 (finite). Returns chunk (M, 4) i4 (-1 padding), mask (M, 4) u1
+    (bit q set: corner q belongs to that fragment) and count (M,) i4, fragments in order of their
+    first corner. Positions with x - 0.5 or y - 0.5 outside (-1, W) x (-1, H) give no fragment.
+    """
+    M = cam.shape[0]
+    chunk = np.full((M, 4), -1, np.int32)
+    mask = np.zeros((M, 4), np.uint8)
+    count = np.zeros(M, np.int32)
+    run_ranges(_op_fragments_range, 0, M, cam, x, y, H, W, T, nty, ntx, chunk, mask, count)
     return chunk, mask, count
 
 
@@ -277,18 +282,23 @@ def merge_ops_ref(surfel, cam, x, y, light, rgb, n_surfels, n_views, n_lights):
     return first, ent_start, (uniq % n_lights).astype(np.int32), w.astype(np.float32)
 
 
-@numba.njit(cache=True, parallel=True)
-def scatter_light_weights(dense, light, w, rgb):
-    """dense[s, light[s, k], c] += w[s, k] * rgb[s, c] for valid (light >= 0) entries, in
-    place: dense (n, L, 3) f8, light (n, k) i4, w (n, k) f4, rgb (n, 3) f4 (one new light's ULR
-    light weights and its intensity at each surfel)."""
-    n, k = light.shape
-    for s in prange(n):
+@numba.njit(cache=True, nogil=True)
+def _scatter_light_weights_range(s0, s1, dense, light, w, rgb):
+    """Surfels s0 <= s < s1 of :func:`scatter_light_weights`."""
+    k = light.shape[1]
+    for s in range(s0, s1):
         for q in range(k):
             j = light[s, q]
             if j >= 0:
                 for c in range(3):
                     dense[s, j, c] += np.float64(w[s, q]) * np.float64(rgb[s, c])
+
+
+def scatter_light_weights(dense, light, w, rgb):
+    """dense[s, light[s, k], c] += w[s, k] * rgb[s, c] for valid (light >= 0) entries, in
+    place: dense (n, L, 3) f8, light (n, k) i4, w (n, k) f4, rgb (n, 3) f4 (one new light's ULR
+    light weights and its intensity at each surfel)."""
+    run_ranges(_scatter_light_weights_range, 0, light.shape[0], dense, light, w, rgb)
 
 
 def scatter_light_weights_ref(dense, light, w, rgb):
@@ -297,22 +307,12 @@ def scatter_light_weights_ref(dense, light, w, rgb):
     np.add.at(dense, (s, light[s, q]), w[s, q, None].astype(np.float64) * rgb[s].astype(np.float64))
 
 
-@numba.njit(cache=True, parallel=True)
-def dense_merged_ops(dense, cam, w, xy):
-    """Merged operations straight from per-surfel light weights (no raw ops to sort and merge).
-
-    dense (n, L, 3) f4 per-surfel RGB weights over the shared acquisition lights; cam (n, kc) i4
-    selected cameras (-1 padding), w (n, kc) f4 their weights, xy (n, kc, 2) f4 positions. One
-    op per (surfel, slot) with cam >= 0 and w > 0, surfel-major then slot order, whose entries
-    are the surfel's lights with a nonzero weight, increasing, ``ent_w = dense[s, j] * w[s,
-    slot]``. Returns op_surfel (G,) i4, op_cam (G,) i4, op_x, op_y (G,) f4, ent_start (G + 1,)
-    i8, ent_light (E,) i4, ent_w (E, 3) f4.
-    """
-    n, L, _ = dense.shape
+@numba.njit(cache=True, nogil=True)
+def _dense_count_range(s0, s1, dense, cam, w, nnz, nop):
+    """Surfels s0 <= s < s1 of :func:`dense_merged_ops`: their lights of nonzero weight and ops."""
+    L = dense.shape[1]
     kc = cam.shape[1]
-    nnz = np.zeros(n, np.int64)
-    nop = np.zeros(n, np.int64)
-    for s in prange(n):
+    for s in range(s0, s1):
         c = 0
         for j in range(L):
             if dense[s, j, 0] != 0 or dense[s, j, 1] != 0 or dense[s, j, 2] != 0:
@@ -324,22 +324,15 @@ def dense_merged_ops(dense, cam, w, xy):
                 if cam[s, q] >= 0 and w[s, q] > 0:
                     o += 1
         nop[s] = o
-    op0 = np.zeros(n + 1, np.int64)
-    e0 = np.zeros(n + 1, np.int64)
-    for s in range(n):
-        op0[s + 1] = op0[s] + nop[s]
-        e0[s + 1] = e0[s] + nop[s] * nnz[s]
-    G = op0[n]
-    E = e0[n]
-    op_surfel = np.empty(G, np.int32)
-    op_cam = np.empty(G, np.int32)
-    op_x = np.empty(G, np.float32)
-    op_y = np.empty(G, np.float32)
-    ent_start = np.empty(G + 1, np.int64)
-    ent_light = np.empty(E, np.int32)
-    ent_w = np.empty((E, 3), np.float32)
-    ent_start[G] = E
-    for s in prange(n):
+
+
+@numba.njit(cache=True, nogil=True)
+def _dense_fill_range(s0, s1, dense, cam, w, xy, nnz, op0, e0, op_surfel, op_cam, op_x, op_y, ent_start,
+                      ent_light, ent_w):
+    """Surfels s0 <= s < s1 of :func:`dense_merged_ops`: their ops and entries at op0[s], e0[s]."""
+    L = dense.shape[1]
+    kc = cam.shape[1]
+    for s in range(s0, s1):
         g = op0[s]
         e = e0[s]
         for q in range(kc):
@@ -359,6 +352,47 @@ def dense_merged_ops(dense, cam, w, xy):
                     ent_w[e, 2] = dense[s, j, 2] * wq
                     e += 1
             g += 1
+
+
+@numba.njit(cache=True)
+def _dense_offsets(nop, nnz):
+    """Each surfel's first op and first entry (n + 1,) i8 (the last: the totals)."""
+    n = nop.shape[0]
+    op0 = np.zeros(n + 1, np.int64)
+    e0 = np.zeros(n + 1, np.int64)
+    for s in range(n):
+        op0[s + 1] = op0[s] + nop[s]
+        e0[s + 1] = e0[s] + nop[s] * nnz[s]
+    return op0, e0
+
+
+def dense_merged_ops(dense, cam, w, xy):
+    """Merged operations straight from per-surfel light weights (no raw ops to sort and merge).
+
+    dense (n, L, 3) f4 per-surfel RGB weights over the shared acquisition lights; cam (n, kc) i4
+    selected cameras (-1 padding), w (n, kc) f4 their weights, xy (n, kc, 2) f4 positions. One
+    op per (surfel, slot) with cam >= 0 and w > 0, surfel-major then slot order, whose entries
+    are the surfel's lights with a nonzero weight, increasing, ``ent_w = dense[s, j] * w[s,
+    slot]``. Returns op_surfel (G,) i4, op_cam (G,) i4, op_x, op_y (G,) f4, ent_start (G + 1,)
+    i8, ent_light (E,) i4, ent_w (E, 3) f4.
+    """
+    n = dense.shape[0]
+    nnz = np.zeros(n, np.int64)
+    nop = np.zeros(n, np.int64)
+    run_ranges(_dense_count_range, 0, n, dense, cam, w, nnz, nop)
+    op0, e0 = _dense_offsets(nop, nnz)
+    G = int(op0[n])
+    E = int(e0[n])
+    op_surfel = np.empty(G, np.int32)
+    op_cam = np.empty(G, np.int32)
+    op_x = np.empty(G, np.float32)
+    op_y = np.empty(G, np.float32)
+    ent_start = np.empty(G + 1, np.int64)
+    ent_light = np.empty(E, np.int32)
+    ent_w = np.empty((E, 3), np.float32)
+    ent_start[G] = E
+    run_ranges(_dense_fill_range, 0, n, dense, cam, w, xy, nnz, op0, e0, op_surfel, op_cam, op_x, op_y,
+               ent_start, ent_light, ent_w)
     return op_surfel, op_cam, op_x, op_y, ent_start, ent_light, ent_w
 
 
@@ -573,9 +607,17 @@ def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, 
                         at += Kr
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, nogil=True)
+def _decode_range(b0, b1, coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai):
+    """Decode chunks b0 <= b < b1 of the batch (:func:`decode_chunks`'s arguments)."""
+    q = np.zeros(max(coef.shape[4], 1), np.float32)
+    for b in range(b0, b1):
+        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai, q)
+
+
 def decode_chunks(coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai):
-    """Decode n chunks into their arena slots (layout in the module docstring), in parallel.
+    """Decode n chunks into their arena slots (layout in the module docstring), in parallel
+    (:func:`srf._kernels.pool.run_ranges`: parts of the batch on Numba's thread count).
 
     coef (n, T, T, 3, Kc) i1, basis (n, nc, nc, Kc, L) i1, scale (n, nc, nc, 3, Kc) f4, color
     (n, nc, nc, 3, 3) f4, rank / wide (n, nc, nc, 3) u1, mask (n, T, T) f4, with Kc = Ke slots
@@ -583,19 +625,14 @@ def decode_chunks(coef, basis, scale, color, rank, wide, mask, chunks, offs, wid
     their ids, offs (n,) i8 their slots' byte offsets; widths (n_chunks, 3) i4 the row widths;
     A8, Af, Ai: the arena as int8, float32 and int32.
     """
-    Ke = coef.shape[4]
-    for b in prange(coef.shape[0]):
-        q = np.zeros(max(Ke, 1), np.float32)
-        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai, q)
+    run_ranges(_decode_range, 0, coef.shape[0], coef, basis, scale, color, rank, wide, mask, chunks, offs,
+               widths, A8, Af, Ai)
 
 
-@numba.njit(cache=True)
 def decode_chunks_serial(coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai):
-    """:func:`decode_chunks` on one thread (the same per-chunk code), for a batch too small to
+    """:func:`decode_chunks` on the calling thread (the same kernel), for a batch too small to
     pay a parallel launch."""
-    q = np.zeros(max(coef.shape[4], 1), np.float32)
-    for b in range(coef.shape[0]):
-        _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai, q)
+    _decode_range(0, coef.shape[0], coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai)
 
 
 def slot_arrays_ref(A8, Af, Ai, o, w, T, nc, L):
@@ -758,11 +795,25 @@ def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
         den[f] = d
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, nogil=True)
+def _exec_blocks(blk0, blk1, p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
+                 op_y, op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den):
+    """Execute blocks blk0 <= blk < blk1 of the n_blocks equal blocks of the sorted positions
+    p0 <= p < p1 (:func:`exec_fragments`'s arguments)."""
+    Ke = max(1, np.max(widths)) if widths.size else 1
+    P = np.empty((3, Ke), np.float32)
+    G = np.empty((3, 3, Ke), np.float32)
+    total = p1 - p0
+    for blk in range(blk0, blk1):
+        _exec_range(p0 + total * blk // n_blocks, p0 + total * (blk + 1) // n_blocks, pos_frag, pos_off,
+                    frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent, ent_start, ent_light, ent_w,
+                    widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den, P, G)
+
+
 def exec_fragments(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y,
                    op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den):
     """Execute the fragments at sorted positions p0 <= p < p1 (their chunks resident), in
-    n_blocks parallel blocks.
+    n_blocks blocks run in parallel (:func:`srf._kernels.pool.run_ranges`, each block a task).
 
     pos_frag (F,) fragment at each position, pos_off (F,) i8 the byte offset of its chunk's
     slot; frag_op, frag_chunk (F,), frag_mask (F,) u1; op_x, op_y (G,) f4; op_ent (G,) i8 the
@@ -771,25 +822,18 @@ def exec_fragments(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, fra
     Writes num[f] (F, 3) f8 and den[f] (F,) f8 of every executed fragment f. Corners of one
     fragment in one codec tile share the light sum.
     """
-    Ke = max(1, np.max(widths)) if widths.size else 1
-    total = p1 - p0
-    for blk in prange(n_blocks):
-        P = np.empty((3, Ke), np.float32)
-        G = np.empty((3, 3, Ke), np.float32)
-        _exec_range(p0 + total * blk // n_blocks, p0 + total * (blk + 1) // n_blocks, pos_frag, pos_off,
-                    frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent, ent_start, ent_light, ent_w,
-                    widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den, P, G)
+    n_blocks = max(1, int(n_blocks))
+    run_ranges(_exec_blocks, 0, n_blocks, p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk,
+               frag_mask, op_x, op_y, op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L,
+               nty, ntx, num, den, parts=n_blocks)
 
 
-@numba.njit(cache=True)
 def exec_fragments_serial(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y,
                           op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den):
-    """:func:`exec_fragments` on one thread (the same per-fragment code; n_blocks is ignored)."""
-    Ke = max(1, np.max(widths)) if widths.size else 1
-    P = np.empty((3, Ke), np.float32)
-    G = np.empty((3, 3, Ke), np.float32)
-    _exec_range(p0, p1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y,
-                op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den, P, G)
+    """:func:`exec_fragments` on the calling thread (the same kernel, one block: n_blocks is
+    ignored)."""
+    _exec_blocks(0, 1, p0, p1, 1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent,
+                 ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den)
 
 
 def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y,

@@ -52,8 +52,12 @@ the same order, so they agree to the last bit on everything but the order of sum
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
+
+from srf._kernels.pool import run_ranges
 
 # A splat whose disk comes closer to the camera plane than this (camera-z, relative to the
 # center's distance) is dropped: its screen image would be unbounded.
@@ -67,19 +71,12 @@ REC = 16
 # setup, Numba
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
-def setup(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_radii, eps_abs,
-          rec, box):
-    """Per-splat screen setup.
-
-    K, Kinv (3, 3) f8; R (3, 3) f8, t (3,) f8 world-to-camera; p, u, v (N, 3) f4 world frame;
-    color (N, 3) f4; W, H image size; cull back faces (bool); lowpass screen radius (px, 0 = off);
-    cutoff in disk radii; depth tolerance ``eps_abs`` (scene units along the view ray) if >= 0,
-    else ``eps_radii`` times the splat's larger radius. Fills rec (N, 16) f4, box (N, 4) i4.
-    """
-    N = p.shape[0]
+@numba.njit(cache=True, nogil=True, fastmath=False)
+def _setup_range(n0, n1, K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_radii, eps_abs,
+                 rec, box):
+    """Splats n0 <= n < n1 of :func:`setup`."""
     ic2 = 1.0 / (cutoff * cutoff)
-    for n in numba.prange(N):
+    for n in range(n0, n1):
         for k in range(REC):
             rec[n, k] = 0.0
         box[n, 0] = 0
@@ -184,6 +181,18 @@ def setup(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_radii,
         box[n, 3] = i1
 
 
+def setup(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_radii, eps_abs, rec, box):
+    """Per-splat screen setup.
+
+    K, Kinv (3, 3) f8; R (3, 3) f8, t (3,) f8 world-to-camera; p, u, v (N, 3) f4 world frame;
+    color (N, 3) f4; W, H image size; cull back faces (bool); lowpass screen radius (px, 0 = off);
+    cutoff in disk radii; depth tolerance ``eps_abs`` (scene units along the view ray) if >= 0,
+    else ``eps_radii`` times the splat's larger radius. Fills rec (N, 16) f4, box (N, 4) i4.
+    """
+    run_ranges(_setup_range, 0, p.shape[0], K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff,
+               eps_radii, eps_abs, rec, box)
+
+
 def setup_ref(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_radii, eps_abs):
     """NumPy twin of :func:`setup`; returns (rec (N, 16) f4, box (N, 4) i4)."""
     p = np.asarray(p, np.float64)
@@ -247,7 +256,56 @@ def setup_ref(K, Kinv, R, t, p, u, v, color, W, H, cull, lowpass, cutoff, eps_ra
 # binning into tiles
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
+@numba.njit(cache=True, nogil=True, fastmath=False)
+def _bin_count(c0, c1, box, T, ntx, step, counts):
+    """Chunks c0 <= c < c1 of :func:`bin_tiles`: count their (tile, splat) pairs per tile."""
+    N = box.shape[0]
+    for c in range(c0, c1):
+        for n in range(c * step, min(N, (c + 1) * step)):
+            if box[n, 0] <= box[n, 1]:
+                for ty in range(box[n, 2] // T, box[n, 3] // T + 1):
+                    for tx in range(box[n, 0] // T, box[n, 1] // T + 1):
+                        counts[c, ty * ntx + tx] += 1
+
+
+@numba.njit(cache=True, fastmath=False)
+def _bin_offsets(counts):
+    """The tiles' offsets (ntiles + 1,) and each chunk's first position in each tile
+    (nchunks, ntiles), from the counts (nchunks, ntiles): tiles in order, chunks in order within
+    a tile."""
+    nchunks, ntiles = counts.shape
+    off = np.zeros(ntiles + 1, np.int64)
+    pos = np.zeros((nchunks, ntiles), np.int64)
+    acc = 0
+    for k in range(ntiles):
+        off[k] = acc
+        for c in range(nchunks):
+            pos[c, k] = acc
+            acc += counts[c, k]
+    off[ntiles] = acc
+    return off, pos
+
+
+@numba.njit(cache=True, nogil=True, fastmath=False)
+def _bin_fill(c0, c1, rec, box, T, ntx, step, pos, ids, trec, tbox):
+    """Chunks c0 <= c < c1 of :func:`bin_tiles`: their pairs' splat ids, records and boxes at
+    their positions (pos advances)."""
+    N = box.shape[0]
+    for c in range(c0, c1):
+        for n in range(c * step, min(N, (c + 1) * step)):
+            if box[n, 0] <= box[n, 1]:
+                for ty in range(box[n, 2] // T, box[n, 3] // T + 1):
+                    for tx in range(box[n, 0] // T, box[n, 1] // T + 1):
+                        k = ty * ntx + tx
+                        m = pos[c, k]
+                        ids[m] = n
+                        for r in range(rec.shape[1]):
+                            trec[m, r] = rec[n, r]
+                        for r in range(4):
+                            tbox[m, r] = box[n, r]
+                        pos[c, k] = m + 1
+
+
 def bin_tiles(rec, box, T, ntx, nty, nchunks):
     """Counting sort of the (tile, splat) pairs of the splats' boxes (tiles T x T, ntx x nty of
     them, row-major; empty boxes skipped).
@@ -261,37 +319,13 @@ def bin_tiles(rec, box, T, ntx, nty, nchunks):
     ntiles = ntx * nty
     step = (N + nchunks - 1) // nchunks
     counts = np.zeros((nchunks, ntiles), np.int64)
-    for c in numba.prange(nchunks):
-        for n in range(c * step, min(N, (c + 1) * step)):
-            if box[n, 0] <= box[n, 1]:
-                for ty in range(box[n, 2] // T, box[n, 3] // T + 1):
-                    for tx in range(box[n, 0] // T, box[n, 1] // T + 1):
-                        counts[c, ty * ntx + tx] += 1
-    off = np.zeros(ntiles + 1, np.int64)
-    pos = np.zeros((nchunks, ntiles), np.int64)
-    acc = 0
-    for k in range(ntiles):
-        off[k] = acc
-        for c in range(nchunks):
-            pos[c, k] = acc
-            acc += counts[c, k]
-    off[ntiles] = acc
+    run_ranges(_bin_count, 0, nchunks, box, T, ntx, step, counts)
+    off, pos = _bin_offsets(counts)
+    acc = int(off[ntiles])
     ids = np.empty(acc, np.int32)
     trec = np.empty((acc, rec.shape[1]), np.float32)
     tbox = np.empty((acc, 4), np.int32)
-    for c in numba.prange(nchunks):
-        for n in range(c * step, min(N, (c + 1) * step)):
-            if box[n, 0] <= box[n, 1]:
-                for ty in range(box[n, 2] // T, box[n, 3] // T + 1):
-                    for tx in range(box[n, 0] // T, box[n, 1] // T + 1):
-                        k = ty * ntx + tx
-                        m = pos[c, k]
-                        ids[m] = n
-                        for r in range(rec.shape[1]):
-                            trec[m, r] = rec[n, r]
-                        for r in range(4):
-                            tbox[m, r] = box[n, r]
-                        pos[c, k] = m + 1
+    run_ranges(_bin_fill, 0, nchunks, rec, box, T, ntx, step, pos, ids, trec, tbox)
     return off, ids, trec, tbox
 
 
@@ -337,37 +371,14 @@ def _q_z(A, B, C, D, E, F, G, cz, dx, dy, inv_sig2, lp_inv2):
     return q, z
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
-def raster(trec, tbox, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb, out_w, out_z,
-           out_id):
-    """Two-pass fuzzy-depth splatting, one tile per task.
-
-    trec (P, 16) f4, tbox (P, 4) i4, off (ntiles + 1,), ids (P,) i4: the records, boxes and
-    splat ids of the (tile, splat) pairs in tile order, from :func:`bin_tiles`;
-    inv_sig2 = 1 / sigma^2; lp_inv2 = 1 / (lowpass sigma)^2 (0: no low-pass); qc the cutoff of
-    q. Writes out_rgb (H, W, 3) f4 = sum w c / sum w (0 where uncovered), out_w (H, W) f4 =
-    sum w, out_z (H, W) f4 front camera-z (inf where uncovered), out_id (H, W) i4 the splat of
-    largest weight among those accumulated (the smallest id of a tie; -1 where uncovered): the
-    G-buffer of deferred per-pixel look-ups.
-
-    Pass 1 evaluates every (splat, pixel) of the tile once, keeps the fragments inside the
-    support (pixel, q, z, splat) and the per-pixel front depth and threshold; pass 2 accumulates
-    the fragments within the threshold.
-    """
+@numba.njit(cache=True, nogil=True, fastmath=False)
+def _raster_range(k0, k1, stride, trec, tbox, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb,
+                  out_w, out_z, out_id):
+    """Tasks k0 <= k < k1 of :func:`raster` (task k: tile (k * stride) % ntiles)."""
     ntiles = ntx * nty
     ec = np.exp(-0.5 * qc)
     norm = 1.0 / (1.0 - ec)
-    # static scheduling hands out contiguous ranges of k: a multiplicative permutation of the
-    # tiles spreads busy (object) and empty (background) tiles over the threads
-    stride = 1
-    for cand in (40503, 9973, 7919, 613, 97, 7, 3, 2):
-        ga, gb = cand, ntiles
-        while gb:
-            ga, gb = gb, ga % gb
-        if ga == 1:
-            stride = cand
-            break
-    for k in numba.prange(ntiles):
+    for k in range(k0, k1):
         tile = (k * stride) % ntiles
         ty = tile // ntx
         tx = tile - ty * ntx
@@ -447,6 +458,37 @@ def raster(trec, tbox, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_r
                 out_id[ti0 + a, tj0 + b] = best[idx] if wab > 0.0 else -1
                 for c in range(3):
                     out_rgb[ti0 + a, tj0 + b, c] = acc[idx, c] / wab if wab > 0.0 else 0.0
+
+
+def _tile_stride(ntiles):
+    """The first of a few primes coprime to ntiles (1 if none): task k renders tile
+    (k * stride) % ntiles."""
+    for cand in (40503, 9973, 7919, 613, 97, 7, 3, 2):
+        if math.gcd(cand, ntiles) == 1:
+            return cand
+    return 1
+
+
+def raster(trec, tbox, off, ids, T, ntx, nty, W, H, inv_sig2, lp_inv2, qc, out_rgb, out_w, out_z, out_id):
+    """Two-pass fuzzy-depth splatting, one tile per task.
+
+    trec (P, 16) f4, tbox (P, 4) i4, off (ntiles + 1,), ids (P,) i4: the records, boxes and
+    splat ids of the (tile, splat) pairs in tile order, from :func:`bin_tiles`;
+    inv_sig2 = 1 / sigma^2; lp_inv2 = 1 / (lowpass sigma)^2 (0: no low-pass); qc the cutoff of
+    q. Writes out_rgb (H, W, 3) f4 = sum w c / sum w (0 where uncovered), out_w (H, W) f4 =
+    sum w, out_z (H, W) f4 front camera-z (inf where uncovered), out_id (H, W) i4 the splat of
+    largest weight among those accumulated (the smallest id of a tie; -1 where uncovered): the
+    G-buffer of deferred per-pixel look-ups.
+
+    Pass 1 evaluates every (splat, pixel) of the tile once, keeps the fragments inside the
+    support (pixel, q, z, splat) and the per-pixel front depth and threshold; pass 2 accumulates
+    the fragments within the threshold.
+    """
+    ntiles = ntx * nty
+    # each thread takes a contiguous range of tasks k: a multiplicative permutation of the
+    # tiles spreads busy (object) and empty (background) tiles over the threads
+    run_ranges(_raster_range, 0, ntiles, _tile_stride(ntiles), trec, tbox, off, ids, T, ntx, nty, W, H,
+               inv_sig2, lp_inv2, qc, out_rgb, out_w, out_z, out_id)
 
 
 # --------------------------------------------------------------------------------------------

@@ -47,7 +47,8 @@ import math
 
 import numba
 import numpy as np
-from numba import prange
+
+from srf._kernels.pool import run_ranges
 
 # Penalties (rad) are floored at this value in the 1 / pen factor; a threshold at or below it
 # means every selected penalty is ~0 (coincident cameras): uniform weights.
@@ -57,6 +58,11 @@ PEN_EPS = 1e-12
 THR_MARGIN = 1.1
 # queries per parallel task (the per-task scratch buffers are allocated once per block)
 _BLOCK = 256
+
+
+def _n_blocks(n):
+    """Blocks of _BLOCK items that cover n."""
+    return (int(n) + _BLOCK - 1) // _BLOCK
 
 
 # --------------------------------------------------------------------------------------------
@@ -394,7 +400,30 @@ def _finish_query(C, p, v, eye, res_w, m, sc, sx, sy, pen, wb, k, n, cam, w, xy)
         xy[n, i, 1] = sy[i]
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _camera_select_blocks(b0, b1, p, v, C, C32, P, width, height, margin, vis, k, eye, res_w, cam, w, xy, fb):
+    """Blocks b0 <= b < b1 of _BLOCK queries of :func:`camera_select` into its outputs."""
+    N = p.shape[0]
+    B = vis.shape[1]
+    kk = k + 1
+    for b in range(b0, b1):
+        key = np.full(8 * B, np.inf, np.float32)  # padding stays +inf
+        mask = np.zeros(8 * B, np.uint8)
+        cm = np.empty(B, np.float32)
+        kbuf = np.empty(kk, np.float32)
+        sk = np.empty(kk, np.float32)
+        sc = np.empty(kk, np.int64)
+        sx = np.empty(kk)
+        sy = np.empty(kk)
+        pen = np.empty(kk)
+        wb = np.empty(k)
+        for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
+            m, fbn = _brute_query(C32, P, p[n], v[n], eye[n], res_w, vis[n], width, height,
+                                  margin, mask, key, cm, kbuf, sk, sc, sx, sy)
+            fb[n] = fbn
+            _finish_query(C, p[n], v[n], eye[n], res_w, m, sc, sx, sy, pen, wb, k, n, cam, w, xy)
+
+
 def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
     """The k best cameras per query, their ULR weights and the query's projections (brute
     force over all cameras: the reference for :func:`camera_select_fast`).
@@ -413,30 +442,12 @@ def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
     without the visibility test).
     """
     N = p.shape[0]
-    B = vis.shape[1]
-    kk = k + 1
-    C32 = C.astype(np.float32)
     cam = np.full((N, k), -1, np.int32)
     w = np.zeros((N, k), np.float32)
     xy = np.zeros((N, k, 2), np.float32)
     fb = np.zeros(N, np.bool_)
-    nblk = (N + _BLOCK - 1) // _BLOCK
-    for b in prange(nblk):
-        key = np.full(8 * B, np.inf, np.float32)  # padding stays +inf
-        mask = np.zeros(8 * B, np.uint8)
-        cm = np.empty(B, np.float32)
-        kbuf = np.empty(kk, np.float32)
-        sk = np.empty(kk, np.float32)
-        sc = np.empty(kk, np.int64)
-        sx = np.empty(kk)
-        sy = np.empty(kk)
-        pen = np.empty(kk)
-        wb = np.empty(k)
-        for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
-            m, fbn = _brute_query(C32, P, p[n], v[n], eye[n], res_w, vis[n], width, height,
-                                  margin, mask, key, cm, kbuf, sk, sc, sx, sy)
-            fb[n] = fbn
-            _finish_query(C, p[n], v[n], eye[n], res_w, m, sc, sx, sy, pen, wb, k, n, cam, w, xy)
+    run_ranges(_camera_select_blocks, 0, _n_blocks(N), p, v, C, np.ascontiguousarray(C, np.float32), P, width, height,
+               margin, vis, k, eye, res_w, cam, w, xy, fb)
     return cam, w, xy, fb
 
 
@@ -587,24 +598,14 @@ def _store_lights(m, k, sc, wb, light, w, n, i):
         w[n, i, q] = wb[q]
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def light_select(l, D, sets, k):
-    """The k best lights per (query, light set) and their ULR weights.
-
-    l (N, 3) f8 light directions toward the light (nonzero; need not be unit), acquisition frame;
-    D (S, 3, L) f8 unit light directions of each light set, components along axis 1 (contiguous
-    rows for SIMD); sets (N, kc) i4 the light set of each slot (a selected camera's view), -1
-    for none. Returns light (N, kc, k) i4 (-1 padding), w (N, kc, k) f4 (sum 1 over valid
-    entries).
-    """
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _light_select_blocks(b0, b1, l, D, sets, k, light, w):
+    """Blocks b0 <= b < b1 of _BLOCK queries of :func:`light_select` into its outputs."""
     N, kc = sets.shape
     L = D.shape[2]
     kk = k + 1
-    light = np.full((N, kc, k), -1, np.int32)
-    w = np.zeros((N, kc, k), np.float32)
     all_ids = np.arange(L).astype(np.int32)
-    nblk = (N + _BLOCK - 1) // _BLOCK
-    for b in prange(nblk):
+    for b in range(b0, b1):
         kb = np.empty(L)
         sk = np.empty(kk)
         sc = np.empty(kk, np.int64)
@@ -620,6 +621,21 @@ def light_select(l, D, sets, k):
                 m = _rank_lights(lx, ly, lz, Ds, all_ids, L, False, kk, kb, sk, sc)
                 _weigh_lights(lx, ly, lz, Ds, sc, m, k, pen, wb)
                 _store_lights(m, k, sc, wb, light, w, n, i)
+
+
+def light_select(l, D, sets, k):
+    """The k best lights per (query, light set) and their ULR weights.
+
+    l (N, 3) f8 light directions toward the light (nonzero; need not be unit), acquisition frame;
+    D (S, 3, L) f8 unit light directions of each light set, components along axis 1 (contiguous
+    rows for SIMD); sets (N, kc) i4 the light set of each slot (a selected camera's view), -1
+    for none. Returns light (N, kc, k) i4 (-1 padding), w (N, kc, k) f4 (sum 1 over valid
+    entries).
+    """
+    N, kc = sets.shape
+    light = np.full((N, kc, k), -1, np.int32)
+    w = np.zeros((N, kc, k), np.float32)
+    run_ranges(_light_select_blocks, 0, _n_blocks(N), l, D, sets, k, light, w)
     return light, w
 
 
@@ -647,28 +663,15 @@ def _prior_gain(nx, ny, nz, lx, ly, lz, D, sc, m, k, wb):
     return min(cn / cb, PRIOR_MAX_GAIN)
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def light_dense_cams(l, e, sets, D, k, out, n0, prior):
-    """Per (query, selected camera) dense light weights of several new lights, for light sets
-    that differ per view: the light selection of :func:`light_select` for every new light and
-    camera, its weights times the light's intensity accumulated over the camera's set.
-
-    l (m, N, 3) f8 directions toward m new lights at N queries (acquisition frame; a zero row
-    is skipped); e (m, N, 3) f4 their intensities at the queries; sets (N, kc) i4 the light set
-    of each slot (-1: none); D (S, 3, L) f8 as for light_select; out (N, kc, L, 3) f4, zeroed
-    by the caller, receives ``sum_j e[j, n] * g * w_light(j, n, slot)`` at the selected lights;
-    with ``prior``, g is the cosine prior's gain of the light over that slot's blend
-    (:func:`_prior_gain`; n0 (N, 3) f8 unit rest normals, acquisition space), else 1 (n0 is
-    not read). Per view, so a light outside a camera's set is scaled by the surfel's own
-    cosine to it: the blend of the set's nearest lights does not shade it from their side.
-    """
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _light_dense_cams_blocks(b0, b1, l, e, sets, D, k, out, n0, prior):
+    """Blocks b0 <= b < b1 of _BLOCK queries of :func:`light_dense_cams` into its outputs."""
     m, N = l.shape[0], l.shape[1]
     kc = sets.shape[1]
     L = D.shape[2]
     kk = k + 1
     all_ids = np.arange(L).astype(np.int32)
-    nblk = (N + _BLOCK - 1) // _BLOCK
-    for b in prange(nblk):
+    for b in range(b0, b1):
         kb = np.empty(L)
         sk = np.empty(kk)
         sc = np.empty(kk, np.int64)
@@ -698,6 +701,23 @@ def light_dense_cams(l, e, sets, D, k, out, n0, prior):
                         out[n, i, jj, 0] += ex * wq
                         out[n, i, jj, 1] += ey * wq
                         out[n, i, jj, 2] += ez * wq
+
+
+def light_dense_cams(l, e, sets, D, k, out, n0, prior):
+    """Per (query, selected camera) dense light weights of several new lights, for light sets
+    that differ per view: the light selection of :func:`light_select` for every new light and
+    camera, its weights times the light's intensity accumulated over the camera's set.
+
+    l (m, N, 3) f8 directions toward m new lights at N queries (acquisition frame; a zero row
+    is skipped); e (m, N, 3) f4 their intensities at the queries; sets (N, kc) i4 the light set
+    of each slot (-1: none); D (S, 3, L) f8 as for light_select; out (N, kc, L, 3) f4, zeroed
+    by the caller, receives ``sum_j e[j, n] * g * w_light(j, n, slot)`` at the selected lights;
+    with ``prior``, g is the cosine prior's gain of the light over that slot's blend
+    (:func:`_prior_gain`; n0 (N, 3) f8 unit rest normals, acquisition space), else 1 (n0 is
+    not read). Per view, so a light outside a camera's set is scaled by the surfel's own
+    cosine to it: the blend of the set's nearest lights does not shade it from their side.
+    """
+    run_ranges(_light_dense_cams_blocks, 0, _n_blocks(l.shape[1]), l, e, sets, D, k, out, n0, prior)
     return out
 
 
@@ -767,27 +787,14 @@ def light_select_ref(l, D, sets, k):
     return light, wgt
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def light_select_near(l, p0, Q, sets, k):
-    """The k best near (point) acquisition lights per (query, light set), their ULR weights and
-    their gains.
-
-    As :func:`light_select`, but an acquisition light j of set s is seen from the query's point
-    p0 (N, 3) f8 (acquisition frame) in the direction ``(Q[s, j] - p0) / r`` with
-    ``r = |Q[s, j] - p0|``; Q (S, L, 3) f8 light positions. Returns light (N, kc, k) i4 (-1
-    padding), w (N, kc, k) f4 (sum 1 over valid entries) and gain (N, kc, k) f4 = r^2: an
-    acquisition image holds the reflectance times 1 / r^2, so its radiance for a unit
-    irradiance is the image times r^2. A light at p0 itself (r = 0) never enters.
-    """
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _light_select_near_blocks(b0, b1, l, p0, Q, sets, k, light, w, gain):
+    """Blocks b0 <= b < b1 of _BLOCK queries of :func:`light_select_near` into its outputs."""
     N, kc = sets.shape
     L = Q.shape[1]
     kk = k + 1
-    light = np.full((N, kc, k), -1, np.int32)
-    w = np.zeros((N, kc, k), np.float32)
-    gain = np.zeros((N, kc, k), np.float32)
     all_ids = np.arange(L).astype(np.int32)
-    nblk = (N + _BLOCK - 1) // _BLOCK
-    for b in prange(nblk):
+    for b in range(b0, b1):
         kb = np.empty(L)
         sk = np.empty(kk)
         sc = np.empty(kk, np.int64)
@@ -816,6 +823,24 @@ def light_select_near(l, p0, Q, sets, k):
                 _store_lights(m, k, sc, wb, light, w, n, i)
                 for q in range(min(m, k)):
                     gain[n, i, q] = r2[sc[q]]
+
+
+def light_select_near(l, p0, Q, sets, k):
+    """The k best near (point) acquisition lights per (query, light set), their ULR weights and
+    their gains.
+
+    As :func:`light_select`, but an acquisition light j of set s is seen from the query's point
+    p0 (N, 3) f8 (acquisition frame) in the direction ``(Q[s, j] - p0) / r`` with
+    ``r = |Q[s, j] - p0|``; Q (S, L, 3) f8 light positions. Returns light (N, kc, k) i4 (-1
+    padding), w (N, kc, k) f4 (sum 1 over valid entries) and gain (N, kc, k) f4 = r^2: an
+    acquisition image holds the reflectance times 1 / r^2, so its radiance for a unit
+    irradiance is the image times r^2. A light at p0 itself (r = 0) never enters.
+    """
+    N, kc = sets.shape
+    light = np.full((N, kc, k), -1, np.int32)
+    w = np.zeros((N, kc, k), np.float32)
+    gain = np.zeros((N, kc, k), np.float32)
+    run_ranges(_light_select_near_blocks, 0, _n_blocks(N), l, p0, Q, sets, k, light, w, gain)
     return light, w, gain
 
 
@@ -1184,31 +1209,18 @@ def asin_upper_ref(x):
     return x + x * x2 * (1.0 / 6.0 + 0.075 * x2 / (1.0 - x2))
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def camera_select_fast(p, v, C, P, width, height, margin, vis, k, eye, res_w, n_face, cell_cams,
-                       cell_lb, o, r_min):
-    """:func:`camera_select` with candidates from the direction index (same arguments, then
-    n_face cells per cube face side, cell_cams (6 n^2, n_prefix) i4 and cell_lb (6 n^2,
-    n_prefix) f4 of :func:`camera_table`, o (3,) f8 the center it was built for, r_min its
-    smallest camera distance). Same results bit for bit; also path (N,) u1: PATH_FAST,
-    PATH_EXHAUSTED (the cell's list ran out before its bound decided: brute force) or PATH_FAR
-    (outside the index's domain: brute force).
-    """
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _camera_select_fast_blocks(b0, b1, p, v, C, C32, P, width, height, margin, vis, k, eye, res_w, n_face,
+                               cell_cams, cell_lb, o, r_min, cam, w, xy, fb, path):
+    """Blocks b0 <= b < b1 of _BLOCK queries of :func:`camera_select_fast` into its outputs."""
     N = p.shape[0]
     V = C.shape[1]
     B = vis.shape[1]
     kk = k + 1
     full = cell_cams.shape[1] >= V  # complete lists: running out is a complete search
-    C32 = C.astype(np.float32)
-    cam = np.full((N, k), -1, np.int32)
-    w = np.zeros((N, k), np.float32)
-    xy = np.zeros((N, k, 2), np.float32)
-    fb = np.zeros(N, np.bool_)
-    path = np.zeros(N, np.uint8)
     use_res = res_w > 0.0
     rw = np.float32(res_w)
-    nblk = (N + _BLOCK - 1) // _BLOCK
-    for b in prange(nblk):
+    for b in range(b0, b1):
         key = np.full(8 * B, np.inf, np.float32)
         mask = np.zeros(8 * B, np.uint8)
         cm = np.empty(B, np.float32)
@@ -1266,23 +1278,37 @@ def camera_select_fast(p, v, C, P, width, height, margin, vis, k, eye, res_w, n_
                                       margin, mask, key, cm, kbuf, sk, sc, sx, sy)
                 fb[n] = fbn
             _finish_query(C, p[n], v[n], eye[n], res_w, m, sc, sx, sy, pen, wb, k, n, cam, w, xy)
+
+
+def camera_select_fast(p, v, C, P, width, height, margin, vis, k, eye, res_w, n_face, cell_cams,
+                       cell_lb, o, r_min):
+    """:func:`camera_select` with candidates from the direction index (same arguments, then
+    n_face cells per cube face side, cell_cams (6 n^2, n_prefix) i4 and cell_lb (6 n^2,
+    n_prefix) f4 of :func:`camera_table`, o (3,) f8 the center it was built for, r_min its
+    smallest camera distance). Same results bit for bit; also path (N,) u1: PATH_FAST,
+    PATH_EXHAUSTED (the cell's list ran out before its bound decided: brute force) or PATH_FAR
+    (outside the index's domain: brute force).
+    """
+    N = p.shape[0]
+    cam = np.full((N, k), -1, np.int32)
+    w = np.zeros((N, k), np.float32)
+    xy = np.zeros((N, k, 2), np.float32)
+    fb = np.zeros(N, np.bool_)
+    path = np.zeros(N, np.uint8)
+    run_ranges(_camera_select_fast_blocks, 0, _n_blocks(N), p, v, C, np.ascontiguousarray(C, np.float32), P, width,
+               height, margin, vis, k, eye, res_w, n_face, cell_cams, cell_lb, o, r_min, cam, w, xy, fb,
+               path)
     return cam, w, xy, fb, path
 
 
-@numba.njit(cache=True, parallel=True, error_model="numpy")
-def light_select_fast(l, D, sets, k, n_face, set_of, cand, count):
-    """:func:`light_select` with candidates from the direction index (same arguments, then
-    n_face cells per cube face side, set_of (S,) i4 the table of each light set of D, cand
-    (T, 6 n^2, Kc) i4 and count (T, 6 n^2) i4 the tables of :func:`light_table` for k). Same
-    results bit for bit. Queries with an extreme |l| use all lights."""
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _light_select_fast_blocks(b0, b1, l, D, sets, k, n_face, set_of, cand, count, light, w):
+    """Blocks b0 <= b < b1 of _BLOCK queries of :func:`light_select_fast` into its outputs."""
     N, kc = sets.shape
     L = D.shape[2]
     kk = k + 1
-    light = np.full((N, kc, k), -1, np.int32)
-    w = np.zeros((N, kc, k), np.float32)
     all_ids = np.arange(L).astype(cand.dtype)
-    nblk = (N + _BLOCK - 1) // _BLOCK
-    for b in prange(nblk):
+    for b in range(b0, b1):
         kb = np.empty(L)
         sk = np.empty(kk)
         sc = np.empty(kk, np.int64)
@@ -1307,6 +1333,17 @@ def light_select_fast(l, D, sets, k, n_face, set_of, cand, count):
                 m = _rank_lights(lx, ly, lz, Ds, ids, nc, inside, kk, kb, sk, sc)
                 _weigh_lights(lx, ly, lz, Ds, sc, m, k, pen, wb)
                 _store_lights(m, k, sc, wb, light, w, n, i)
+
+
+def light_select_fast(l, D, sets, k, n_face, set_of, cand, count):
+    """:func:`light_select` with candidates from the direction index (same arguments, then
+    n_face cells per cube face side, set_of (S,) i4 the table of each light set of D, cand
+    (T, 6 n^2, Kc) i4 and count (T, 6 n^2) i4 the tables of :func:`light_table` for k). Same
+    results bit for bit. Queries with an extreme |l| use all lights."""
+    N, kc = sets.shape
+    light = np.full((N, kc, k), -1, np.int32)
+    w = np.zeros((N, kc, k), np.float32)
+    run_ranges(_light_select_fast_blocks, 0, _n_blocks(N), l, D, sets, k, n_face, set_of, cand, count, light, w)
     return light, w
 
 

@@ -8,10 +8,22 @@ from __future__ import annotations
 
 import numba
 import numpy as np
-from numba import prange
+
+from srf._kernels.pool import run_ranges
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, nogil=True)
+def _carry_axes_range(s0, s1, J, u0, v0, u, v, det):
+    """Surfels s0 <= s < s1 of :func:`carry_axes` into u, v, det."""
+    for s in range(s0, s1):
+        for r in range(3):
+            u[s, r] = J[s, r, 0] * u0[s, 0] + J[s, r, 1] * u0[s, 1] + J[s, r, 2] * u0[s, 2]
+            v[s, r] = J[s, r, 0] * v0[s, 0] + J[s, r, 1] * v0[s, 1] + J[s, r, 2] * v0[s, 2]
+        det[s] = (J[s, 0, 0] * (J[s, 1, 1] * J[s, 2, 2] - J[s, 1, 2] * J[s, 2, 1])
+                  - J[s, 0, 1] * (J[s, 1, 0] * J[s, 2, 2] - J[s, 1, 2] * J[s, 2, 0])
+                  + J[s, 0, 2] * (J[s, 1, 0] * J[s, 2, 1] - J[s, 1, 1] * J[s, 2, 0]))
+
+
 def carry_axes(J, u0, v0):
     """u = J u0, v = J v0 as float32 (N, 3) and det J (N,) f8, in one pass.
 
@@ -20,13 +32,7 @@ def carry_axes(J, u0, v0):
     u = np.empty((n, 3), np.float32)
     v = np.empty((n, 3), np.float32)
     det = np.empty(n, np.float64)
-    for s in prange(n):
-        for r in range(3):
-            u[s, r] = J[s, r, 0] * u0[s, 0] + J[s, r, 1] * u0[s, 1] + J[s, r, 2] * u0[s, 2]
-            v[s, r] = J[s, r, 0] * v0[s, 0] + J[s, r, 1] * v0[s, 1] + J[s, r, 2] * v0[s, 2]
-        det[s] = (J[s, 0, 0] * (J[s, 1, 1] * J[s, 2, 2] - J[s, 1, 2] * J[s, 2, 1])
-                  - J[s, 0, 1] * (J[s, 1, 0] * J[s, 2, 2] - J[s, 1, 2] * J[s, 2, 0])
-                  + J[s, 0, 2] * (J[s, 1, 0] * J[s, 2, 1] - J[s, 1, 1] * J[s, 2, 0]))
+    run_ranges(_carry_axes_range, 0, n, J, u0, v0, u, v, det)
     return u, v, det
 
 
