@@ -35,7 +35,7 @@ import math
 import numba
 import numpy as np
 
-from srf._kernels.pool import run_ranges
+from srf._kernels.pool import borrow, keep, run_ranges
 from srf._kernels.ulr import (  # noqa: F401 (the prior's names are re-exported)
     LL_MAX,
     LL_MIN,
@@ -252,11 +252,14 @@ def _map_unit(Li, x0, x1, x2):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _rotation_view_blocks(b0, b1, u0, v0, a, u, v, p, C, L, v_obj, v_acq):
-    """Blocks b0 <= b < b1 of _BLOCK surfels of :func:`rotation_view` into L, v_obj, v_acq."""
+    """Blocks b0 <= b < b1 of _BLOCK surfels of :func:`rotation_view` into L, v_obj, v_acq (the
+    arrays borrowed: srf._kernels.pool.borrow)."""
     n = a.shape[0]
+    u0, v0, a, u, v, p, C = borrow(u0), borrow(v0), borrow(a), borrow(u), borrow(v), borrow(p), borrow(C)
+    L, v_obj, v_acq = borrow(L), borrow(v_obj), borrow(v_acq)
     for b in range(b0, b1):
-        R0 = np.empty((3, 3))
-        M = np.empty((3, 3))
+        own = (np.empty((3, 3)), np.empty((3, 3)))
+        R0, M = borrow(own[0]), borrow(own[1])
         for i in range(b * _BLOCK, min(n, (b + 1) * _BLOCK)):
             s = a[i]
             _frame(np.float64(u0[s, 0]), np.float64(u0[s, 1]), np.float64(u0[s, 2]),
@@ -269,6 +272,7 @@ def _rotation_view_blocks(b0, b1, u0, v0, a, u, v, p, C, L, v_obj, v_acq):
             _view(C, p, i, v_obj[i])
             v_acq[i, 0], v_acq[i, 1], v_acq[i, 2] = _map_unit(L[i], v_obj[i, 0], v_obj[i, 1],
                                                               v_obj[i, 2])
+        keep(own)
 
 
 def rotation_view(u0, v0, a, u, v, p, C):
@@ -368,21 +372,21 @@ def light_candidates(D, n_face, k):
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count,
                         cand_dir, out, n0, prior, bad):
-    """Blocks b0 <= b < b1 of _BLOCK surfels of :func:`light_dense` into out and bad."""
+    """Blocks b0 <= b < b1 of _BLOCK surfels of :func:`light_dense` into out and bad (the
+    arrays borrowed, the scratch buffers shared by the blocks: srf._kernels.pool.borrow)."""
     n = p.shape[0]
     S = kind.shape[0]
     Lr = D.shape[1]
     kk = k + 1
-    dense_f = out.reshape((n, Lr * 3))
-    base_f = np.ascontiguousarray(base).reshape(Lr * 3)
-    all_ids = np.arange(Lr).astype(cand.dtype)
+    p, L, kind, vec, rgb, att, D = borrow(p), borrow(L), borrow(kind), borrow(vec), borrow(rgb), borrow(att), borrow(D)
+    cand, count, cand_dir, n0, bad = borrow(cand), borrow(count), borrow(cand_dir), borrow(n0), borrow(bad)
+    dense_f = borrow(out).reshape((n, Lr * 3))
+    own = (np.arange(Lr).astype(cand.dtype), np.empty(Lr * 3), np.empty(Lr), np.empty(kk), np.empty(kk, np.int64),
+           np.empty(kk), np.empty(k), np.ascontiguousarray(base))
+    base_f = borrow(own[7]).reshape(Lr * 3)
+    all_ids, acc, kb, sk = borrow(own[0]), borrow(own[1]), borrow(own[2]), borrow(own[3])
+    sc, pen, wb = borrow(own[4]), borrow(own[5]), borrow(own[6])
     for b in range(b0, b1):
-        acc = np.empty(Lr * 3)
-        kb = np.empty(Lr)
-        sk = np.empty(kk)
-        sc = np.empty(kk, np.int64)
-        pen = np.empty(kk)
-        wb = np.empty(k)
         for s in range(b * _BLOCK, min(n, (b + 1) * _BLOCK)):
             for e in range(Lr * 3):
                 acc[e] = base_f[e]
@@ -444,6 +448,7 @@ def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_
             row = dense_f[s]
             for e in range(Lr * 3):
                 row[e] = np.float32(acc[e])
+    keep(own)
 
 
 def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count, cand_dir,

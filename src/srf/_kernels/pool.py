@@ -11,6 +11,11 @@ body (its gufunc and the function that launches it, each linking the body and ev
 calls) and Numba's parfor passes over the body, which took the larger kernels from 4 to 12 s
 of LLVM time each (``srf bench``'s ``numba_compile_s`` with an empty cache). The one-thread
 path of a small batch is the same kernel over the whole range.
+
+:func:`borrow` and :func:`keep` give such a kernel the arrays of a parfor's loop body: a view
+without an owner (no reference count), so that the views and inlined helpers of its inner loops
+do not pay an atomic increment and decrement of a shared count each (a parfor's loop body
+receives its arrays that way; without it the light weights ran 25 % slower).
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ import threading
 from concurrent.futures import ThreadPoolExecutor, wait
 
 import numba
+from numba.core import cgutils, types
+from numba.extending import intrinsic
 
 _lock = threading.Lock()
 _pool: ThreadPoolExecutor | None = None
@@ -84,3 +91,31 @@ def run_ranges(fn, lo: int, hi: int, *args, parts: int | None = None, threads: i
         raise err
     for f in futs:
         f.result()
+
+
+@intrinsic
+def borrow(typingctx, arr):
+    """``borrow(a)`` in a kernel: the array a without its owner (a view of the same data with
+    no reference count and no parent object), as a parfor's loop body gets its arrays. Whatever
+    holds a must keep it alive while the view is used: an argument of the kernel (its caller
+    holds it), or an array of the kernel's own passed to :func:`keep` after the last use."""
+    if not isinstance(arr, types.Array):
+        return None
+
+    def codegen(context, builder, sig, args):
+        a = context.make_array(sig.args[0])(context, builder, value=args[0])
+        a.meminfo = cgutils.get_null_value(a.meminfo.type)
+        a.parent = cgutils.get_null_value(a.parent.type)
+        return a._getvalue()
+
+    return arr(arr), codegen
+
+
+@intrinsic
+def keep(typingctx, owners):
+    """``keep(x)`` in a kernel: does nothing, but x (an array, or a tuple of them) lives (is not
+    freed) until this point, so :func:`borrow` views of it may be used before it."""
+    def codegen(context, builder, sig, args):
+        return context.get_dummy_value()
+
+    return types.none(owners), codegen

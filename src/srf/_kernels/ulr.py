@@ -48,7 +48,7 @@ import math
 import numba
 import numpy as np
 
-from srf._kernels.pool import run_ranges
+from srf._kernels.pool import borrow, keep, run_ranges
 
 # Penalties (rad) are floored at this value in the 1 / pen factor; a threshold at or below it
 # means every selected penalty is ~0 (coincident cameras): uniform weights.
@@ -406,22 +406,22 @@ def _camera_select_blocks(b0, b1, p, v, C, C32, P, width, height, margin, vis, k
     N = p.shape[0]
     B = vis.shape[1]
     kk = k + 1
+    # the arrays and scratch buffers borrowed (srf._kernels.pool.borrow)
+    p, v, C, C32, P, vis, eye = borrow(p), borrow(v), borrow(C), borrow(C32), borrow(P), borrow(vis), borrow(eye)
+    cam, w, xy, fb = borrow(cam), borrow(w), borrow(xy), borrow(fb)
     for b in range(b0, b1):
-        key = np.full(8 * B, np.inf, np.float32)  # padding stays +inf
-        mask = np.zeros(8 * B, np.uint8)
-        cm = np.empty(B, np.float32)
-        kbuf = np.empty(kk, np.float32)
-        sk = np.empty(kk, np.float32)
-        sc = np.empty(kk, np.int64)
-        sx = np.empty(kk)
-        sy = np.empty(kk)
-        pen = np.empty(kk)
-        wb = np.empty(k)
+        own = (np.full(8 * B, np.inf, np.float32), np.zeros(8 * B, np.uint8), np.empty(B, np.float32),  # padding: +inf
+               np.empty(kk, np.float32), np.empty(kk, np.float32), np.empty(kk, np.int64), np.empty(kk),
+               np.empty(kk), np.empty(kk), np.empty(k))
+        key, mask, cm, kbuf = borrow(own[0]), borrow(own[1]), borrow(own[2]), borrow(own[3])
+        sk, sc, sx, sy = borrow(own[4]), borrow(own[5]), borrow(own[6]), borrow(own[7])
+        pen, wb = borrow(own[8]), borrow(own[9])
         for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
             m, fbn = _brute_query(C32, P, p[n], v[n], eye[n], res_w, vis[n], width, height,
                                   margin, mask, key, cm, kbuf, sk, sc, sx, sy)
             fb[n] = fbn
             _finish_query(C, p[n], v[n], eye[n], res_w, m, sc, sx, sy, pen, wb, k, n, cam, w, xy)
+        keep(own)
 
 
 def camera_select(p, v, C, P, width, height, margin, vis, k, eye, res_w):
@@ -1220,19 +1220,17 @@ def _camera_select_fast_blocks(b0, b1, p, v, C, C32, P, width, height, margin, v
     full = cell_cams.shape[1] >= V  # complete lists: running out is a complete search
     use_res = res_w > 0.0
     rw = np.float32(res_w)
+    # the arrays and scratch buffers borrowed (srf._kernels.pool.borrow)
+    p, v, C, C32, P, vis, eye = borrow(p), borrow(v), borrow(C), borrow(C32), borrow(P), borrow(vis), borrow(eye)
+    cell_cams, cell_lb, o = borrow(cell_cams), borrow(cell_lb), borrow(o)
+    cam, w, xy, fb, path = borrow(cam), borrow(w), borrow(xy), borrow(fb), borrow(path)
     for b in range(b0, b1):
-        key = np.full(8 * B, np.inf, np.float32)
-        mask = np.zeros(8 * B, np.uint8)
-        cm = np.empty(B, np.float32)
-        kbuf = np.empty(kk, np.float32)
-        sk = np.empty(kk, np.float32)
-        sc = np.empty(kk, np.int64)
-        sx = np.empty(kk)
-        sy = np.empty(kk)
-        pen = np.empty(kk)
-        wb = np.empty(k)
-        isbad = np.zeros(V, np.bool_)
-        bad = np.empty(V, np.int64)
+        own = (np.full(8 * B, np.inf, np.float32), np.zeros(8 * B, np.uint8), np.empty(B, np.float32),
+               np.empty(kk, np.float32), np.empty(kk, np.float32), np.empty(kk, np.int64), np.empty(kk),
+               np.empty(kk), np.empty(kk), np.empty(k), np.zeros(V, np.bool_), np.empty(V, np.int64))
+        key, mask, cm, kbuf = borrow(own[0]), borrow(own[1]), borrow(own[2]), borrow(own[3])
+        sk, sc, sx, sy = borrow(own[4]), borrow(own[5]), borrow(own[6]), borrow(own[7])
+        pen, wb, isbad, bad = borrow(own[8]), borrow(own[9]), borrow(own[10]), borrow(own[11])
         for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
             # the query as the brute force's keys see it (float32 p and v)
             qx = np.float64(np.float32(p[n, 0])) - o[0]
@@ -1278,6 +1276,7 @@ def _camera_select_fast_blocks(b0, b1, p, v, C, C32, P, width, height, margin, v
                                       margin, mask, key, cm, kbuf, sk, sc, sx, sy)
                 fb[n] = fbn
             _finish_query(C, p[n], v[n], eye[n], res_w, m, sc, sx, sy, pen, wb, k, n, cam, w, xy)
+        keep(own)
 
 
 def camera_select_fast(p, v, C, P, width, height, margin, vis, k, eye, res_w, n_face, cell_cams,
