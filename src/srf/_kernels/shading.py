@@ -569,7 +569,7 @@ def _slot_of(o, widths, ch, T, nc, L):
     return K0, K1, K2, max(K0, K1, K2), K0 + K1 + K2, wR, wM, wF, bB, bQ
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _decode_chunk(b, coef, basis, scale, color, rank, wide, mask, chunks, offs, widths, A8, Af, Ai, q):
     """Decode chunk b (id chunks[b]) into the arena at byte offset offs[b]; q (Ke,) f4 is scratch."""
     T = coef.shape[1]
@@ -695,7 +695,7 @@ def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, chunks, offs,
 # --------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, inline="always")
 def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent,
                 ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den, P, G):
     """Execute the fragments at sorted positions a0 <= p < a1; P (3, Ke) and G (3, 3, Ke) f4
@@ -795,7 +795,7 @@ def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
         den[f] = d
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def _exec_blocks(blk0, blk1, p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
                  op_y, op_ent, ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den):
     """Execute blocks blk0 <= blk < blk1 of the n_blocks equal blocks of the sorted positions
