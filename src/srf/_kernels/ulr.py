@@ -285,7 +285,7 @@ def _top_keys(key, cm, hi, sk, sc):
     Returns how many were found."""
     S = cm.shape[0]
     kk = sk.shape[0]
-    m = 0
+    m = np.int64(0)  # not the literal 0: one compiled _rank_insert_by_id for the loop's m
     worst = hi
     wid = 8 * S  # index of the worst entry; while not full, keys equal to hi enter
     for j in range(S):
@@ -570,7 +570,7 @@ def _rank_lights(lx, ly, lz, D, ids, nc, gather, kk, kb, sk, sc):
     else:
         for r in range(nc):  # contiguous rows: vectorizes
             kb[r] = -(lx * D[0, r] + ly * D[1, r] + lz * D[2, r])
-    m = 0
+    m = np.int64(0)  # not the literal 0: one compiled _rank_insert_by_id (and blend_weights)
     worst = np.inf
     wid = np.int64(-1)  # no id ranks before it: while not full, exactly the keys < +inf enter
     for r in range(nc):
@@ -1131,14 +1131,14 @@ def _walk_cell(C32, px, py, pz, vx, vy, vz, vv, rw, e, use_res, visrow, use_vis,
     keys (px.. and vx.. float32; v normalized first where use_res). Returns (count, stopped):
     stopped when a bound proved that no later entry can enter (else the list ran out)."""
     kk = sk.shape[0]
-    m = 0
+    m = np.int64(0)  # not the literal 0, and c int64 as in _top_keys: one _rank_insert_by_id
     worst = np.float32(np.inf)
     wid = C32.shape[1]
     stop = np.inf
     for j in range(cams.shape[0]):
         if lbs[j] > stop:
             return m, True
-        c = cams[j]
+        c = np.int64(cams[j])
         if use_vis and (visrow[c >> 3] >> (c & 7)) & 1 == 0:
             continue
         dx = C32[0, c] - px
