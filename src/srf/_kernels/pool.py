@@ -2,20 +2,21 @@
 ``parallel=True``.
 
 A kernel whose parallel loop runs independent blocks (each writing only its own rows of the
-outputs) can be one serial kernel ``fn(lo, hi, *args)`` over the blocks ``lo <= b < hi``,
-compiled with ``nogil=True``, that :func:`run_ranges` calls on consecutive parts of the range
-from ``numba.get_num_threads()`` threads at once (the caller's and a pool's). The results are
-those of the parfor (each block computes the same thing wherever it runs), and the compile is
-the serial kernel's: a parfor costs two more optimized and generated copies of the whole loop
-body (its gufunc and the function that launches it, each linking the body and everything it
-calls) and Numba's parfor passes over the body, which took the larger kernels from 4 to 12 s
-of LLVM time each (``srf bench``'s ``numba_compile_s`` with an empty cache). The one-thread
-path of a small batch is the same kernel over the whole range.
+outputs) is one serial kernel ``fn(lo, hi, *args)`` over the blocks ``lo <= b < hi``, compiled
+with ``nogil=True``, that :func:`run_ranges` calls on consecutive parts of the range from
+``numba.get_num_threads()`` threads at once (the caller's and a pool's). The results are those
+of the parfor it replaces (each block computes the same thing on whichever thread), and the
+compile is the serial kernel's alone: a parfor also types and optimizes its loop body in Numba's
+parfor passes and generates it twice more (its gufunc, and the function that launches the
+gufunc, each link the body and everything it calls and run LLVM over all of it). On the demo
+doll's first frame that was 2 to 3 times the serial kernel's compile time (the camera search
+15 -> 6 s, the chunk decode 14 -> 4 s; ``srf bench`` ``numba_compile_s`` with an empty cache).
+The one-thread path of a small batch is the same kernel over the whole range.
 
-:func:`borrow` and :func:`keep` give such a kernel the arrays of a parfor's loop body: a view
-without an owner (no reference count), so that the views and inlined helpers of its inner loops
-do not pay an atomic increment and decrement of a shared count each (a parfor's loop body
-receives its arrays that way; without it the light weights ran 25 % slower).
+:func:`borrow` and :func:`keep` give such a kernel its arrays as Numba gives a parfor's gufunc
+its own: views without an owner (no reference count), so that the views and the inlined helpers
+of its inner loops do not each pay an atomic increment and decrement of a shared count (the
+light weights ran 25 % slower without, the camera search 10 %).
 """
 
 from __future__ import annotations
@@ -77,7 +78,8 @@ def run_ranges(fn, lo: int, hi: int, *args, parts: int | None = None, threads: i
                 return
             fn(bounds[i], bounds[i + 1], *args)
 
-    futs = [_executor(t - 1).submit(drain) for _ in range(t - 1)]
+    ex = _executor(t - 1)
+    futs = [ex.submit(drain) for _ in range(t - 1)]
     err = None
     try:
         drain()
