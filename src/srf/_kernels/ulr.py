@@ -604,13 +604,13 @@ def _light_select_blocks(b0, b1, l, D, sets, k, light, w):
     N, kc = sets.shape
     L = D.shape[2]
     kk = k + 1
-    all_ids = np.arange(L).astype(np.int32)
+    # the arrays and scratch buffers borrowed (srf._kernels.pool.borrow)
+    l, D, sets, light, w = borrow(l), borrow(D), borrow(sets), borrow(light), borrow(w)
+    own_ids = np.arange(L).astype(np.int32)
+    all_ids = borrow(own_ids)
     for b in range(b0, b1):
-        kb = np.empty(L)
-        sk = np.empty(kk)
-        sc = np.empty(kk, np.int64)
-        pen = np.empty(kk)
-        wb = np.empty(k)
+        own = (np.empty(L), np.empty(kk), np.empty(kk, np.int64), np.empty(kk), np.empty(k))
+        kb, sk, sc, pen, wb = borrow(own[0]), borrow(own[1]), borrow(own[2]), borrow(own[3]), borrow(own[4])
         for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
             lx, ly, lz = l[n, 0], l[n, 1], l[n, 2]
             for i in range(kc):
@@ -621,6 +621,8 @@ def _light_select_blocks(b0, b1, l, D, sets, k, light, w):
                 m = _rank_lights(lx, ly, lz, Ds, all_ids, L, False, kk, kb, sk, sc)
                 _weigh_lights(lx, ly, lz, Ds, sc, m, k, pen, wb)
                 _store_lights(m, k, sc, wb, light, w, n, i)
+        keep(own)
+    keep(own_ids)
 
 
 def light_select(l, D, sets, k):
@@ -670,13 +672,13 @@ def _light_dense_cams_blocks(b0, b1, l, e, sets, D, k, out, n0, prior):
     kc = sets.shape[1]
     L = D.shape[2]
     kk = k + 1
-    all_ids = np.arange(L).astype(np.int32)
+    # the arrays and scratch buffers borrowed (srf._kernels.pool.borrow)
+    l, e, sets, D, out, n0 = borrow(l), borrow(e), borrow(sets), borrow(D), borrow(out), borrow(n0)
+    own_ids = np.arange(L).astype(np.int32)
+    all_ids = borrow(own_ids)
     for b in range(b0, b1):
-        kb = np.empty(L)
-        sk = np.empty(kk)
-        sc = np.empty(kk, np.int64)
-        pen = np.empty(kk)
-        wb = np.empty(k)
+        own = (np.empty(L), np.empty(kk), np.empty(kk, np.int64), np.empty(kk), np.empty(k))
+        kb, sk, sc, pen, wb = borrow(own[0]), borrow(own[1]), borrow(own[2]), borrow(own[3]), borrow(own[4])
         for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
             for i in range(kc):
                 s = sets[n, i]
@@ -701,6 +703,8 @@ def _light_dense_cams_blocks(b0, b1, l, e, sets, D, k, out, n0, prior):
                         out[n, i, jj, 0] += ex * wq
                         out[n, i, jj, 1] += ey * wq
                         out[n, i, jj, 2] += ez * wq
+        keep(own)
+    keep(own_ids)
 
 
 def light_dense_cams(l, e, sets, D, k, out, n0, prior):
@@ -793,15 +797,16 @@ def _light_select_near_blocks(b0, b1, l, p0, Q, sets, k, light, w, gain):
     N, kc = sets.shape
     L = Q.shape[1]
     kk = k + 1
-    all_ids = np.arange(L).astype(np.int32)
+    # the arrays and scratch buffers borrowed (srf._kernels.pool.borrow)
+    l, p0, Q, sets = borrow(l), borrow(p0), borrow(Q), borrow(sets)
+    light, w, gain = borrow(light), borrow(w), borrow(gain)
+    own_ids = np.arange(L).astype(np.int32)
+    all_ids = borrow(own_ids)
     for b in range(b0, b1):
-        kb = np.empty(L)
-        sk = np.empty(kk)
-        sc = np.empty(kk, np.int64)
-        pen = np.empty(kk)
-        wb = np.empty(k)
-        D = np.empty((3, L))
-        r2 = np.empty(L)
+        own = (np.empty(L), np.empty(kk), np.empty(kk, np.int64), np.empty(kk), np.empty(k), np.empty((3, L)),
+               np.empty(L))
+        kb, sk, sc, pen, wb = borrow(own[0]), borrow(own[1]), borrow(own[2]), borrow(own[3]), borrow(own[4])
+        D, r2 = borrow(own[5]), borrow(own[6])
         for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
             lx, ly, lz = l[n, 0], l[n, 1], l[n, 2]
             px, py, pz = p0[n, 0], p0[n, 1], p0[n, 2]
@@ -823,6 +828,8 @@ def _light_select_near_blocks(b0, b1, l, p0, Q, sets, k, light, w, gain):
                 _store_lights(m, k, sc, wb, light, w, n, i)
                 for q in range(min(m, k)):
                     gain[n, i, q] = r2[sc[q]]
+        keep(own)
+    keep(own_ids)
 
 
 def light_select_near(l, p0, Q, sets, k):
@@ -1306,13 +1313,14 @@ def _light_select_fast_blocks(b0, b1, l, D, sets, k, n_face, set_of, cand, count
     N, kc = sets.shape
     L = D.shape[2]
     kk = k + 1
-    all_ids = np.arange(L).astype(cand.dtype)
+    # the arrays and scratch buffers borrowed (srf._kernels.pool.borrow)
+    l, D, sets, set_of = borrow(l), borrow(D), borrow(sets), borrow(set_of)
+    cand, count, light, w = borrow(cand), borrow(count), borrow(light), borrow(w)
+    own_ids = np.arange(L).astype(cand.dtype)
+    all_ids = borrow(own_ids)
     for b in range(b0, b1):
-        kb = np.empty(L)
-        sk = np.empty(kk)
-        sc = np.empty(kk, np.int64)
-        pen = np.empty(kk)
-        wb = np.empty(k)
+        own = (np.empty(L), np.empty(kk), np.empty(kk, np.int64), np.empty(kk), np.empty(k))
+        kb, sk, sc, pen, wb = borrow(own[0]), borrow(own[1]), borrow(own[2]), borrow(own[3]), borrow(own[4])
         for n in range(b * _BLOCK, min(N, (b + 1) * _BLOCK)):
             lx, ly, lz = l[n, 0], l[n, 1], l[n, 2]
             ll = lx * lx + ly * ly + lz * lz
@@ -1332,6 +1340,8 @@ def _light_select_fast_blocks(b0, b1, l, D, sets, k, n_face, set_of, cand, count
                 m = _rank_lights(lx, ly, lz, Ds, ids, nc, inside, kk, kb, sk, sc)
                 _weigh_lights(lx, ly, lz, Ds, sc, m, k, pen, wb)
                 _store_lights(m, k, sc, wb, light, w, n, i)
+        keep(own)
+    keep(own_ids)
 
 
 def light_select_fast(l, D, sets, k, n_face, set_of, cand, count):
