@@ -31,6 +31,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from srf._kernels.pool import run_ranges
+
 
 # --------------------------------------------------------------------------------------------
 # coefficient slots <-> per-row integer coefficients
@@ -81,17 +83,13 @@ def unpack_slots(slots, rank, wide):
 # --------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True, parallel=True)
-def relight(coef, basis, scale, color, rank, wide, tile, w):
-    """Light sum of a whole view in code space, then one decode per pixel.
-
-    Arrays as in the module docstring; w (L, C) float32, C in {1, 3}. Returns (H, W, 3) float32.
-    """
+@numba.njit(cache=True, nogil=True)
+def _relight_range(lo_, hi_, coef, basis, scale, color, rank, wide, tile, w, out):
+    """Iterations lo_ <= t < hi_ of :func:`relight` into out."""
     H, W = coef.shape[0], coef.shape[1]
     nty, ntx, K, L = basis.shape
     C = w.shape[1]
-    out = np.zeros((H, W, 3), np.float32)
-    for t in numba.prange(nty * ntx):
+    for t in range(lo_, hi_):
         ty = t // ntx
         tx = t - ty * ntx
         R = max(rank[ty, tx, 0], rank[ty, tx, 1], rank[ty, tx, 2])
@@ -153,8 +151,17 @@ def relight(coef, basis, scale, color, rank, wide, tile, w):
                 out[i, j, 0] = a0
                 out[i, j, 1] = a1
                 out[i, j, 2] = a2
-    return out
 
+
+def relight(coef, basis, scale, color, rank, wide, tile, w):
+    """Light sum of a whole view in code space, then one decode per pixel.
+
+    Arrays as in the module docstring; w (L, C) float32, C in {1, 3}. Returns (H, W, 3) float32.
+    """
+    nty, ntx = basis.shape[0], basis.shape[1]
+    out = np.zeros((coef.shape[0], coef.shape[1], 3), np.float32)
+    run_ranges(_relight_range, 0, nty * ntx, coef, basis, scale, color, rank, wide, tile, w, out)
+    return out
 
 def light_operator(basis, scale, color, rank, w):
     """Code-space operator of a light sum: (..., K, L), (..., 3, K), (..., 3, 3), (..., 3),
@@ -203,19 +210,13 @@ def _row_coefs(coef, i, j, cc, r, wd, out):
         s += 1
 
 
-@numba.njit(cache=True, parallel=True)
-def decode_pixels(coef, basis, scale, color, rank, wide, tile, rows, cols, w):
-    """Per-query light sums. rows, cols (N,) int64 pixel indices; w (N, L, C) float32, C in {1, 3}.
-
-    A query costs O(K L) for the projections of the basis and O(K) per channel for the decode.
-    Returns (N, 3) float32.
-    """
-    N = rows.shape[0]
+@numba.njit(cache=True, nogil=True)
+def _decode_pixels_range(lo_, hi_, coef, basis, scale, color, rank, wide, tile, rows, cols, w, out):
+    """Iterations lo_ <= n < hi_ of :func:`decode_pixels` into out."""
     K = basis.shape[2]
     L = basis.shape[3]
     C = w.shape[2]
-    out = np.zeros((N, 3), np.float32)
-    for n in numba.prange(N):
+    for n in range(lo_, hi_):
         i = rows[n]
         j = cols[n]
         ty = i // tile
@@ -259,8 +260,18 @@ def decode_pixels(coef, basis, scale, color, rank, wide, tile, rows, cols, w):
         out[n, 0] = a0
         out[n, 1] = a1
         out[n, 2] = a2
-    return out
 
+
+def decode_pixels(coef, basis, scale, color, rank, wide, tile, rows, cols, w):
+    """Per-query light sums. rows, cols (N,) int64 pixel indices; w (N, L, C) float32, C in {1, 3}.
+
+    A query costs O(K L) for the projections of the basis and O(K) per channel for the decode.
+    Returns (N, 3) float32.
+    """
+    N = rows.shape[0]
+    out = np.zeros((N, 3), np.float32)
+    run_ranges(_decode_pixels_range, 0, N, coef, basis, scale, color, rank, wide, tile, rows, cols, w, out)
+    return out
 
 def decode_pixels_ref(coef, basis, scale, color, rank, wide, tile, rows, cols, w):
     """NumPy twin of :func:`decode_pixels`."""
@@ -278,19 +289,11 @@ def decode_pixels_ref(coef, basis, scale, color, rank, wide, tile, rows, cols, w
 # --------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True, parallel=True)
-def quantize(C, qmax):
-    """Quantize each column of each block with its own scale.
-
-    C (nb, n, K) float32. The scale of (block b, column k) is s = max_rows |C[b, :, k]| / qmax
-    and q = round(C / s) (so |q| <= qmax). Returns q (nb, n, K) int32, s (nb, K) float64 and
-    err (nb, K) float64 = sum_rows (C - s q)^2.
-    """
-    nb, n, K = C.shape
-    q = np.zeros((nb, n, K), np.int32)
-    s = np.zeros((nb, K), np.float64)
-    err = np.zeros((nb, K), np.float64)
-    for b in numba.prange(nb):
+@numba.njit(cache=True, nogil=True)
+def _quantize_range(lo_, hi_, C, qmax, q, s, err):
+    """Iterations lo_ <= b < hi_ of :func:`quantize` into q, s, err."""
+    n, K = C.shape[1], C.shape[2]
+    for b in range(lo_, hi_):
         for k in range(K):
             m = 0.0
             for i in range(n):
@@ -310,8 +313,21 @@ def quantize(C, qmax):
                 e += d * d
             s[b, k] = sk
             err[b, k] = e
-    return q, s, err
 
+
+def quantize(C, qmax):
+    """Quantize each column of each block with its own scale.
+
+    C (nb, n, K) float32. The scale of (block b, column k) is s = max_rows |C[b, :, k]| / qmax
+    and q = round(C / s) (so |q| <= qmax). Returns q (nb, n, K) int32, s (nb, K) float64 and
+    err (nb, K) float64 = sum_rows (C - s q)^2.
+    """
+    nb, n, K = C.shape
+    q = np.zeros((nb, n, K), np.int32)
+    s = np.zeros((nb, K), np.float64)
+    err = np.zeros((nb, K), np.float64)
+    run_ranges(_quantize_range, 0, nb, C, qmax, q, s, err)
+    return q, s, err
 
 def quantize_ref(C, qmax):
     """NumPy twin of :func:`quantize`."""

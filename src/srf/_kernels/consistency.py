@@ -24,7 +24,6 @@ import math
 
 import numba
 import numpy as np
-from numba import prange
 
 from srf._kernels.pool import run_ranges
 
@@ -65,16 +64,11 @@ def _cone_residual(c0, c1, c2, e0, e1, e2, s3):
     return math.sqrt(max(best, 0.0)) / max(math.sqrt(cc), 1e-30)
 
 
-@numba.njit(cache=True, parallel=True)
-def pair_scores(start, rgb, weight, ok, floor, log_dark, chroma_tol, min_cams):
-    """Scores (P,) f4 of the pairs (module docstring). start (N + 1,) i8 CSR offsets; rgb
-    (P, 3) f4 colours; weight (P,) f4 >= 0; ok (P,) bool tested; floor, log_dark, chroma_tol
-    > 0; min_cams >= 0."""
-    N = start.shape[0] - 1
-    P = rgb.shape[0]
-    score = np.zeros(P, np.float32)
+@numba.njit(cache=True, nogil=True)
+def _pair_scores_range(s0, s1, start, rgb, weight, ok, floor, log_dark, chroma_tol, min_cams, score):
+    """Surfels s0 <= s < s1 of :func:`pair_scores` into score."""
     s3 = 1.0 / math.sqrt(3.0)
-    for s in prange(N):
+    for s in range(s0, s1):
         a, b = start[s], start[s + 1]
         n = b - a
         if n == 0:
@@ -123,6 +117,15 @@ def pair_scores(start, rgb, weight, ok, floor, log_dark, chroma_tol, min_cams):
                 j = a + o[i]
                 if score[j] > 1.0:
                     score[j] = 1.0
+
+
+def pair_scores(start, rgb, weight, ok, floor, log_dark, chroma_tol, min_cams):
+    """Scores (P,) f4 of the pairs (module docstring). start (N + 1,) i8 CSR offsets; rgb
+    (P, 3) f4 colours; weight (P,) f4 >= 0; ok (P,) bool tested; floor, log_dark, chroma_tol
+    > 0; min_cams >= 0."""
+    score = np.zeros(rgb.shape[0], np.float32)
+    run_ranges(_pair_scores_range, 0, start.shape[0] - 1, start, rgb, weight, ok, floor, log_dark, chroma_tol,
+               min_cams, score)
     return score
 
 

@@ -18,6 +18,8 @@ import numba
 import numpy as np
 from numba import prange
 
+from srf._kernels.pool import borrow, run_ranges
+
 # --------------------------------------------------------------------------------------------
 # Visual-hull carving
 # --------------------------------------------------------------------------------------------
@@ -49,61 +51,47 @@ def _bilinear(img, x, y):
 MAX_DISREGARDED_VIEWS = 32
 
 
-@numba.njit(cache=True, parallel=True)
-def carve_field(P, masks, origin, voxel, nx, ny, nz, closed, tolerance=0.0):
-    """Visual-hull field on a voxel grid.
-
-    P (V, 3, 4) f8 projection matrices ``K [R | t]``; masks (V, H, W) f4 coverage in [0, 1];
-    origin (3,) f8 the grid's lower corner (world); voxel the edge length; voxel (i, j, k) has its
-    center at ``origin + (i + 0.5, j + 0.5, k + 0.5) * voxel``; closed (V,) u1 or bool, nonzero
-    where the view's silhouette lies inside its image (the whole object is in front of that
-    camera and inside its image); tolerance in [0, 0.5) the fraction of its constraining views a
-    voxel may lie outside of.
-    Returns (nx, ny, nz) f4. A view constrains a voxel with the bilinear mask value at the voxel
-    center's projection; where the center is behind the camera (w <= 0) or projects outside the
-    image (x < 0, x > W, y < 0 or y > H), a closed view constrains it with 0 (outside the object)
-    and any other view does not constrain it. With n constraining views, the field is the
-    (m + 1)-th smallest of their values, m = min(floor(tolerance * n), MAX_DISREGARDED_VIEWS)
-    (tolerance 0: their min); a voxel constrained by none gets 1.
-    """
-    if not (tolerance >= 0.0 and tolerance < 0.5):
-        raise ValueError("carve tolerance must be in [0, 0.5)")
+@numba.njit(cache=True, nogil=True)
+def _carve_min_range(i0, i1, P, masks, origin, voxel, ny, nz, closed, out):
+    """Slabs i0 <= i < i1 of :func:`carve_field` without a tolerance (the min over views)."""
     V, H, W = masks.shape
-    out = np.empty((nx, ny, nz), np.float32)
-    if tolerance == 0.0:
-        for i in prange(nx):
-            X = origin[0] + (i + 0.5) * voxel
-            for j in range(ny):
-                Y = origin[1] + (j + 0.5) * voxel
-                for k in range(nz):
-                    Z = origin[2] + (k + 0.5) * voxel
-                    val = 1.0
-                    for c in range(V):
-                        w = P[c, 2, 0] * X + P[c, 2, 1] * Y + P[c, 2, 2] * Z + P[c, 2, 3]
-                        if w <= 0.0:
-                            if closed[c]:
-                                val = 0.0
-                                break
-                            continue
-                        x = (P[c, 0, 0] * X + P[c, 0, 1] * Y + P[c, 0, 2] * Z + P[c, 0, 3]) / w
-                        y = (P[c, 1, 0] * X + P[c, 1, 1] * Y + P[c, 1, 2] * Z + P[c, 1, 3]) / w
-                        if not (x >= 0.0 and x <= W and y >= 0.0 and y <= H):
-                            if closed[c]:
-                                val = 0.0
-                                break
-                            continue
-                        s = _bilinear(masks[c], x, y)
-                        if s < val:
-                            val = s
-                            # the min cannot drop below 0 (masks are >= 0): skip the other views
-                            if val <= 0.0:
-                                break
-                    out[i, j, k] = val
-        return out
-    # the K smallest values so far, ascending, one buffer row per i (no per-voxel allocation)
-    K = min(int(math.floor(tolerance * V)), MAX_DISREGARDED_VIEWS) + 1
-    buf = np.empty((nx, K), np.float64)
-    for i in prange(nx):
+    P, masks, origin, closed, out = borrow(P), borrow(masks), borrow(origin), borrow(closed), borrow(out)
+    for i in range(i0, i1):
+        X = origin[0] + (i + 0.5) * voxel
+        for j in range(ny):
+            Y = origin[1] + (j + 0.5) * voxel
+            for k in range(nz):
+                Z = origin[2] + (k + 0.5) * voxel
+                val = 1.0
+                for c in range(V):
+                    w = P[c, 2, 0] * X + P[c, 2, 1] * Y + P[c, 2, 2] * Z + P[c, 2, 3]
+                    if w <= 0.0:
+                        if closed[c]:
+                            val = 0.0
+                            break
+                        continue
+                    x = (P[c, 0, 0] * X + P[c, 0, 1] * Y + P[c, 0, 2] * Z + P[c, 0, 3]) / w
+                    y = (P[c, 1, 0] * X + P[c, 1, 1] * Y + P[c, 1, 2] * Z + P[c, 1, 3]) / w
+                    if not (x >= 0.0 and x <= W and y >= 0.0 and y <= H):
+                        if closed[c]:
+                            val = 0.0
+                            break
+                        continue
+                    s = _bilinear(masks[c], x, y)
+                    if s < val:
+                        val = s
+                        # the min cannot drop below 0 (masks are >= 0): skip the other views
+                        if val <= 0.0:
+                            break
+                out[i, j, k] = val
+
+
+@numba.njit(cache=True, nogil=True)
+def _carve_tol_range(i0, i1, P, masks, origin, voxel, ny, nz, closed, tolerance, K, buf, out):
+    """Slabs i0 <= i < i1 of :func:`carve_field` with a tolerance; buf (nx, K) f8 scratch."""
+    V, H, W = masks.shape
+    P, masks, origin, closed, buf, out = borrow(P), borrow(masks), borrow(origin), borrow(closed), borrow(buf), borrow(out)
+    for i in range(i0, i1):
         X = origin[0] + (i + 0.5) * voxel
         for j in range(ny):
             Y = origin[1] + (j + 0.5) * voxel
@@ -144,6 +132,34 @@ def carve_field(P, masks, origin, voxel, nx, ny, nz, closed, tolerance=0.0):
                 else:
                     m = min(int(math.floor(tolerance * n)), MAX_DISREGARDED_VIEWS)
                     out[i, j, k] = buf[i, m]
+
+
+def carve_field(P, masks, origin, voxel, nx, ny, nz, closed, tolerance=0.0):
+    """Visual-hull field on a voxel grid.
+
+    P (V, 3, 4) f8 projection matrices ``K [R | t]``; masks (V, H, W) f4 coverage in [0, 1];
+    origin (3,) f8 the grid's lower corner (world); voxel the edge length; voxel (i, j, k) has its
+    center at ``origin + (i + 0.5, j + 0.5, k + 0.5) * voxel``; closed (V,) u1 or bool, nonzero
+    where the view's silhouette lies inside its image (the whole object is in front of that
+    camera and inside its image); tolerance in [0, 0.5) the fraction of its constraining views a
+    voxel may lie outside of.
+    Returns (nx, ny, nz) f4. A view constrains a voxel with the bilinear mask value at the voxel
+    center's projection; where the center is behind the camera (w <= 0) or projects outside the
+    image (x < 0, x > W, y < 0 or y > H), a closed view constrains it with 0 (outside the object)
+    and any other view does not constrain it. With n constraining views, the field is the
+    (m + 1)-th smallest of their values, m = min(floor(tolerance * n), MAX_DISREGARDED_VIEWS)
+    (tolerance 0: their min); a voxel constrained by none gets 1.
+    """
+    if not (tolerance >= 0.0 and tolerance < 0.5):
+        raise ValueError("carve tolerance must be in [0, 0.5)")
+    out = np.empty((nx, ny, nz), np.float32)
+    if tolerance == 0.0:
+        run_ranges(_carve_min_range, 0, nx, P, masks, origin, float(voxel), ny, nz, closed, out)
+        return out
+    # the K smallest values so far, ascending, one buffer row per i (no per-voxel allocation)
+    K = min(int(math.floor(tolerance * masks.shape[0])), MAX_DISREGARDED_VIEWS) + 1
+    buf = np.empty((nx, K), np.float64)
+    run_ranges(_carve_tol_range, 0, nx, P, masks, origin, float(voxel), ny, nz, closed, float(tolerance), K, buf, out)
     return out
 
 

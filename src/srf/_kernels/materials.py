@@ -35,6 +35,8 @@ import math
 import numba
 import numpy as np
 
+from srf._kernels.pool import borrow, run_ranges
+
 LAMBERT, PLASTIC, METAL, ANISO_METAL, PBR = 0, 1, 2, 3, 4
 TEX_NONE, TEX_WOOD, TEX_FABRIC = 0, 1, 2
 
@@ -164,12 +166,12 @@ def _brdf_one(k, prm, alb, n, tg, wi, wo, out, with_cos, metal, au, av):
             out[c] = (f0 + (1.0 - f0) * fw) * spec
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
-def brdf_kernel(kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos, pbr, out):
-    """Fill out (N, 3) float32 with f_r(wi, wo) [* max(0, n.wi) when with_cos]. ``pbr`` (N, 3)
-    per-sample (metallic, alpha_t, alpha_b), read only for samples of the PBR kind (a (0, 3)
-    array when there are none)."""
-    for i in numba.prange(mat_id.shape[0]):
+@numba.njit(cache=True, nogil=True, fastmath=False)
+def _brdf_kernel_range(lo_, hi_, kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos, pbr, out):
+    """Iterations lo_ <= i < hi_ of :func:`brdf_kernel` (the arrays borrowed: srf._kernels.pool.borrow)."""
+    kind, params, mat_id, albedo, n = borrow(kind), borrow(params), borrow(mat_id), borrow(albedo), borrow(n)
+    tangent, wi, wo, pbr, out = borrow(tangent), borrow(wi), borrow(wo), borrow(pbr), borrow(out)
+    for i in range(lo_, hi_):
         m = mat_id[i]
         k = kind[m]
         if k == PBR:
@@ -178,6 +180,13 @@ def brdf_kernel(kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos, pbr,
             metal, au, av = 0.0, 0.0, 0.0
         _brdf_one(k, params[m], albedo[i], n[i], tangent[i], wi[i], wo[i], out[i], with_cos, metal, au, av)
 
+
+def brdf_kernel(kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos, pbr, out):
+    """Fill out (N, 3) float32 with f_r(wi, wo) [* max(0, n.wi) when with_cos]. ``pbr`` (N, 3)
+    per-sample (metallic, alpha_t, alpha_b), read only for samples of the PBR kind (a (0, 3)
+    array when there are none)."""
+    run_ranges(_brdf_kernel_range, 0, mat_id.shape[0], kind, params, mat_id, albedo, n, tangent, wi, wo, with_cos,
+               pbr, out)
 
 # --------------------------------------------------------------------------------------------
 # BRDF, NumPy twin
@@ -332,10 +341,11 @@ def _fabric_mix(a, b, s):
     return ma, mb, wv, shade
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
-def albedo_kernel(params, mat_id, p, out):
-    """Fill out (N, 3) float32 with the albedo of material mat_id[i] at rest position p[i]."""
-    for i in numba.prange(mat_id.shape[0]):
+@numba.njit(cache=True, nogil=True, fastmath=False)
+def _albedo_kernel_range(lo_, hi_, params, mat_id, p, out):
+    """Iterations lo_ <= i < hi_ of :func:`albedo_kernel` (the arrays borrowed)."""
+    params, mat_id, p, out = borrow(params), borrow(mat_id), borrow(p), borrow(out)
+    for i in range(lo_, hi_):
         prm = params[mat_id[i]]
         tex = int(prm[P_TEX])
         if tex == TEX_NONE:
@@ -362,6 +372,10 @@ def albedo_kernel(params, mat_id, p, out):
                 weft = (1.0 - mb) * c1 + mb * c2
                 out[i, c] = ((1.0 - wv) * warp + wv * weft) * shade * dark
 
+
+def albedo_kernel(params, mat_id, p, out):
+    """Fill out (N, 3) float32 with the albedo of material mat_id[i] at rest position p[i]."""
+    run_ranges(_albedo_kernel_range, 0, mat_id.shape[0], params, mat_id, p, out)
 
 # --------------------------------------------------------------------------------------------
 # Procedural textures, NumPy twins

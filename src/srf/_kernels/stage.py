@@ -17,6 +17,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from srf._kernels.pool import run_ranges
+
 # Far distance of rays toward directional lights (Embree works in float32).
 T_INF = np.float32(1e30)
 
@@ -49,12 +51,11 @@ def _receives(p, ng, n, i, light, l, is_point):
     return cg > 0.0 and cn > 0.0
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
-def count_pairs(p, ng, n, light, live, is_point, counts):
-    """counts[l] = number of samples that can receive light l. p, ng, n (N, 3) f8;
-    light (L, 3) f8 directions or positions; live (L,) bool (nonzero intensity)."""
+@numba.njit(cache=True, nogil=True, fastmath=False)
+def _count_pairs_range(lo_, hi_, p, ng, n, light, live, is_point, counts):
+    """Iterations lo_ <= l < hi_ of :func:`count_pairs`."""
     N = p.shape[0]
-    for l in numba.prange(light.shape[0]):
+    for l in range(lo_, hi_):
         c = 0
         if live[l]:
             for i in range(N):
@@ -63,16 +64,17 @@ def count_pairs(p, ng, n, light, live, is_point, counts):
         counts[l] = c
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
-def fill_pairs(p, ng, n, light, live, is_point, atten, eps, start,
-               pair_sample, pair_light, org, dirs, tfar, att):
-    """Write the pairs counted by :func:`count_pairs`; light l's pairs start at start[l].
+def count_pairs(p, ng, n, light, live, is_point, counts):
+    """counts[l] = number of samples that can receive light l. p, ng, n (N, 3) f8;
+    light (L, 3) f8 directions or positions; live (L,) bool (nonzero intensity)."""
+    run_ranges(_count_pairs_range, 0, light.shape[0], p, ng, n, light, live, is_point, counts)
 
-    atten (3,) f8 (constant, linear, quadratic) for point lights; eps f8 origin offset.
-    Outputs: pair_sample, pair_light (P,) i4; org, dirs (P, 3) f4; tfar, att (P,) f4.
-    """
+@numba.njit(cache=True, nogil=True, fastmath=False)
+def _fill_pairs_range(lo_, hi_, p, ng, n, light, live, is_point, atten, eps, start,
+                      pair_sample, pair_light, org, dirs, tfar, att):
+    """Iterations lo_ <= l < hi_ of :func:`fill_pairs`."""
     N = p.shape[0]
-    for l in numba.prange(light.shape[0]):
+    for l in range(lo_, hi_):
         if not live[l]:
             continue
         k = start[l]
@@ -100,6 +102,16 @@ def fill_pairs(p, ng, n, light, live, is_point, atten, eps, start,
                 att[k] = 1.0
             k += 1
 
+
+def fill_pairs(p, ng, n, light, live, is_point, atten, eps, start,
+               pair_sample, pair_light, org, dirs, tfar, att):
+    """Write the pairs counted by :func:`count_pairs`; light l's pairs start at start[l].
+
+    atten (3,) f8 (constant, linear, quadratic) for point lights; eps f8 origin offset.
+    Outputs: pair_sample, pair_light (P,) i4; org, dirs (P, 3) f4; tfar, att (P,) f4.
+    """
+    run_ranges(_fill_pairs_range, 0, light.shape[0], p, ng, n, light, live, is_point, atten, eps, start,
+               pair_sample, pair_light, org, dirs, tfar, att)
 
 def shadow_rays(p, ng, n, light, live, is_point, atten, eps):
     """All shadow rays of N samples toward L lights (light-major, see the module doc).
@@ -155,16 +167,10 @@ def shadow_rays_ref(p, ng, n, light, live, is_point, atten, eps):
 # Accumulation
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
-def accumulate(value, att, pair_sample, start, sample_pixel, rgb, scale, out):
-    """out[l, sample_pixel[s]] += value * att * rgb[l] * scale for every pair (s, l).
-
-    value (P, 3) f4 BRDF times cosine of the pairs; att (P,) f4; pair_sample (P,) i4; start
-    (L + 1,) i8 light segments of the (light-major) pairs; sample_pixel (N,) i8 flat pixel of
-    each sample; rgb (L, 3) f8; scale f8 (1 / samples per pixel); out (L, H*W, 3) f4, added to.
-    Parallel over lights: each light owns its image plane.
-    """
-    for l in numba.prange(start.shape[0] - 1):
+@numba.njit(cache=True, nogil=True, fastmath=False)
+def _accumulate_range(lo_, hi_, value, att, pair_sample, start, sample_pixel, rgb, scale, out):
+    """Iterations lo_ <= l < hi_ of :func:`accumulate`."""
+    for l in range(lo_, hi_):
         r, g, b = rgb[l, 0] * scale, rgb[l, 1] * scale, rgb[l, 2] * scale
         for k in range(start[l], start[l + 1]):
             px = sample_pixel[pair_sample[k]]
@@ -173,6 +179,17 @@ def accumulate(value, att, pair_sample, start, sample_pixel, rgb, scale, out):
             out[l, px, 1] += value[k, 1] * a * g
             out[l, px, 2] += value[k, 2] * a * b
 
+
+def accumulate(value, att, pair_sample, start, sample_pixel, rgb, scale, out):
+    """out[l, sample_pixel[s]] += value * att * rgb[l] * scale for every pair (s, l).
+
+    value (P, 3) f4 BRDF times cosine of the pairs; att (P,) f4; pair_sample (P,) i4; start
+    (L + 1,) i8 light segments of the (light-major) pairs; sample_pixel (N,) i8 flat pixel of
+    each sample; rgb (L, 3) f8; scale f8 (1 / samples per pixel); out (L, H*W, 3) f4, added to.
+    Parallel over lights: each light owns its image plane.
+    """
+    run_ranges(_accumulate_range, 0, start.shape[0] - 1, value, att, pair_sample, start, sample_pixel, rgb,
+               scale, out)
 
 def accumulate_ref(value, att, pair_sample, start, sample_pixel, rgb, scale, out):
     """Plain-NumPy twin of :func:`accumulate`."""
