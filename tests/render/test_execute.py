@@ -377,6 +377,16 @@ def test_op_fragments_twin():
         np.testing.assert_array_equal(u, w)
     assert set(np.unique(a[2])) == {0, 1, 2, 4}
     assert np.all(a[2][:100][(x[:100] > 1) & (x[:100] < W - 1) & (y[:100] > 1) & (y[:100] < H - 1)] <= 2)
+    # the compaction: each op's fragments in order, the padding dropped, op ids and offsets
+    c, d = kern.compact_fragments(*a), kern.compact_fragments_ref(*a)
+    for u, w in zip(c, d):
+        assert u.dtype == w.dtype
+        np.testing.assert_array_equal(u, w)
+    ch, mk, op, start = c
+    assert len(ch) == int(a[2].sum()) and np.all(ch >= 0) and np.all(mk > 0)
+    m = int(np.flatnonzero(a[2] == 4)[0])
+    np.testing.assert_array_equal(ch[start[m]:start[m + 1]], a[0][m])
+    assert np.all(op[start[m]:start[m + 1]] == m)
 
 
 def test_sort_merge_arena_twins():

@@ -162,3 +162,24 @@ rgb = [4.0, 4.0, 4.0]
     res = CliRunner().invoke(app, ["animate", str(scene), "-o", str(tmp_path / "out")])
     assert res.exit_code == 0, res.output
     assert "point light is inside the object in 1 frame(s) (frames 2)" in res.output.replace("\n", " ")
+
+
+def test_nearest_facing_away_twin():
+    """The kernel behind lights_inside against its NumPy twin: random surfels and points (some
+    outside their box), with and without a keep mask, and with none kept."""
+    from srf._kernels.frame import nearest_facing_away, nearest_facing_away_ref
+
+    rng = np.random.default_rng(7)
+    N, m = 4000, 64
+    p = rng.normal(size=(N, 3)).astype(np.float32)
+    u = rng.normal(size=(N, 3)).astype(np.float32)
+    v = rng.normal(size=(N, 3)).astype(np.float32)
+    q = rng.normal(size=(m, 3)).astype(np.float32)
+    q[:4] *= 100.0  # outside the surfels' box: no search, False
+    got = []
+    for kept in (np.zeros(0, bool), rng.random(N) < 0.3, np.zeros(N, bool)):
+        a, b = nearest_facing_away(p, u, v, kept, q), nearest_facing_away_ref(p, u, v, kept, q)
+        np.testing.assert_array_equal(a, b)
+        got.append(int(a.sum()))
+        assert not a[:4].any()
+    assert 0 < got[0] < m and 0 < got[1] < m and got[2] == 0  # random normals: both answers occur

@@ -451,6 +451,28 @@ def test_carry_axes_kernel_matches_its_twin():
     np.testing.assert_allclose(det[:5], 1.0)
 
 
+def test_sinusoid_kernel_matches_its_twin():
+    from srf._kernels import warps as kw
+
+    rng = np.random.default_rng(18)
+    x = rng.normal(size=(700, 3))
+    d = np.array([1.0, 0.0, 0.0])
+    a = np.array([0.0, 0.6, 0.8])
+    args = (x, d, a, 2 * np.pi / 1.3, 0.7, 0.09)
+    for jac in (False, True):
+        (y, J), (yr, Jr) = kw.sinusoid(*args, jac), kw.sinusoid_ref(*args, jac)
+        np.testing.assert_allclose(y, yr, rtol=0, atol=1e-13)
+        if jac:
+            np.testing.assert_allclose(J, Jr, rtol=0, atol=1e-13)
+        else:
+            assert J is None and Jr is None
+    # the warp itself: the closed form against central differences of its map
+    w = W.Sinusoid(amplitude=0.09, wavelength=1.3, speed=0.5, along=(0.0, 0.6, 0.8))
+    y, J = w.map_and_jacobian(x, 0.3)
+    np.testing.assert_allclose(J, W.central_jacobian(w, x, 0.3), atol=1e-7)
+    assert kw.sinusoid(x[:0], d, a, 1.0, 0.0, 0.1, True)[1].shape == (0, 3, 3)
+
+
 def _fold_warp():
     """x -> x^3 - 0.25 x: det = 3 x^2 - 0.25 <= 0 for |x| <= 0.2887 (a fold)."""
     return W.FunctionWarp(

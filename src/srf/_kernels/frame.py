@@ -13,6 +13,8 @@ One pass over the surfels per stage, instead of a chain of NumPy temporaries:
   direction and intensity, map L, top-k selection, weights and the scatter, in one pass.
 - ``extrapolation``: the view-extrapolation statistics of the camera blend;
   ``light_extrapolation``: the light-extrapolation statistics of the light blend.
+- ``nearest_facing_away``: whether the surfel nearest to each point light faces away from it
+  (``srf.render.lights.lights_inside``).
 
 Frames: surfel positions p and tangent axes u, v are object space (the deformed object when a
 warp is given); rest axes u0, v0 and everything the ULR weights see are acquisition space; L
@@ -747,3 +749,82 @@ def light_order(vec, D):
     d = np.asarray(vec, np.float64)
     d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
     return np.ascontiguousarray(np.argsort(-np.einsum("slc,mc->sml", D, d), axis=2, kind="stable"), np.int32)
+
+
+
+@numba.njit(cache=True, nogil=True)
+def _bounds(p):
+    """(lo, hi) (3,) f4: the bounding box of the points p (N >= 1, 3) (NumPy's min and max
+    along axis 0 of an (N, 3) array are strided: 3 ms each for 100k points)."""
+    lo = p[0].copy()
+    hi = p[0].copy()
+    for i in range(1, p.shape[0]):
+        for c in range(3):
+            x = p[i, c]
+            if x < lo[c]:
+                lo[c] = x
+            if x > hi[c]:
+                hi[c] = x
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_facing_away_range(j0, j1, p, u, v, kept, q, lo, hi, out):
+    """Points j0 <= j < j1 of :func:`nearest_facing_away` into out."""
+    N = p.shape[0]
+    use_kept = kept.shape[0] == N
+    for j in range(j0, j1):
+        q0, q1, q2 = q[j, 0], q[j, 1], q[j, 2]
+        if not (q0 >= lo[0] and q1 >= lo[1] and q2 >= lo[2] and q0 <= hi[0] and q1 <= hi[1] and q2 <= hi[2]):
+            continue
+        best = np.float32(np.inf)
+        k = -1
+        for i in range(N):
+            if use_kept and not kept[i]:
+                continue
+            d0 = p[i, 0] - q0
+            d1 = p[i, 1] - q1
+            d2 = p[i, 2] - q2
+            dd = d0 * d0 + d1 * d1 + d2 * d2
+            if dd < best:  # the first of equal distances, as argmin
+                best = dd
+                k = i
+        if k < 0:
+            continue
+        u0, u1, u2 = np.float64(u[k, 0]), np.float64(u[k, 1]), np.float64(u[k, 2])
+        v0, v1, v2 = np.float64(v[k, 0]), np.float64(v[k, 1]), np.float64(v[k, 2])
+        n0, n1, n2 = u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0
+        out[j] = n0 * np.float64(q0 - p[k, 0]) + n1 * np.float64(q1 - p[k, 1]) + n2 * np.float64(q2 - p[k, 2]) < 0.0
+
+
+def nearest_facing_away(p, u, v, kept, q):
+    """(m,) bool: whether the surfel nearest to each point q (m, 3) f4 faces away from it (its
+    normal u x v points away from q). p, u, v (N, 3) f4 object frame; kept (N,) bool, or an
+    empty array for all surfels. False for a point outside the bounding box of all the surfels
+    (kept or not: no search), and with no surfel kept."""
+    out = np.zeros(q.shape[0], np.bool_)
+    if p.shape[0] == 0 or q.shape[0] == 0:
+        return out
+    lo, hi = _bounds(p)
+    run_ranges(_nearest_facing_away_range, 0, q.shape[0], p, u, v, kept, q, lo, hi, out)
+    return out
+
+
+def nearest_facing_away_ref(p, u, v, kept, q):
+    """NumPy twin of :func:`nearest_facing_away`."""
+    out = np.zeros(len(q), bool)
+    if not len(p):
+        return out
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    inside = np.all((q >= lo) & (q <= hi), axis=1)
+    if len(kept) == len(p):
+        p, u, v = p[kept], u[kept], v[kept]
+    if not len(p):
+        return out
+    for j in np.flatnonzero(inside):
+        x = q[j]
+        d = p - x
+        k = int(np.argmin(np.einsum("ij,ij->i", d, d)))
+        n = np.cross(u[k].astype(np.float64), v[k].astype(np.float64))
+        out[j] = float(np.dot(n, x - p[k])) < 0.0
+    return out

@@ -116,6 +116,38 @@ def op_fragments(cam, x, y, H, W, T, nty, ntx):
     return chunk, mask, count
 
 
+@numba.njit(cache=True, nogil=True)
+def compact_fragments(chunk, mask, count):
+    """The fragments of :func:`op_fragments` in op order, without the padding: chunk (F,) i4,
+    mask (F,) u1, op (F,) i8 and the ops' offsets start (M + 1,) i8 (op m's fragments are
+    start[m]:start[m + 1]). chunk, mask (M, 4), count (M,) as op_fragments returns them (an op's
+    fragments are its first count[m] columns)."""
+    M = count.shape[0]
+    start = np.empty(M + 1, np.int64)
+    start[0] = 0
+    for m in range(M):
+        start[m + 1] = start[m] + count[m]
+    F = start[M]
+    ch = np.empty(F, np.int32)
+    mk = np.empty(F, np.uint8)
+    op = np.empty(F, np.int64)
+    for m in range(M):
+        s = start[m]
+        for f in range(count[m]):
+            ch[s + f] = chunk[m, f]
+            mk[s + f] = mask[m, f]
+            op[s + f] = m
+    return ch, mk, op, start
+
+
+def compact_fragments_ref(chunk, mask, count):
+    """NumPy twin of :func:`compact_fragments`."""
+    valid = chunk >= 0
+    start = np.zeros(len(count) + 1, np.int64)
+    np.cumsum(count, out=start[1:])
+    return chunk[valid], mask[valid], np.repeat(np.arange(len(count), dtype=np.int64), count), start
+
+
 def _corners_ref(x, y):
     xs = np.asarray(x, np.float64) - 0.5
     ys = np.asarray(y, np.float64) - 0.5

@@ -2,9 +2,12 @@
 
 A warp gives, per surfel n, the Jacobian J_n (3, 3) at its rest position; the surfel's tangent
 axes are carried by it (design §8) and det J_n flags degeneracy (``warps.check_degenerate``).
+``sinusoid``: the sinusoid warp's map and closed-form Jacobian (``srf.warps.library.Sinusoid``).
 """
 
 from __future__ import annotations
+
+import math
 
 import numba
 import numpy as np
@@ -44,3 +47,39 @@ def carry_axes_ref(J, u0, v0):
     with np.errstate(invalid="ignore", over="ignore"):
         det = np.linalg.det(J) if len(J) else np.zeros(0)
     return u, v, det
+
+
+@numba.njit(cache=True, nogil=True)
+def _sinusoid_range(s0, s1, x, d, a, w, off, amp, jac, y, J):
+    """Points s0 <= s < s1 of :func:`sinusoid` into y (and J)."""
+    for s in range(s0, s1):
+        arg = w * (x[s, 0] * a[0] + x[s, 1] * a[1] + x[s, 2] * a[2]) + off
+        h = amp * math.sin(arg)
+        for r in range(3):
+            y[s, r] = x[s, r] + h * d[r]
+        if jac:
+            g = amp * w * math.cos(arg)
+            for r in range(3):
+                for c in range(3):
+                    J[s, r, c] = (1.0 if r == c else 0.0) + g * d[r] * a[c]
+
+
+def sinusoid(x, d, a, w, off, amp, jac):
+    """The sinusoid warp (:class:`srf.warps.library.Sinusoid`) at points x (N, 3) f8:
+    y = x + amp sin(w (x . a) + off) d and, with jac, J = I + amp w cos(...) d a^T (N, 3, 3) f8
+    (else None). d, a (3,) f8 unit directions; w = 2 pi / wavelength; off the phase at x . a = 0."""
+    n = x.shape[0]
+    y = np.empty((n, 3), np.float64)
+    J = np.empty((n, 3, 3), np.float64) if jac else np.empty((0, 3, 3), np.float64)
+    run_ranges(_sinusoid_range, 0, n, x, np.ascontiguousarray(d, np.float64), np.ascontiguousarray(a, np.float64),
+               float(w), float(off), float(amp), bool(jac), y, J)
+    return y, (J if jac else None)
+
+
+def sinusoid_ref(x, d, a, w, off, amp, jac):
+    """NumPy twin of :func:`sinusoid`."""
+    arg = w * (x @ a) + off
+    y = x + amp * np.sin(arg)[:, None] * d
+    if not jac:
+        return y, None
+    return y, np.eye(3) + (amp * w * np.cos(arg))[:, None, None] * np.outer(d, a)[None]

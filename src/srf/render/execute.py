@@ -111,7 +111,7 @@ class _Impl:
 
     def __init__(self, ref: bool):
         suf = "_ref" if ref else ""
-        for name in ("op_fragments", "counting_sort", "merge_ops", "arena_access",
+        for name in ("op_fragments", "compact_fragments", "counting_sort", "merge_ops", "arena_access",
                      "decode_chunks", "exec_fragments", "reduce_ops"):
             setattr(self, name, getattr(_k, name + suf))
         # one-thread variants (the same per-item code) for batches too small for a parallel launch
@@ -126,12 +126,9 @@ def _fragments(impl, geom: ChunkGeometry, cam, x, y, chunks_only: bool = False):
     """Fragments of ops in op order: chunk (F,) i4, mask (F,) u1, op (F,) i8, start (M + 1,) i8
     (the chunks alone with chunks_only)."""
     ch, mk, cnt = impl.op_fragments(cam, x, y, geom.height, geom.width, geom.tile, geom.nty, geom.ntx)
-    valid = ch >= 0
     if chunks_only:
-        return ch[valid]
-    start = np.zeros(len(cam) + 1, np.int64)
-    np.cumsum(cnt, out=start[1:])
-    return ch[valid], mk[valid], np.repeat(np.arange(len(cam), dtype=np.int64), cnt), start
+        return ch[ch >= 0]
+    return impl.compact_fragments(ch, mk, cnt)
 
 
 def _resident_first(cache: "ChunkCache", pos_frag, access, run_start):

@@ -242,21 +242,14 @@ def lights_inside(lights, p: np.ndarray, u: np.ndarray, v: np.ndarray, keep: np.
     away from it. srf casts no shadows, so such a light lights the object from within where the
     true object would be dark around it. Lights outside the surfels' bounding box are outside
     without a search."""
-    out = []
+    from srf._kernels.frame import nearest_facing_away
+
     point = [(i, np.asarray(x.position, np.float32)) for i, x in enumerate(lights) if isinstance(x, PointLight)]
     if not point or not len(p):
-        return out
-    lo, hi = p.min(axis=0), p.max(axis=0)
-    point = [(i, q) for i, q in point if np.all(q >= lo) and np.all(q <= hi)]
-    if point and keep is not None:
-        p, u, v = p[keep], u[keep], v[keep]
-    for i, q in point:
-        if not len(p):
-            break
-        d = p - q
-        k = int(np.argmin(np.einsum("ij,ij->i", d, d)))
-        n = np.cross(u[k].astype(np.float64), v[k].astype(np.float64))
-        if float(np.dot(n, q - p[k])) < 0.0:
-            out.append(i)
-    return out
+        return []
+    kept = np.zeros(0, bool) if keep is None else np.ascontiguousarray(keep, bool)
+    q = np.ascontiguousarray(np.stack([q for _, q in point]), np.float32)
+    away = nearest_facing_away(np.ascontiguousarray(p, np.float32), np.ascontiguousarray(u, np.float32),
+                               np.ascontiguousarray(v, np.float32), kept, q)
+    return [i for (i, _), a in zip(point, away) if a]
 

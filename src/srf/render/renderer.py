@@ -436,7 +436,12 @@ class Renderer:
         stats["ms_splat"] = 1e3 * (time.perf_counter() - t0)
         t0 = time.perf_counter()
         pts = gbuffer.pixel_points(camera, img.id, pa, ua, va, sf.p0[a], u0, v0)
-        shown, pts.dom = np.unique(pts.dom, return_inverse=True)
+        # the surfels some pixel shows, ascending, and each pixel's index among them (np.unique's
+        # result, by a flag per active surfel instead of a sort of the pixels)
+        flag = np.zeros(len(a), bool)
+        flag[pts.dom] = True
+        shown = np.flatnonzero(flag)
+        pts.dom = (np.cumsum(flag) - 1)[pts.dom]
         stats["surfels_shown"] = len(shown)
         stats["ms_gbuffer"] = 1e3 * (time.perf_counter() - t0)
         frame_ops = self._shade_ulr(a[shown], pa[shown], None if L is None else L[shown], v_acq[shown],

@@ -77,12 +77,14 @@ def check_degenerate(deformed: Deformed, warp_name: str, allow: bool = False, wa
     (default :func:`warnings.warn`) and the mask drops them.
     """
     p = np.asarray(deformed.p)
-    J = np.asarray(deformed.J)
     det = np.asarray(deformed.det, np.float64)
     n = len(p)
     bad_p = ~np.isfinite(p).all(axis=1)
     with np.errstate(invalid="ignore"):
-        bad_j = ~np.isfinite(J).all(axis=(1, 2)) | ~(det > DET_SINGULAR)
+        # det is J's cofactor expansion (carry_axes): NaN or inf wherever an entry of J is, so
+        # a finite det stands for a finite J (reading J, 9 float64 a surfel, took 3 ms a frame
+        # at the doll preset)
+        bad_j = ~(np.isfinite(det) & (det > DET_SINGULAR))
     ok = ~(bad_p | bad_j)
     warn = warn if warn is not None else (lambda m: warnings.warn(m, RuntimeWarning, stacklevel=3))
     for bad, what in ((bad_p, "non-finite deformed points"),

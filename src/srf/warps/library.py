@@ -346,14 +346,11 @@ class Sinusoid(Warp):
                              f"{g:.4g} must be < 1 (orientation preserving){self._tag(t)}")
 
     def _eval(self, x, p, t, jac):
-        d, a, lam = p["direction"], p["along"], p["wavelength"]
-        w = 2.0 * math.pi / lam
-        arg = w * (x @ a - p["s0"]) + math.radians(p["phase"]) + 2.0 * math.pi * p["speed"] * t
-        y = x + p["amplitude"] * np.sin(arg)[:, None] * d
-        if not jac:
-            return y, None
-        g = p["amplitude"] * w * np.cos(arg)
-        return y, np.eye(3) + g[:, None, None] * np.outer(d, a)[None]
+        from srf._kernels.warps import sinusoid
+
+        w = 2.0 * math.pi / p["wavelength"]
+        off = -w * p["s0"] + math.radians(p["phase"]) + 2.0 * math.pi * p["speed"] * t
+        return sinusoid(x, p["direction"], p["along"], w, off, p["amplitude"], jac)
 
 
 # --------------------------------------------------------------------------------------------
