@@ -674,3 +674,54 @@ def test_row_widths_are_each_chunks_largest_ranks(store):
         want = r.reshape(g.nty, nc, g.ntx, nc, 3).max(axis=(1, 3)).reshape(-1, 3)
         np.testing.assert_array_equal(w[v * g.nty * g.ntx:(v + 1) * g.nty * g.ntx], want)
     assert w.max() == g.k_eff and (w.min(axis=1) < w.max(axis=1)).any()
+
+
+def test_merged_ops_check_and_its_scan():
+    """MergedOps.check refuses out-of-range indices, bad entry offsets and non-finite values
+    (each named), and its one-pass scan agrees with the NumPy twin on good and bad arrays."""
+    from srf.errors import InputError
+    from srf.render.ops import MergedOps
+
+    rng = np.random.default_rng(12)
+    G, H, E = 400, 150, 900
+
+    def good():
+        start = np.concatenate([[0], np.sort(rng.integers(0, E, H - 1)), [E]]).astype(np.int64)
+        return MergedOps(surfel=rng.integers(0, 50, G).astype(np.int32), cam=rng.integers(0, 7, G).astype(np.int32),
+                         x=rng.uniform(0, 30, G).astype(np.float32), y=rng.uniform(0, 30, G).astype(np.float32),
+                         ent_start=start, ent_light=rng.integers(0, 9, E).astype(np.int32),
+                         ent_w=rng.uniform(0, 1, (E, 3)).astype(np.float32), ent_of=rng.integers(0, H, G))
+
+    def scan(m, impl):
+        f = kern.scan_merged_ref if impl == "ref" else kern.scan_merged
+        return f(m.surfel, m.cam, m.ent_light, m.ent_of, m.ent_start, m.x, m.y, m.ent_w.reshape(-1))
+
+    def same(m):
+        a, b = scan(m, "numba"), scan(m, "ref")
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        assert tuple(a[2:]) == tuple(b[2:])
+
+    m = good()
+    m.check(50, 7, 9)
+    same(m)
+    assert len(m) == int(sum(m.ent_start[h + 1] - m.ent_start[h] for h in m.ent_of))
+    bad = [("surfel", lambda m: m.surfel.__setitem__(3, 50), "surfel indices must lie in 0..49"),
+           ("cam", lambda m: m.cam.__setitem__(0, -1), "cam indices must lie in 0..6"),
+           ("light", lambda m: m.ent_light.__setitem__(E - 1, 9), "light indices must lie in 0..8"),
+           ("ent_of", lambda m: m.ent_of.__setitem__(5, H), f"ent_of must be ({G},) with groups in 0..{H - 1}"),
+           ("start", lambda m: m.ent_start.__setitem__(2, m.ent_start[3] + 1), "non-decreasing"),
+           ("x", lambda m: m.x.__setitem__(7, np.nan), "x contains non-finite values"),
+           ("y", lambda m: m.y.__setitem__(G - 1, np.inf), "y contains non-finite values"),
+           ("w", lambda m: m.ent_w.__setitem__((4, 2), np.nan), "ent_w contains non-finite values")]
+    for name, spoil, msg in bad:
+        m = good()
+        spoil(m)
+        same(m)
+        with pytest.raises(InputError, match=msg.replace("(", r"\(").replace(")", r"\)").replace(".", r"\.")):
+            m.check(50, 7, 9)
+    empty = MergedOps(*(np.zeros(0, t) for t in (np.int32, np.int32, np.float32, np.float32)),
+                      ent_start=np.zeros(1, np.int64), ent_light=np.zeros(0, np.int32),
+                      ent_w=np.zeros((0, 3), np.float32))
+    empty.check(1, 1, 1)
+    same(MergedOps(**{**empty.__dict__, "ent_of": np.zeros(0, np.int64)}))

@@ -14,14 +14,13 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from srf._kernels.pool import run_ranges
 
-@numba.njit(cache=True)
-def pixel_points(pix, dom, W, C, Minv, p, u, v, p0, u0, v0, clamp, out):
-    """pix (Q,) i8 flat pixel indices, dom (Q,) i8 their dominant splats; W the frame's width;
-    C (3,) f8 the camera centre, Minv (3, 3) f8 ``R^T K^-1`` (pixel -> world ray direction);
-    p, u, v (n, 3) f4 the splats (world), p0, u0, v0 (n, 3) f4 the same at rest; clamp the
-    largest |(a, b)|. Writes out (Q, 3) f8 the acquisition-space points."""
-    for q in range(pix.shape[0]):
+
+@numba.njit(cache=True, nogil=True)
+def _pixel_points_range(q0, q1, pix, dom, W, C, Minv, p, u, v, p0, u0, v0, clamp, out):
+    """Pixels q0 <= q < q1 of :func:`pixel_points`."""
+    for q in range(q0, q1):
         i = pix[q] // W
         j = pix[q] - i * W
         x = j + 0.5
@@ -63,6 +62,14 @@ def pixel_points(pix, dom, W, C, Minv, p, u, v, p0, u0, v0, clamp, out):
             out[q, c] = p0[s, c] + a * u0[s, c] + b * v0[s, c]
 
 
+def pixel_points(pix, dom, W, C, Minv, p, u, v, p0, u0, v0, clamp, out):
+    """pix (Q,) i8 flat pixel indices, dom (Q,) i8 their dominant splats; W the frame's width;
+    C (3,) f8 the camera centre, Minv (3, 3) f8 ``R^T K^-1`` (pixel -> world ray direction);
+    p, u, v (n, 3) f4 the splats (world), p0, u0, v0 (n, 3) f4 the same at rest; clamp the
+    largest |(a, b)|. Writes out (Q, 3) f8 the acquisition-space points."""
+    run_ranges(_pixel_points_range, 0, pix.shape[0], pix, dom, W, C, Minv, p, u, v, p0, u0, v0, clamp, out)
+
+
 def pixel_points_ref(pix, dom, W, C, Minv, p, u, v, p0, u0, v0, clamp, out):
     """NumPy twin of :func:`pixel_points`."""
     i, j = np.divmod(pix, W)
@@ -88,22 +95,22 @@ def pixel_points_ref(pix, dom, W, C, Minv, p, u, v, p0, u0, v0, clamp, out):
 
 
 @numba.njit(cache=True)
-def pixel_ops(dom, P0, first, order, op_cam, op_ent, Pm, nearest):
-    """dom (Q,) i8 each pixel's surfel; P0 (Q, 3) f8 its point; the surfels' operations
-    ``order[first[s]:first[s + 1]]`` (first (n + 1,) i8, order (G,) i8), op_cam (G,) i4,
-    op_ent (G,) i8; Pm (V, 3, 4) f8 the cameras' projections; nearest snaps to pixel centres.
-    Returns the pixel ops: surfel (pixel) (G',) i4, cam (G',) i4, x, y (G',) f4, ent_of (G',) i8."""
+def _pixel_op_offsets(dom, first):
+    """off (Q + 1,) i8: pixel q's operations are off[q]:off[q + 1] (its surfel's count)."""
     Q = dom.shape[0]
-    total = 0
+    off = np.empty(Q + 1, np.int64)
+    off[0] = 0
     for q in range(Q):
-        total += first[dom[q] + 1] - first[dom[q]]
-    o_q = np.empty(total, np.int32)
-    o_cam = np.empty(total, np.int32)
-    o_x = np.empty(total, np.float32)
-    o_y = np.empty(total, np.float32)
-    o_ent = np.empty(total, np.int64)
-    k = 0
-    for q in range(Q):
+        off[q + 1] = off[q] + first[dom[q] + 1] - first[dom[q]]
+    return off
+
+
+@numba.njit(cache=True, nogil=True)
+def _pixel_ops_range(q0, q1, dom, P0, first, order, op_cam, op_ent, Pm, nearest, off, o_q, o_cam, o_x, o_y,
+                     o_ent):
+    """Pixels q0 <= q < q1 of :func:`pixel_ops` into its outputs at off[q]."""
+    for q in range(q0, q1):
+        k = off[q]
         s = dom[q]
         X0, X1, X2 = P0[q, 0], P0[q, 1], P0[q, 2]
         for r in range(first[s], first[s + 1]):
@@ -125,6 +132,22 @@ def pixel_ops(dom, P0, first, order, op_cam, op_ent, Pm, nearest):
             o_y[k] = y
             o_ent[k] = op_ent[g]
             k += 1
+
+
+def pixel_ops(dom, P0, first, order, op_cam, op_ent, Pm, nearest):
+    """dom (Q,) i8 each pixel's surfel; P0 (Q, 3) f8 its point; the surfels' operations
+    ``order[first[s]:first[s + 1]]`` (first (n + 1,) i8, order (G,) i8), op_cam (G,) i4,
+    op_ent (G,) i8; Pm (V, 3, 4) f8 the cameras' projections; nearest snaps to pixel centres.
+    Returns the pixel ops: surfel (pixel) (G',) i4, cam (G',) i4, x, y (G',) f4, ent_of (G',) i8."""
+    off = _pixel_op_offsets(dom, first)
+    total = int(off[-1])
+    o_q = np.empty(total, np.int32)
+    o_cam = np.empty(total, np.int32)
+    o_x = np.empty(total, np.float32)
+    o_y = np.empty(total, np.float32)
+    o_ent = np.empty(total, np.int64)
+    run_ranges(_pixel_ops_range, 0, dom.shape[0], dom, P0, first, order, op_cam, op_ent, Pm, bool(nearest), off,
+               o_q, o_cam, o_x, o_y, o_ent)
     return o_q, o_cam, o_x, o_y, o_ent
 
 

@@ -148,6 +148,61 @@ def compact_fragments_ref(chunk, mask, count):
     return chunk[valid], mask[valid], np.repeat(np.arange(len(count), dtype=np.int64), count), start
 
 
+@numba.njit(cache=True)
+def _int_range(a):
+    lo = np.int64(0)
+    hi = np.int64(-1)
+    if a.shape[0]:
+        lo = np.int64(a[0])
+        hi = np.int64(a[0])
+        for i in range(1, a.shape[0]):
+            v = np.int64(a[i])
+            if v < lo:
+                lo = v
+            if v > hi:
+                hi = v
+    return lo, hi
+
+
+@numba.njit(cache=True)
+def _all_finite(a):
+    for i in range(a.shape[0]):
+        if not math.isfinite(a[i]):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def scan_merged(surfel, cam, ent_light, ent_of, ent_start, x, y, ent_w):
+    """What :meth:`srf.render.ops.MergedOps.check` tests, in one pass over each array (linear
+    reads only: safe on any values): lo, hi (4,) i8 the smallest and largest surfel, cam,
+    ent_light and ent_of (0, -1 where empty); whether ent_start is non-decreasing; whether x, y
+    and ent_w (flattened) are all finite. Arrays 1-D (ent_w raveled)."""
+    lo = np.zeros(4, np.int64)
+    hi = np.zeros(4, np.int64)
+    lo[0], hi[0] = _int_range(surfel)
+    lo[1], hi[1] = _int_range(cam)
+    lo[2], hi[2] = _int_range(ent_light)
+    lo[3], hi[3] = _int_range(ent_of)
+    mono = True
+    for i in range(1, ent_start.shape[0]):
+        if ent_start[i] < ent_start[i - 1]:
+            mono = False
+            break
+    return lo, hi, mono, _all_finite(x), _all_finite(y), _all_finite(ent_w)
+
+
+def scan_merged_ref(surfel, cam, ent_light, ent_of, ent_start, x, y, ent_w):
+    """NumPy twin of :func:`scan_merged`."""
+    def rng(a):
+        return (int(a.min()), int(a.max())) if a.size else (0, -1)
+    r = [rng(a) for a in (surfel, cam, ent_light, ent_of)]
+    lo = np.array([a for a, _ in r], np.int64)
+    hi = np.array([b for _, b in r], np.int64)
+    return (lo, hi, bool(np.all(np.diff(ent_start) >= 0)), bool(np.all(np.isfinite(x))),
+            bool(np.all(np.isfinite(y))), bool(np.all(np.isfinite(ent_w))))
+
+
 def _corners_ref(x, y):
     xs = np.asarray(x, np.float64) - 0.5
     ys = np.asarray(y, np.float64) - 0.5

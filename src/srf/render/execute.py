@@ -224,8 +224,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
         raise InputError(f"execute: min_coverage must be finite and >= 0, got {min_coverage!r}")
     kern = _IMPLS[impl]
     geom = source.geometry
+    ops.check(int(n_surfels), geom.n_views, geom.n_lights)  # before len(): it indexes by ent_of
     st = ExecStats(ops=len(ops), slot_bytes=geom.slot_bytes)
-    ops.check(int(n_surfels), geom.n_views, geom.n_lights)
     if cache is None:
         widths = source.row_widths() if hasattr(source, "row_widths") else None
         cache = ChunkCache(geom, cache_bytes, widths=widths)

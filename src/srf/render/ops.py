@@ -108,7 +108,7 @@ class MergedOps:
     def __len__(self) -> int:
         if self.ent_of is None:
             return int(self.ent_light.shape[0])
-        return int(np.sum(self.ent_start[self.ent_of + 1] - self.ent_start[self.ent_of]))
+        return int(np.diff(self.ent_start)[self.ent_of].sum())
 
     @property
     def op_ent(self) -> np.ndarray:
@@ -123,21 +123,30 @@ class MergedOps:
 
     def check(self, n_surfels: int, n_views: int, n_lights: int) -> None:
         """Raise :class:`InputError` unless indices are in range, values finite and the entry
-        ranges consistent."""
+        ranges consistent (one pass over each array: :func:`srf._kernels.shading.scan_merged`)."""
         G = self.n_ops
         Hg = G if self.ent_of is None else len(self.ent_start) - 1
-        if self.ent_start.shape != (Hg + 1,) or int(self.ent_start[-1]) != len(self.ent_light) or \
-                np.any(np.diff(self.ent_start) < 0):
+        arrs = [np.ascontiguousarray(a).reshape(-1) for a in
+                (self.surfel, self.cam, self.ent_light,
+                 np.zeros(0, np.int64) if self.ent_of is None else self.ent_of,
+                 self.ent_start, self.x, self.y, self.ent_w)]
+        for a in arrs[:5]:
+            if a.dtype.kind not in "iu":
+                raise InputError("merged ops: indices and entry offsets must be integer arrays")
+        for a in arrs[5:]:
+            if a.dtype.kind != "f":
+                raise InputError("merged ops: x, y and ent_w must be float arrays")
+        lo, hi, mono, fin_x, fin_y, fin_w = _k.scan_merged(*arrs)
+        if self.ent_start.shape != (Hg + 1,) or int(self.ent_start[-1]) != len(self.ent_light) or not mono:
             raise InputError("merged ops: ent_start must be (groups + 1,), non-decreasing, ending at E")
-        if self.ent_of is not None and (self.ent_of.shape != (G,) or (
-                G and (int(self.ent_of.min()) < 0 or int(self.ent_of.max()) >= Hg))):
+        if self.ent_of is not None and (self.ent_of.shape != (G,) or (G and (lo[3] < 0 or hi[3] >= Hg))):
             raise InputError(f"merged ops: ent_of must be ({G},) with groups in 0..{Hg - 1}")
-        for name, a, hi in (("surfel", self.surfel, n_surfels), ("cam", self.cam, n_views),
-                            ("light", self.ent_light, n_lights)):
-            if a.size and (int(a.min()) < 0 or int(a.max()) >= hi):
-                raise InputError(f"merged ops: {name} indices must lie in 0..{hi - 1}")
-        for name in ("x", "y", "ent_w"):
-            if not np.all(np.isfinite(getattr(self, name))):
+        for k, (name, a, top) in enumerate((("surfel", self.surfel, n_surfels), ("cam", self.cam, n_views),
+                                            ("light", self.ent_light, n_lights))):
+            if a.size and (lo[k] < 0 or hi[k] >= top):
+                raise InputError(f"merged ops: {name} indices must lie in 0..{top - 1}")
+        for name, ok in (("x", fin_x), ("y", fin_y), ("ent_w", fin_w)):
+            if not ok:
                 raise InputError(f"merged ops: {name} contains non-finite values")
 
 

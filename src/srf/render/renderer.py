@@ -107,6 +107,7 @@ class Renderer:
         self.cache = None
         self._fit = None  # the fitted-brdf baseline's parameters, loaded on first use
         self._keep_all = None  # (N,) all-True keep mask of the cull, made on first use
+        self._rest_normals = None  # (N, 3) f8 unit rest normals, made on first use (_prior_normals)
         self._light_cand = ulr.LightCandidates()  # kept across frames
         self._dense_buf = None  # the buffer of the dense light weights (_dense_out)
         self._own_bits = None  # (N,) bool: surfels of this frame that blend over vis_own (render)
@@ -216,10 +217,12 @@ class Renderer:
         cosine prior shapes the light blend with, or None without the prior."""
         if self.options.light_prior != "cosine":
             return None
-        sf = self.surfels
-        n0 = np.cross(sf.u0[a].astype(np.float64), sf.v0[a].astype(np.float64))
-        n0 /= np.maximum(np.linalg.norm(n0, axis=1, keepdims=True), 1e-300)
-        return n0
+        if self._rest_normals is None:  # the store's, once: they do not move with the object
+            sf = self.surfels
+            n0 = np.cross(sf.u0.astype(np.float64), sf.v0.astype(np.float64))
+            n0 /= np.maximum(np.linalg.norm(n0, axis=1, keepdims=True), 1e-300)
+            self._rest_normals = n0
+        return self._rest_normals[a]
 
     def _all_lights(self, w: np.ndarray) -> np.ndarray:
         """Weights (..., L_sub, 3) over the blended lights -> (..., L, 3) over the store's (zero at
