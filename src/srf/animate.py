@@ -450,8 +450,6 @@ class Animation:
             self._env_map = self._env_maps[key]
 
     def environment(self, t: float):
-        from srf.render.envmap import EnvironmentMap
-
         if self._env is None:
             return None
         rot, scale = self._env
@@ -459,8 +457,7 @@ class Animation:
         if s <= 0:
             return None
         self._load_env_map()
-        return EnvironmentMap(self._env_map.data, rotate_deg=float(rot(t)), scale=s,
-                              name=self.scene.environment.map)
+        return self._env_map.posed(float(rot(t)), s)
 
     def render_options(self):
         from srf.render import RenderOptions

@@ -397,3 +397,23 @@ def test_bad_arguments_of_the_environment_paths():
     one_line_error(env.lookup, np.ones((2, 4)), match="shape")
     one_line_error(EnvironmentMap.builtin, "forest", match="unknown environment map")
 
+
+
+def test_posed_maps_share_their_sampled_lights():
+    """A map turned and scaled by posed() samples the same lights as one built turned and scaled
+    (the lattice turns with the map, the intensities scale with it), and its frames reuse the
+    first sampling instead of integrating the map again."""
+    base = EnvironmentMap.from_array(_rand_map(16, 4, hot=80.0))
+    d0, c0 = base.to_directional(48, seed=3)
+    posed = base.posed(35.0, 0.5)
+    built = EnvironmentMap.from_array(_rand_map(16, 4, hot=80.0), rotate_deg=35.0, scale=0.5)
+    d1, c1 = posed.to_directional(48, seed=3)
+    d2, c2 = built.to_directional(48, seed=3)
+    np.testing.assert_allclose(d1, d2, atol=1e-12)
+    np.testing.assert_allclose(c1, c2, rtol=1e-6)
+    np.testing.assert_allclose(c1, 0.5 * c0, rtol=1e-12)
+    t = math.radians(35.0)  # +35 degrees about +Z
+    np.testing.assert_allclose(d1[:, 0], math.cos(t) * d0[:, 0] - math.sin(t) * d0[:, 1], atol=1e-12)
+    np.testing.assert_allclose(c1.sum(0), posed.integral(), rtol=1e-5)
+    assert posed._lights is base._lights and (48, 3) in base._lights
+    assert np.array_equal(posed.data, built.data)

@@ -228,6 +228,18 @@ class EnvironmentMap:
         self.rotate_deg = rot
         self.scale = sc
         self.name = name
+        # to_directional's lights of the unturned, unscaled map per (m, seed), shared by the
+        # maps posed from this one (an animation turns and fades one map: sampled once)
+        self._unit = a if sc == 1.0 else np.asarray(data, np.float64).astype(np.float32)
+        self._unit_scale = sc
+        self._lights: dict = {}
+
+    def posed(self, rotate_deg: float, scale: float) -> "EnvironmentMap":
+        """This map turned to ``rotate_deg`` and scaled by ``scale`` (relative to its data), as a
+        new map that shares its sampled lights (:meth:`to_directional`)."""
+        m = EnvironmentMap(self.data, rotate_deg, scale, self.name)
+        m._unit, m._unit_scale, m._lights = self._unit, self._unit_scale * m.scale, self._lights
+        return m
 
     # -- construction -----------------------------------------------------------------------
     @classmethod
@@ -393,14 +405,24 @@ class EnvironmentMap:
             raise InputError(f"to_directional: m must be an integer in 1..{H * W * s * s}, got {m!r}")
         if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
             raise InputError(f"to_directional: seed must be an integer, got {seed!r}")
-        pts = fibonacci_sphere(int(m), int(seed))
-        rgb, _, wdir, gdir = self._cell_sums(cKDTree(pts), int(m), centroids=True)
-        dirs = pts.copy()
-        for acc in (gdir, wdir):  # weighted centroid where defined, else geometric
-            nrm = np.linalg.norm(acc, axis=1)
-            ok = nrm > 1e-12 * max(1.0, float(nrm.max(initial=0.0)))
-            dirs[ok] = acc[ok] / nrm[ok, None]
-        return dirs, rgb
+        key = (int(m), int(seed))
+        if key not in self._lights:
+            # the cells of the unscaled map in its own frame: the lattice turns with the map
+            # (the lights do not swim over it as it turns) and the intensities scale with it
+            flat = EnvironmentMap.__new__(EnvironmentMap)
+            flat.data, flat.rotate_deg = self._unit, 0.0
+            pts = fibonacci_sphere(int(m), int(seed))
+            rgb, _, wdir, gdir = flat._cell_sums(cKDTree(pts), int(m), centroids=True)
+            dirs = pts.copy()
+            for acc in (gdir, wdir):  # weighted centroid where defined, else geometric
+                nrm = np.linalg.norm(acc, axis=1)
+                ok = nrm > 1e-12 * max(1.0, float(nrm.max(initial=0.0)))
+                dirs[ok] = acc[ok] / nrm[ok, None]
+            self._lights[key] = (dirs, rgb)
+        dirs0, rgb0 = self._lights[key]
+        c, s = math.cos(math.radians(self.rotate_deg)), math.sin(math.radians(self.rotate_deg))
+        dirs = np.stack([c * dirs0[:, 0] - s * dirs0[:, 1], s * dirs0[:, 0] + c * dirs0[:, 1], dirs0[:, 2]], axis=1)
+        return dirs, rgb0 * self._unit_scale
 
     def cell_solid_angles(self, light_dirs) -> np.ndarray:
         """Solid angle (L,) f8 of each direction's nearest-direction (Voronoi) cell, as
