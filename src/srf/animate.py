@@ -526,18 +526,21 @@ def ldr_frame(anim: Animation, rgb, alpha, exposure_ev: float) -> np.ndarray:
 
 
 def write_frame(anim: Animation, out_dir: Path, frame: int, exposure_ev: float) -> tuple[float, int]:
-    """Render and write one frame (each file atomically); returns the render milliseconds and
-    the number of point lights inside the object (``lights_inside``: srf casts no shadows)."""
+    """Render and write one frame (each file atomically); returns the frame's milliseconds (the
+    deformation and the render, not the files) and the number of point lights inside the object
+    (``lights_inside``: srf casts no shadows)."""
     from srf.files import write_exr, write_png
 
+    t0 = time.perf_counter()
     f, _ = render_frame(anim, frame)
+    ms = 1e3 * (time.perf_counter() - t0)
     # the frame files a scene needs (_needed: PNG too where a video or contact sheet is made)
     paths = frame_paths(out_dir, frame, _needed(anim))
     if "exr" in paths:
         write_exr(paths["exr"], f.rgb, f.alpha, f.depth)
     if "png" in paths:
         write_png(paths["png"], ldr_frame(anim, f.rgb, f.alpha, exposure_ev))
-    return float(f.stats.get("ms_total", 0.0)), int(f.stats.get("lights_inside", 0))
+    return ms, int(f.stats.get("lights_inside", 0))
 
 
 def _needed(anim: Animation) -> list[str]:

@@ -473,6 +473,72 @@ def test_sinusoid_kernel_matches_its_twin():
     assert kw.sinusoid(x[:0], d, a, 1.0, 0.0, 0.1, True)[1].shape == (0, 3, 3)
 
 
+def test_twist_kernel_matches_its_twin():
+    from srf._kernels import warps as kw
+
+    rng = np.random.default_rng(20)
+    x = rng.normal(size=(500, 3))
+    a = np.array([0.3, -0.2, 0.9])
+    a /= np.linalg.norm(a)
+    c = np.array([0.1, 0.0, -0.2])
+    for jac in (False, True):
+        (y, J), (yr, Jr) = kw.twist(x, a, c, 0.8, jac), kw.twist_ref(x, a, c, 0.8, jac)
+        np.testing.assert_allclose(y, yr, rtol=0, atol=1e-13)
+        if jac:
+            np.testing.assert_allclose(J, Jr, rtol=0, atol=1e-13)
+        else:
+            assert J is None and Jr is None
+    w = W.Twist(angle=70.0, axis=tuple(a), center=tuple(c))
+    y, J = w.map_and_jacobian(x, 0.0)
+    np.testing.assert_allclose(J, W.central_jacobian(w, x, 0.0), atol=1e-7)
+    np.testing.assert_allclose(np.linalg.det(J), 1.0, atol=1e-12)  # a twist keeps volume
+
+
+def test_skin_kernel_matches_its_twin():
+    from srf._kernels import warps as kw
+
+    rng = np.random.default_rng(21)
+    n, B = 400, 3
+    x = rng.normal(size=(n, 3))
+    w = rng.uniform(0, 0.3, (n, B))
+    gw = rng.normal(size=(n, B, 3))
+    w_root = 1.0 - w.sum(1)
+    M = np.stack([W.rotation_matrix(v / np.linalg.norm(v), a) for v, a in
+                  zip(rng.normal(size=(B, 3)), (20.0, -35.0, 60.0))])
+    c = rng.normal(size=(B, 3))
+    for jac in (False, True):
+        (y, J), (yr, Jr) = kw.skin(x, w, gw, w_root, M, c, jac), kw.skin_ref(x, w, gw, w_root, M, c, jac)
+        np.testing.assert_allclose(y, yr, rtol=0, atol=1e-13)
+        if jac:
+            np.testing.assert_allclose(J, Jr, rtol=0, atol=1e-13)
+        else:
+            assert J is None and Jr is None
+    y, J = kw.skin(x[:0], w[:0], gw[:0], w_root[:0], M, c, True)
+    assert y.shape == (0, 3) and J.shape == (0, 3, 3)
+
+
+def test_matmul33_kernel_matches_its_twin_and_composes_the_chain_rule():
+    from srf._kernels import warps as kw
+
+    rng = np.random.default_rng(19)
+    A, B = rng.normal(size=(600, 3, 3)), rng.normal(size=(600, 3, 3))
+    np.testing.assert_allclose(kw.matmul33(A, B), kw.matmul33_ref(A, B), rtol=1e-14, atol=1e-14)
+    assert kw.matmul33(A[:0], B[:0]).shape == (0, 3, 3)
+    # a stack's Jacobian is the product of its warps' at the carried points
+    x = rng.normal(size=(300, 3)) * 0.4
+    a, b, c = W.Twist(angle=40.0), W.Sinusoid(amplitude=0.05, wavelength=1.1), W.Bend(angle=30.0)
+    y, J = W.Compose([a, b, c]).map_and_jacobian(x, 0.2)
+    ya, Ja = a.map_and_jacobian(x, 0.2)
+    yb, Jb = b.map_and_jacobian(ya, 0.2)
+    yc, Jc = c.map_and_jacobian(yb, 0.2)
+    np.testing.assert_array_equal(y, yc)
+    np.testing.assert_allclose(J, Jc @ (Jb @ Ja), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(J, W.central_jacobian(W.Compose([a, b, c]), x, 0.2), atol=1e-6)
+    _, J1 = W.Compose([a]).map_and_jacobian(x, 0.2)
+    np.testing.assert_array_equal(J1, Ja)
+    assert W.Compose([]).map_and_jacobian(x)[1].shape == (300, 3, 3)
+
+
 def _fold_warp():
     """x -> x^3 - 0.25 x: det = 3 x^2 - 0.25 <= 0 for |x| <= 0.2887 (a fold)."""
     return W.FunctionWarp(

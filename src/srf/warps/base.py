@@ -187,14 +187,18 @@ class Compose(Warp):
         return y if self.warps else y.copy()
 
     def map_and_jacobian(self, x, t: float = 0.0):
+        from srf._kernels.warps import matmul33
+
         y = _points(x)
-        J = np.broadcast_to(np.eye(3), (len(y), 3, 3)).copy()
+        J = None
         for w in self.warps:
             if hasattr(w, "map_and_jacobian"):
                 y, Jw = w.map_and_jacobian(y, t)
             else:
                 y, Jw = np.asarray(w(y, t), np.float64), np.asarray(w.jacobian(y, t), np.float64)
-            J = np.matmul(Jw, J)  # batched 3 x 3 (3x faster than einsum here)
+            J = np.array(Jw, np.float64) if J is None else matmul33(Jw, J)
+        if J is None:
+            J = np.broadcast_to(np.eye(3), (len(y), 3, 3)).copy()
         return (y if self.warps else y.copy()), J
 
     def to_spec(self) -> dict:
@@ -243,13 +247,6 @@ def rotation_matrix(axis, angle_deg: float) -> np.ndarray:
     th = math.radians(angle_deg)
     K = _skew(a)
     return np.eye(3) + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
-
-
-def _rotations(a: np.ndarray, th: np.ndarray) -> np.ndarray:
-    """Rotations (N, 3, 3) by angles th (N,) radians about the unit axis a (3,)."""
-    K = _skew(a)
-    c, s = np.cos(th)[:, None, None], np.sin(th)[:, None, None]
-    return np.eye(3) + s * K + (1.0 - c) * (K @ K)
 
 
 def _smoother(u: np.ndarray):

@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from srf.errors import InputError
-from srf.warps.base import DET_SINGULAR, Warp, _eye, _rotations, rotation_matrix
+from srf.warps.base import DET_SINGULAR, Warp, _eye, rotation_matrix
 from srf.warps.params import _COORD, Keyframes, Param, coerce, where_of
 
 # Rows per block where a warp needs (N, k) temporaries (bend's quadrature).
@@ -155,14 +155,9 @@ class Twist(Warp):
         return math.radians(p.get("rate", 0.0))
 
     def _eval(self, x, p, t, jac):
-        a, c, k = p["axis"], p["center"], self._rate(p)
-        r = x - c
-        R = _rotations(a, k * (r @ a))
-        yc = np.einsum("nij,nj->ni", R, r)
-        if not jac:
-            return yc + c, None
-        J = R + k * np.cross(a, yc)[:, :, None] * a[None, None, :]
-        return yc + c, J
+        from srf._kernels.warps import twist
+
+        return twist(x, p["axis"], p["center"], self._rate(p), jac)
 
 
 # 16-point Gauss-Legendre on [0, 1] for the bend's centerline (the integrand is entire).

@@ -8,7 +8,7 @@ import numpy as np
 
 from srf.capture import doll
 from srf.errors import InputError
-from srf.warps.base import Warp, _eye, _points, _smoother, rotation_matrix
+from srf.warps.base import Warp, _points, _smoother, rotation_matrix
 from srf.warps.params import Keyframes, Param, coerce, number, value_at, where_of
 
 # --------------------------------------------------------------------------------------------
@@ -209,15 +209,12 @@ class Skin(Warp):
         return w, gw, prod / D
 
     def _eval(self, x, p, t, jac):
+        from srf._kernels.warps import skin
+
         w, gw, w_root = self.weights(x)
-        y = w_root[:, None] * x
-        J = w_root[:, None, None] * _eye(len(x)) if jac else None
-        for k, (M, c) in enumerate(self._transforms(t, p)):
-            Tx = x @ M.T + c
-            y += w[:, k, None] * Tx
-            if jac:
-                # sum_b grad w_b + grad w_root = 0, so the position terms reduce to (T_b x - x)
-                J += w[:, k, None, None] * M + (Tx - x)[:, :, None] * gw[:, k, None, :]
-        return y, J
+        T = self._transforms(t, p)
+        M = np.array([m for m, _ in T], np.float64).reshape(len(T), 3, 3)
+        c = np.array([c for _, c in T], np.float64).reshape(len(T), 3)
+        return skin(x, w, gw, w_root, M, c, jac)
 
 
