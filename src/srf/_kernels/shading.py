@@ -419,11 +419,19 @@ def _dense_fill_range(s0, s1, dense, cam, w, xy, nnz, op0, e0, op_surfel, op_cam
     """Surfels s0 <= s < s1 of :func:`dense_merged_ops`: their ops and entries at op0[s], e0[s]."""
     L = dense.shape[1]
     kc = cam.shape[1]
+    lit = np.empty(L, np.int64)  # the surfel's lit lights, found once for its kc ops
     for s in range(s0, s1):
+        if nnz[s] == 0:
+            continue
+        m = 0
+        for j in range(L):
+            if dense[s, j, 0] != 0 or dense[s, j, 1] != 0 or dense[s, j, 2] != 0:
+                lit[m] = j
+                m += 1
         g = op0[s]
         e = e0[s]
         for q in range(kc):
-            if nnz[s] == 0 or cam[s, q] < 0 or not w[s, q] > 0:
+            if cam[s, q] < 0 or not w[s, q] > 0:
                 continue
             wq = w[s, q]
             op_surfel[g] = s
@@ -431,13 +439,13 @@ def _dense_fill_range(s0, s1, dense, cam, w, xy, nnz, op0, e0, op_surfel, op_cam
             op_x[g] = xy[s, q, 0]
             op_y[g] = xy[s, q, 1]
             ent_start[g] = e
-            for j in range(L):
-                if dense[s, j, 0] != 0 or dense[s, j, 1] != 0 or dense[s, j, 2] != 0:
-                    ent_light[e] = j
-                    ent_w[e, 0] = dense[s, j, 0] * wq
-                    ent_w[e, 1] = dense[s, j, 1] * wq
-                    ent_w[e, 2] = dense[s, j, 2] * wq
-                    e += 1
+            for i in range(m):
+                j = lit[i]
+                ent_light[e] = j
+                ent_w[e, 0] = dense[s, j, 0] * wq
+                ent_w[e, 1] = dense[s, j, 1] * wq
+                ent_w[e, 2] = dense[s, j, 2] * wq
+                e += 1
             g += 1
 
 
@@ -813,13 +821,13 @@ def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
                 continue
             li = i0 + (q >> 1) - oy
             lj = j0 + (q & 1) - ox
-            d += _corner_weight(q, fy, fx) * Af[wM + li * T + lj]
+            d += _corner_weight(q, fy, fx) * Af[np.uint64(wM + li * T + lj)]
             if (done >> q) & 1:
                 continue
             tl = (li // t) * nc + lj // t
-            r0 = Ai[wR + tl * 3]
-            r1 = Ai[wR + tl * 3 + 1]
-            r2 = Ai[wR + tl * 3 + 2]
+            r0 = Ai[np.uint64(wR + tl * 3)]
+            r1 = Ai[np.uint64(wR + tl * 3 + 1)]
+            r2 = Ai[np.uint64(wR + tl * 3 + 2)]
             R = max(r0, r1, r2)
             if R == 0:
                 continue
@@ -839,7 +847,7 @@ def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
                     w1 = ent_w[e, 1]
                     w2 = ent_w[e, 2]
                     for k in range(R):
-                        bl = np.float32(A8[row + k])
+                        bl = np.float32(A8[np.uint64(row + k)])
                         P[0, k] += bl * w0
                         P[1, k] += bl * w1
                         P[2, k] += bl * w2
@@ -850,7 +858,7 @@ def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
                     for c in range(3):
                         fo = wF + ((tl * 3 + cc) * 3 + c) * Kc
                         for k in range(r):
-                            G[cc, c, k] = Af[fo + k] * P[c, k]
+                            G[cc, c, k] = Af[np.uint64(fo + k)] * P[c, k]
             # this corner and every later one of the fragment in the same codec tile use G
             for q2 in range(q, 4):
                 if not (msk >> q2) & 1 or (done >> q2) & 1:
@@ -868,7 +876,7 @@ def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
                 for cc in range(3):
                     r = r0 if cc == 0 else (r1 if cc == 1 else r2)
                     for k in range(r):  # one pass over the row: each coefficient read once
-                        qv = np.float32(A8[at + k])
+                        qv = np.float32(A8[np.uint64(at + k)])
                         z0 += qv * G[cc, 0, k]
                         z1 += qv * G[cc, 1, k]
                         z2 += qv * G[cc, 2, k]
