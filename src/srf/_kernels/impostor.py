@@ -52,43 +52,9 @@ MAX_DISREGARDED_VIEWS = 32
 
 
 @numba.njit(cache=True, nogil=True)
-def _carve_min_range(i0, i1, P, masks, origin, voxel, ny, nz, closed, out):
-    """Slabs i0 <= i < i1 of :func:`carve_field` without a tolerance (the min over views)."""
-    V, H, W = masks.shape
-    P, masks, origin, closed, out = borrow(P), borrow(masks), borrow(origin), borrow(closed), borrow(out)
-    for i in range(i0, i1):
-        X = origin[0] + (i + 0.5) * voxel
-        for j in range(ny):
-            Y = origin[1] + (j + 0.5) * voxel
-            for k in range(nz):
-                Z = origin[2] + (k + 0.5) * voxel
-                val = 1.0
-                for c in range(V):
-                    w = P[c, 2, 0] * X + P[c, 2, 1] * Y + P[c, 2, 2] * Z + P[c, 2, 3]
-                    if w <= 0.0:
-                        if closed[c]:
-                            val = 0.0
-                            break
-                        continue
-                    x = (P[c, 0, 0] * X + P[c, 0, 1] * Y + P[c, 0, 2] * Z + P[c, 0, 3]) / w
-                    y = (P[c, 1, 0] * X + P[c, 1, 1] * Y + P[c, 1, 2] * Z + P[c, 1, 3]) / w
-                    if not (x >= 0.0 and x <= W and y >= 0.0 and y <= H):
-                        if closed[c]:
-                            val = 0.0
-                            break
-                        continue
-                    s = _bilinear(masks[c], x, y)
-                    if s < val:
-                        val = s
-                        # the min cannot drop below 0 (masks are >= 0): skip the other views
-                        if val <= 0.0:
-                            break
-                out[i, j, k] = val
-
-
-@numba.njit(cache=True, nogil=True)
-def _carve_tol_range(i0, i1, P, masks, origin, voxel, ny, nz, closed, tolerance, K, buf, out):
-    """Slabs i0 <= i < i1 of :func:`carve_field` with a tolerance; buf (nx, K) f8 scratch."""
+def _carve_range(i0, i1, P, masks, origin, voxel, ny, nz, closed, tolerance, K, buf, out):
+    """Slabs i0 <= i < i1 of :func:`carve_field`: per voxel the K smallest of its views' values,
+    ascending, in buf (nx, K) f8 (scratch; K = 1 without a tolerance: the min)."""
     V, H, W = masks.shape
     P, masks, origin, closed, buf, out = borrow(P), borrow(masks), borrow(origin), borrow(closed), borrow(buf), borrow(out)
     for i in range(i0, i1):
@@ -153,13 +119,10 @@ def carve_field(P, masks, origin, voxel, nx, ny, nz, closed, tolerance=0.0):
     if not (tolerance >= 0.0 and tolerance < 0.5):
         raise ValueError("carve tolerance must be in [0, 0.5)")
     out = np.empty((nx, ny, nz), np.float32)
-    if tolerance == 0.0:
-        run_ranges(_carve_min_range, 0, nx, P, masks, origin, float(voxel), ny, nz, closed, out)
-        return out
     # the K smallest values so far, ascending, one buffer row per i (no per-voxel allocation)
     K = min(int(math.floor(tolerance * masks.shape[0])), MAX_DISREGARDED_VIEWS) + 1
     buf = np.empty((nx, K), np.float64)
-    run_ranges(_carve_tol_range, 0, nx, P, masks, origin, float(voxel), ny, nz, closed, float(tolerance), K, buf, out)
+    run_ranges(_carve_range, 0, nx, P, masks, origin, float(voxel), ny, nz, closed, float(tolerance), K, buf, out)
     return out
 
 
