@@ -293,9 +293,12 @@ class EnvironmentMap:
     def direction(self, row, col) -> np.ndarray:
         """Unit directions (..., 3) f8 of continuous pixel coordinates ``row, col`` (broadcast;
         pixel (i, j) spans [i, i+1) x [j, j+1), center (i + 0.5, j + 0.5))."""
+        return self._direction(row, col, self.rotate_deg)
+
+    def _direction(self, row, col, rotate_deg: float) -> np.ndarray:
         H, W = self.shape
         theta = math.pi * np.asarray(row, np.float64) / H
-        phi = 2.0 * math.pi * np.asarray(col, np.float64) / W + math.radians(self.rotate_deg)
+        phi = 2.0 * math.pi * np.asarray(col, np.float64) / W + math.radians(rotate_deg)
         st = np.sin(theta)
         return np.stack(np.broadcast_arrays(st * np.cos(phi), st * np.sin(phi), np.cos(theta)), axis=-1)
 
@@ -345,9 +348,10 @@ class EnvironmentMap:
         H, W = self.shape
         return 2 if H * W <= 512 * 1024 else 1
 
-    def _cell_sums(self, tree: cKDTree, n: int, centroids: bool, soft_k: int = 0):
+    def _cell_sums(self, tree: cKDTree, n: int, centroids: bool, soft_k: int = 0, unit: bool = False):
         """Integrate the map over the cells of ``tree``'s points (sub-pixel nearest-point
-        assignment, or ULR soft assignment over ``soft_k`` nearest when soft_k > 0).
+        assignment, or ULR soft assignment over ``soft_k`` nearest when soft_k > 0); ``unit``:
+        the unturned, unscaled map instead (:meth:`to_directional`).
 
         Returns rgb (n, 3) f8 = sum of L dw per cell, solid angle (n,) f8, and (centroids only)
         luminance-weighted and solid-angle-weighted direction sums, (n, 3) f8 each.
@@ -365,10 +369,10 @@ class EnvironmentMap:
         for r0 in range(0, Hs, rows_per):
             rs = np.arange(r0, min(Hs, r0 + rows_per))
             rr, cc = np.meshgrid(rs, cols, indexing="ij")
-            d = self.direction((rr.ravel() + 0.5) / s, (cc.ravel() + 0.5) / s)
+            d = self._direction((rr.ravel() + 0.5) / s, (cc.ravel() + 0.5) / s, 0.0 if unit else self.rotate_deg)
             dw = band[rr.ravel()]
             pix_r, pix_c = rr.ravel() // s, cc.ravel() // s
-            Lpix = self.data[pix_r, pix_c].astype(np.float64)
+            Lpix = (self._unit if unit else self.data)[pix_r, pix_c].astype(np.float64)
             Ld = Lpix * dw[:, None]
             if soft_k > 0:
                 dist, idx = tree.query(d, k=min(soft_k + 1, n))
@@ -409,10 +413,8 @@ class EnvironmentMap:
         if key not in self._lights:
             # the cells of the unscaled map in its own frame: the lattice turns with the map
             # (the lights do not swim over it as it turns) and the intensities scale with it
-            flat = EnvironmentMap.__new__(EnvironmentMap)
-            flat.data, flat.rotate_deg = self._unit, 0.0
             pts = fibonacci_sphere(int(m), int(seed))
-            rgb, _, wdir, gdir = flat._cell_sums(cKDTree(pts), int(m), centroids=True)
+            rgb, _, wdir, gdir = self._cell_sums(cKDTree(pts), int(m), centroids=True, unit=True)
             dirs = pts.copy()
             for acc in (gdir, wdir):  # weighted centroid where defined, else geometric
                 nrm = np.linalg.norm(acc, axis=1)
