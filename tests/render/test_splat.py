@@ -478,6 +478,87 @@ def test_dominant_splat_is_the_nearest_center():
 
 
 # --------------------------------------------------------------------------------------------
+# pinholes
+
+
+def _facing_grid(n=15, h=0.08, radius=1.0, drop=(), dist=8.0):
+    """A camera at ``dist`` looking down -z at an n x n grid (spacing h, no jitter: about 2.7
+    pixels at dist 8) of camera-facing splats of radius ``radius * h`` in the plane z = 0, the
+    grid indices ``drop`` left out."""
+    cam = Camera.look_at((0, 0, dist), (0, 0, 0), (0, 1, 0), fov_deg=20.0, width=96, height=96)
+    g = (np.arange(n) - (n - 1) / 2) * h
+    X, Y = np.meshgrid(g, g)
+    p = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    p = p[np.setdiff1d(np.arange(len(p)), drop)]
+    u = np.tile([radius * h, 0.0, 0.0], (len(p), 1))
+    v = np.tile([0.0, radius * h, 0.0], (len(p), 1))
+    return cam, p, u, v
+
+
+@pytest.mark.parametrize("radius", [0.65, 0.7])
+def test_gaps_between_splats_are_closed(radius):
+    """Splats too small for their spacing leave the surface partly covered between them, and a
+    surfel missing from the grid leaves a gap of a few pixels (none of them reached by any splat
+    at radius 0.65 h); the pinhole filling makes the surface's interior opaque, with the
+    surface's colour, gives the unreached pixels a neighbour's splat (the G-buffer then shades
+    them on that splat) and changes no covered pixel's splat."""
+    n, h = 15, 0.08
+    cam, p, u, v = _facing_grid(n=n, h=h, radius=radius, drop=[(n * n) // 2])
+    c = np.tile(np.array([0.2, 0.9, 3.0], np.float32), (len(p), 1))
+    raw = splat(cam, p, u, v, c, lowpass_px=0.0, fill_pinholes=False)
+    img = splat(cam, p, u, v, c, lowpass_px=0.0)
+    P = np.stack(cam.rays_through(*(np.indices((96, 96))[::-1] + 0.5)), 0)
+    hit = P[0] + P[1] * (-P[0][..., 2] / P[1][..., 2])[..., None]
+    gap = np.linalg.norm(hit[..., :2], axis=-1) < 0.3 * h  # around the missing centre
+    inside = (np.abs(hit[..., :2]) < ((n - 1) / 2 - 1) * h).all(-1)
+    assert gap.sum() >= 4 and raw.alpha[gap].max() < 0.5  # the test sees a hole
+    assert raw.pinholes == 0 and img.pinholes >= gap.sum()
+    assert (img.alpha[inside] == 1.0).all()
+    np.testing.assert_allclose(img.rgb[inside], np.broadcast_to(c[0], (inside.sum(), 3)), rtol=1e-6)
+    assert np.isfinite(img.depth[inside]).all()
+    unreached = gap & (raw.id < 0)
+    if radius == 0.65:
+        assert unreached.sum() >= 4
+    # each unreached pixel's splat is one of the missing surfel's 8 neighbours
+    assert (img.id[unreached] >= 0).all() and np.all(np.abs(p[img.id[unreached], :2]) <= h + 1e-6)
+    had = raw.id >= 0
+    np.testing.assert_array_equal(img.id[had], raw.id[had])
+    assert (img.alpha >= raw.alpha).all()
+    np.testing.assert_array_equal(img.alpha[~inside & (raw.alpha == 0)], 0.0)  # nothing grows outward
+
+
+def test_pinhole_filling_leaves_straight_silhouettes_alone():
+    cam, p, u, v = _facing_grid(radius=1.25)
+    c = np.ones_like(p)
+    a = splat(cam, p, u, v, c)
+    b = splat(cam, p, u, v, c, fill_pinholes=False)
+    assert a.pinholes == 0
+    for x, y in ((a.alpha, b.alpha), (a.id, b.id), (a.rgb, b.rgb), (a.depth, b.depth)):
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fill_pinholes_matches_its_twin(seed):
+    rng = np.random.default_rng(seed)
+    H, W = rng.integers(2, 48, 2)
+    # quantized weights: ties between neighbours, exactly full and exactly half coverage
+    w = (rng.integers(0, 5, (H, W)) * (FULL_WEIGHT / 2)).astype(np.float32)
+    w[rng.random((H, W)) < 0.5] = np.float32(FULL_WEIGHT)
+    ids = np.where(w > 0, rng.integers(0, 1000, (H, W)), -1).astype(np.int32)  # -1: no splat
+    z = np.where(ids >= 0, rng.random((H, W)), np.inf).astype(np.float32)
+    rgb = (rng.random((H, W, 3)) * (ids >= 0)[..., None]).astype(np.float32)
+    a = [x.copy() for x in (rgb, w, z, ids)]
+    b = [x.copy() for x in (rgb, w, z, ids)]
+    na = K_.fill_pinholes(*a, FULL_WEIGHT, 6, 7, 2, 2)
+    nb = K_.fill_pinholes_ref(*b, FULL_WEIGHT, 6, 7, 2, 2)
+    assert na == nb
+    np.testing.assert_allclose(a[0], b[0], rtol=1e-6)
+    for x, y in zip(a[1:], b[1:]):
+        np.testing.assert_array_equal(x, y)
+    assert na > 0 and (a[3] != ids).any()  # pinholes filled, unreached ones among them
+
+
+# --------------------------------------------------------------------------------------------
 # the boundary
 
 

@@ -557,3 +557,175 @@ def raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc):
     ids[pa[sel]] = na[sel]
     return (rgb.reshape(H, W, 3).astype(np.float32), ws.reshape(H, W).astype(np.float32),
             zmin.reshape(H, W).astype(np.float32), ids.reshape(H, W))
+
+
+# --------------------------------------------------------------------------------------------
+# pinholes
+
+# the 8 directions from a pixel, in row order
+_DIRS = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)], np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _covered_span_range(i0, i1, w, half, span):
+    """Rows i0 <= i < i1: span[i] = (first, last) column with ``w > half`` ((W, -1) if none)."""
+    W = w.shape[1]
+    for i in range(i0, i1):
+        a = W
+        b = -1
+        for j in range(W):
+            if w[i, j] > half:
+                if a == W:
+                    a = j
+                b = j
+        span[i, 0] = a
+        span[i, 1] = b
+
+
+@numba.njit(cache=True, nogil=True, fastmath=False)
+def _pinholes_range(i0, i1, W, H, full, min_adj, min_enc, reach, dirs, span, w, rgb, z, ids, o_w, o_n):
+    """Rows i0 <= i < i1 of :func:`fill_pinholes`: decides from w (the round's input coverage),
+    writes o_w and, at unreached pinholes, rgb, z and ids in place."""
+    half = 0.5 * full
+    for i in range(i0, i1):
+        cnt = 0
+        # a pinhole has covered pixels within reach: only the columns the covered pixels of the
+        # rows within reach span (the background costs nothing)
+        ja = W
+        jb = -1
+        for ii in range(max(0, i - reach), min(H, i + reach + 1)):
+            ja = min(ja, span[ii, 0])
+            jb = max(jb, span[ii, 1])
+        for j in range(max(0, ja - reach), min(W, jb + reach + 1)):
+            wp = w[i, j]
+            if not wp < full:
+                continue
+            n_adj = 0
+            n_enc = 0
+            best = -1.0
+            bi = -1
+            bj = -1
+            c0 = 0.0
+            c1 = 0.0
+            c2 = 0.0
+            fails = 0
+            for d in range(8):
+                if fails > 8 - min(min_adj, min_enc):
+                    break  # neither count can be reached any more
+                enclosed = False
+                for step in range(1, reach + 1):
+                    ii = i + step * dirs[d, 0]
+                    jj = j + step * dirs[d, 1]
+                    if ii < 0 or ii >= H or jj < 0 or jj >= W:
+                        break
+                    wn = w[ii, jj]
+                    if wn > half:
+                        if wn > wp:
+                            if step == 1:
+                                n_adj += 1
+                            n_enc += 1
+                            c0 += rgb[ii, jj, 0]
+                            c1 += rgb[ii, jj, 1]
+                            c2 += rgb[ii, jj, 2]
+                            if wn > best:
+                                best = wn
+                                bi = ii
+                                bj = jj
+                            enclosed = True
+                        break
+                if not enclosed:
+                    fails += 1
+            if n_adj < min_adj and n_enc < min_enc:
+                continue
+            o_w[i, j] = full
+            cnt += 1
+            if ids[i, j] < 0:
+                ids[i, j] = ids[bi, bj]
+                z[i, j] = z[bi, bj]
+                rgb[i, j, 0] = c0 / n_enc
+                rgb[i, j, 1] = c1 / n_enc
+                rgb[i, j, 2] = c2 / n_enc
+        o_n[i] = cnt
+
+
+def fill_pinholes(rgb, w, z, ids, full, min_adj, min_enc, reach, rounds):
+    """Close the splatting's coverage pinholes, in place; returns how many pixels it changed.
+
+    rgb (H, W, 3) f4, w (H, W) f4 ``sum w``, z (H, W) f4, ids (H, W) i4: :func:`raster`'s
+    outputs; full the ``sum w`` of full coverage. From a pixel below full coverage, each of the
+    8 directions (rows, columns, diagonals) is walked up to ``reach`` pixels to the first
+    covered one (``sum w > full / 2``; the image's edge ends the walk), which encloses it when
+    its coverage exceeds the pixel's: the pixel is a pinhole when at least ``min_adj`` of its
+    adjacent pixels enclose it, or ``min_enc`` directions do: it lies in a dip of coverage inside
+    the surface (a silhouette's falloff rises only toward the inside), and takes full coverage,
+    as the opaque surface has. A pinhole no splat reached (id -1) also takes the id and depth of
+    the enclosing pixel of largest weight (the first direction in row order of a tie) and the
+    mean colour of the enclosing pixels. Every decision of a round reads the image as the
+    previous round left it (Jacobi passes: the result does not depend on the order of pixels);
+    up to ``rounds`` rounds, each closing what the previous one's fill encloses (the rim of a
+    gap wider than ``reach``)."""
+    H, W = w.shape
+    total = 0
+    for _ in range(rounds):
+        # only the coverage is read from a copy: the colour, depth and id are read from
+        # enclosing pixels (covered, so some splat reached them) and written to unreached ones
+        w0 = w.copy()
+        n = np.zeros(H, np.int64)
+        span = np.empty((H, 2), np.int64)
+        run_ranges(_covered_span_range, 0, H, w0, 0.5 * float(full), span)
+        run_ranges(_pinholes_range, 0, H, W, H, float(full), int(min_adj), int(min_enc), int(reach), _DIRS,
+                   span, w0, rgb, z, ids, w, n)
+        total += int(n.sum())
+        if not n.any():
+            break
+    return total
+
+
+def fill_pinholes_ref(rgb, w, z, ids, full, min_adj, min_enc, reach, rounds):
+    """NumPy twin of :func:`fill_pinholes`."""
+    total = 0
+    for _ in range(rounds):
+        n = _pinholes_round_ref(rgb, w, z, ids, full, min_adj, min_enc, reach)
+        total += n
+        if not n:
+            break
+    return total
+
+
+def _pinholes_round_ref(rgb, w, z, ids, full, min_adj, min_enc, reach):
+    """One round of :func:`fill_pinholes_ref`, in place."""
+    H, W = w.shape
+    R = int(reach)
+    wp = np.pad(w.astype(np.float64), R, constant_values=-1.0)  # -1: outside (ends the walk)
+    cp = np.pad(rgb.astype(np.float64), ((R, R), (R, R), (0, 0)))
+    zp, ip = np.pad(z, R), np.pad(ids, R, constant_values=-1)
+    I, J = np.indices((H, W))
+    half = 0.5 * full
+    n_adj = np.zeros((H, W), np.int64)
+    n_enc = np.zeros((H, W), np.int64)
+    col = np.zeros((H, W, 3))
+    best = np.full((H, W), -1.0)
+    bi, bj = np.zeros((H, W), np.int64), np.zeros((H, W), np.int64)
+    for di, dj in _DIRS:
+        open_ = np.ones((H, W), bool)  # still walking: nothing covered found, inside the image
+        for step in range(1, R + 1):
+            yy, xx = R + I + step * di, R + J + step * dj
+            wn = wp[yy, xx]
+            open_ &= wn >= 0.0
+            found = open_ & (wn > half)
+            hit = found & (wn > w)
+            if step == 1:
+                n_adj += hit
+            n_enc += hit
+            col += np.where(hit[..., None], cp[yy, xx], 0.0)
+            better = hit & (wn > best)
+            best = np.where(better, wn, best)
+            bi, bj = np.where(better, yy, bi), np.where(better, xx, bj)
+            open_ &= ~found
+    hole = (w < full) & ((n_adj >= min_adj) | (n_enc >= min_enc))
+    empty = hole & (ids < 0)
+    rgb[empty] = (col[empty] / n_enc[empty][:, None]).astype(rgb.dtype)
+    z[empty] = zp[bi, bj][empty]
+    ids[empty] = ip[bi, bj][empty]
+    w[hole] = np.float32(full)
+    return int(hole.sum())

@@ -183,6 +183,16 @@ def side_by_side(anim, truth, tmask, frame, exposure_ev: float, fmap: np.ndarray
     return out
 
 
+def _over_black_summary(records: list[dict]) -> dict:
+    """Median and worst PSNR and FLIP of the frames composited by their coverage."""
+    if not all("over_black" in r for r in records):
+        return {}
+    psnr = np.array([r["over_black"]["psnr_db"] for r in records], np.float64)
+    flip = np.array([r["over_black"]["flip"] for r in records], np.float64)
+    return {"over_black": {"psnr_db_median": float(np.nanmedian(psnr)), "psnr_db_worst": float(np.nanmin(psnr)),
+                           "flip_median": float(np.nanmedian(flip)), "flip_worst": float(np.nanmax(flip))}}
+
+
 def summarize(records: list[dict]) -> dict:
     """Median and worst PSNR and FLIP over the scored frames, and the worst FLIP over the
     median (the steadiness figure, target <= :data:`WORST_OVER_MEDIAN`)."""
@@ -196,6 +206,7 @@ def summarize(records: list[dict]) -> dict:
             "psnr_db_worst_frame": records[wp]["frame"],
             "flip_median": med_f, "flip_worst": float(flip[wf]), "flip_worst_frame": records[wf]["frame"],
             "flip_worst_over_median": ratio, "target_worst_over_median": WORST_OVER_MEDIAN,
+            **_over_black_summary(records),
             "meets_target": bool(ratio <= WORST_OVER_MEDIAN)}
 
 
@@ -290,6 +301,11 @@ def animation_truth(scene_path, out_dir, exposure_ev: float, settings: TruthSett
                "exposure_k": float(k), "mask_pixels": int(np.count_nonzero(m)),
                "gt_s": float(gt_s), "render_ms": float(frame.stats.get("ms_total", 0.0))}
         rec["per_material"] = per_class_psnr(truth, frame.rgb, tmask, material, k, scene)
+        # as the clip shows it: composited by its coverage (pinholes and silhouettes count)
+        sb = to_ldr(np.nan_to_num(frame.over_black, nan=0.0, posinf=0.0, neginf=0.0), k)
+        fb = flip_map(g, sb)
+        rec["over_black"] = {"psnr_db": float(psnr_masked(g, sb, m)),
+                             "flip": float(np.mean(fb[m])) if m.any() else float("nan")}
         records.append(rec)
         pp = tdir / "panels" / f"{tp.stem}.png"
         write_png(pp, side_by_side(anim, truth, tmask, frame, exposure_ev, fmap))
@@ -320,7 +336,9 @@ def format_summary(report: dict) -> str:
     return (f"truth: {s['frames']} frames scored against the light stage; PSNR median {s['psnr_db_median']:.2f} dB "
             f"(worst {s['psnr_db_worst']:.2f}, frame {s['psnr_db_worst_frame']}); FLIP median {s['flip_median']:.4f}, "
             f"worst {s['flip_worst']:.4f} at frame {s['flip_worst_frame']} = {s['flip_worst_over_median']:.2f}x the "
-            f"median (target <= {s['target_worst_over_median']:g}x: {'met' if s['meets_target'] else 'not met'})")
+            f"median (target <= {s['target_worst_over_median']:g}x: {'met' if s['meets_target'] else 'not met'})"
+            + (f"; composited by coverage: PSNR median {b['psnr_db_median']:.2f} dB, FLIP median "
+               f"{b['flip_median']:.4f}, worst {b['flip_worst']:.4f}" if (b := s.get("over_black")) else ""))
 
 
 __all__ = ["TruthSettings", "animation_truth", "check_truth", "format_summary", "scored_frames", "stage_light_sets",

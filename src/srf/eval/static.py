@@ -373,12 +373,14 @@ def run_static_suite(store_path, size: tuple[int, int] | None = None, cases=None
         if case.reference is None:
             g = gt.render(cam, _case_lights(case, seed, env_gt_lights))
             ref_img, mask, material = g.images, g.mask, g.material
+            ref_black = ref_img  # the stage's images are premultiplied by coverage
             gt_stats = {k: num(v) for k, v in g.stats.items()}
             ref_label = "light stage"
         else:
             rr, ropt = renderer(case.reference)
             rf = rr.render(cam, lights=case.lights, env=case.env)
             ref_img, mask = rf.rgb, gt.mask(cam)
+            ref_black = rf.over_black
             material = gt.material(cam)
             gt_stats = {"reference_options": asdict(ropt), "reference_stats": num_dict(rf.stats)}
             ref_label = f"renderer {case.reference}"
@@ -392,6 +394,9 @@ def run_static_suite(store_path, size: tuple[int, int] | None = None, cases=None
         k = exposure_of(ref_img, mask)
         sc = compare(ref_img, frame.rgb, mask, k=k)
         rec.update(sc.as_dict())
+        # the frame as a viewer sees it, composited by its coverage: the silhouettes' and the
+        # coverage's errors count too (the scores above take the radiance where covered)
+        rec["over_black"] = compare(ref_black, frame.over_black, mask, k=k).as_dict()
         rec.update({
             "scene": scene_name, "store": str(store_path), "reference": ref_label,
             "exposure_k": float(k), "mask_pixels": int(np.count_nonzero(mask > 0.5)),
@@ -502,6 +507,9 @@ def format_table(records: list[dict]) -> str:
             extra = f"  (mean radiance {100 * r['mean_radiance_rel_diff']:.2f} %)"
         lines.append(f"{r['case']:<14} {r['psnr_db']:>8.2f} {r['ssim']:>7.4f} {r['flip']:>7.4f}"
                      f"  {met}{extra}")
+    black = [f"{r['case']} {r['over_black']['psnr_db']:.2f}" for r in records if "over_black" in r]
+    if black:
+        lines.append("over black (the frame composited by its coverage), dB: " + ", ".join(black))
     for r in records:
         if "codes_vs_truth" in r:
             lines.append(f"{r['case']}: codes alone {r['codes_vs_truth']['psnr_db']:.2f} dB; "

@@ -66,13 +66,20 @@ def _checked_radiance(radiance: np.ndarray, what: str) -> None:
 @dataclass
 class Frame:
     """A rendered frame: rgb (H, W, 3) f32 linear HDR, alpha (H, W) f32, depth (H, W) f32
-    (camera z, inf where empty), and the frame statistics (counts and per-stage milliseconds)."""
+    (camera z, inf where empty), and the frame statistics (counts and per-stage milliseconds).
+    rgb is the surface's radiance where covered (straight, not multiplied by alpha); the frame
+    as seen over a background composites it by alpha."""
 
     rgb: np.ndarray
     alpha: np.ndarray
     depth: np.ndarray
     stats: dict = field(default_factory=dict)
 
+    @property
+    def over_black(self) -> np.ndarray:
+        """(H, W, 3) f32 the frame composited over black, ``rgb * alpha``: what a viewer sees,
+        and the form of the captures and the light stage's images (premultiplied by coverage)."""
+        return self.rgb * self.alpha[..., None]
 
 
 def _uniform(J, keep) -> bool:
@@ -415,6 +422,7 @@ class Renderer:
         if splat_scale != 1.0:
             ua, va = ua * np.float32(splat_scale), va * np.float32(splat_scale)
         img = splat.splat(camera, pa, ua, va, radiance, lowpass_px=opt.lowpass_px)
+        stats["pixels_pinholes"] = img.pinholes
         stats["ms_splat"] = 1e3 * (time.perf_counter() - t0)
         stats["ms_total"] = 1e3 * (time.perf_counter() - t_all)
         return Frame(rgb=img.rgb, alpha=img.alpha, depth=img.depth, stats=stats)
@@ -436,6 +444,7 @@ class Renderer:
             ua, va = ua * np.float32(splat_scale), va * np.float32(splat_scale)
             u0, v0 = u0 * np.float32(splat_scale), v0 * np.float32(splat_scale)
         img = splat.splat(camera, pa, ua, va, np.zeros_like(pa), lowpass_px=opt.lowpass_px)
+        stats["pixels_pinholes"] = img.pinholes
         stats["ms_splat"] = 1e3 * (time.perf_counter() - t0)
         t0 = time.perf_counter()
         pts = gbuffer.pixel_points(camera, img.id, pa, ua, va, sf.p0[a], u0, v0)

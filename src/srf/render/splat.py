@@ -53,6 +53,21 @@ surface of impostor surfels accumulates ~1.9 on average and at least 0.37 (the m
 seeds of the impostor's sampler on a square); a lone splat is opaque out to 0.74 radius."""
 TILE = 16
 """Side of the square pixel tiles the Numba rasterizer works on."""
+PINHOLE_MIN_ADJACENT = 6
+PINHOLE_MIN_ENCLOSED = 7
+PINHOLE_REACH = 2
+PINHOLE_ROUNDS = 2
+"""Pinholes: the gaps the surfels' Poisson-disk spacing leaves between splats where a
+deformation stretches them apart. A pixel below full coverage is one when at least
+``PINHOLE_MIN_ADJACENT`` of its 8 neighbours are covered (``sum w`` above half the full
+weight) and more than it, or when a covered pixel lies within ``PINHOLE_REACH`` pixels in at least
+``PINHOLE_MIN_ENCLOSED`` of the 8 directions (a gap up to 2 x 2 pixels; a second of
+``PINHOLE_ROUNDS`` rounds closes the rim the first one's fill encloses): it lies inside an
+opaque surface (:func:`srf._kernels.splat.fill_pinholes`). It takes full coverage and, if no
+splat reached it, a neighbour's splat, as the image-space hole filling of point rendering does.
+Only covered pixels of higher coverage than the pixel's count, so a silhouette's falloff (which
+rises only inward) is left alone: a straight silhouette's pixels have at most 3 such neighbours
+and 3 such directions, at a concave right-angle corner 5."""
 
 
 @dataclass
@@ -64,6 +79,7 @@ class SplatImage:
     empty; weight (H, W) f32 the accumulated ``sum(w)`` of the front surface (diagnostics);
     id (H, W) i4 the index of the front surface's splat of largest weight at each pixel (the
     smallest index of a tie), -1 where empty: the G-buffer of per-pixel look-ups.
+    pinholes: how many pixels the pinhole filling changed (:data:`PINHOLE_MIN_ADJACENT`).
     """
 
     rgb: np.ndarray
@@ -71,6 +87,7 @@ class SplatImage:
     depth: np.ndarray
     weight: np.ndarray
     id: np.ndarray
+    pinholes: int = 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -142,9 +159,14 @@ def _consts(lowpass_px, cutoff):
     return inv_sig2, lp_inv2, qc
 
 
-def _finish(rgb, w, z, ids, full_weight) -> SplatImage:
+def _finish(rgb, w, z, ids, full_weight, fill_pinholes, impl) -> SplatImage:
+    n = 0
+    if fill_pinholes:
+        k = _k.fill_pinholes_ref if impl == "ref" else _k.fill_pinholes
+        n = k(rgb, w, z, ids, float(full_weight), PINHOLE_MIN_ADJACENT, PINHOLE_MIN_ENCLOSED, PINHOLE_REACH,
+              PINHOLE_ROUNDS)
     alpha = np.minimum(w / np.float32(full_weight), np.float32(1.0)).astype(np.float32)
-    return SplatImage(rgb=rgb, alpha=alpha, depth=z, weight=w, id=ids)
+    return SplatImage(rgb=rgb, alpha=alpha, depth=z, weight=w, id=ids, pinholes=n)
 
 
 # --------------------------------------------------------------------------------------------
@@ -163,6 +185,7 @@ def splat(
     depth_eps: float | None = None,
     cutoff: float = DEFAULT_CUTOFF,
     full_weight: float = FULL_WEIGHT,
+    fill_pinholes: bool = True,
 ) -> SplatImage:
     """Splat N elliptical surfels into ``camera``'s image (Numba, parallel over pixel tiles).
 
@@ -174,7 +197,8 @@ def splat(
     pixel, is the classic EWA filter; the renderer passes ``RenderOptions.lowpass_px``.
     depth_eps: fuzzy-depth tolerance in scene units along the view ray; None: DEPTH_EPS_RADII
     times each splat's larger radius. cutoff: kernel support in disk radii. full_weight: the
-    ``sum w`` at which alpha reaches 1.
+    ``sum w`` at which alpha reaches 1. fill_pinholes: close the coverage's pinholes
+    (:data:`PINHOLE_MIN_ADJACENT`; :func:`srf._kernels.splat.fill_pinholes`).
     """
     p, u, v, color, K, Kinv, R, t, eps_abs = _prepare(
         camera, p, u, v, color, lowpass_px, depth_eps, cutoff, full_weight)
@@ -193,7 +217,7 @@ def splat(
     z = np.empty((H, W), np.float32)
     dom = np.empty((H, W), np.int32)
     _k.raster(trec, tbox, off, ids, TILE, ntx, nty, W, H, inv_sig2, lp_inv2, qc, rgb, w, z, dom)
-    return _finish(rgb, w, z, dom, full_weight)
+    return _finish(rgb, w, z, dom, full_weight, fill_pinholes, "numba")
 
 
 def splat_ref(
@@ -208,6 +232,7 @@ def splat_ref(
     depth_eps: float | None = None,
     cutoff: float = DEFAULT_CUTOFF,
     full_weight: float = FULL_WEIGHT,
+    fill_pinholes: bool = True,
 ) -> SplatImage:
     """Plain-NumPy twin of :func:`splat` (same arguments and result; all (splat, pixel) pairs
     at once, memory ~ 100 bytes per pair: for small images)."""
@@ -218,7 +243,7 @@ def splat_ref(
                             float(lowpass_px), float(cutoff), DEPTH_EPS_RADII, eps_abs)
     inv_sig2, lp_inv2, qc = _consts(lowpass_px, cutoff)
     rgb, w, z, dom = _k.raster_ref(rec, box, W, H, inv_sig2, lp_inv2, qc)
-    return _finish(rgb, w, z, dom, full_weight)
+    return _finish(rgb, w, z, dom, full_weight, fill_pinholes, "ref")
 
 
 def splat_coords(camera: Camera, p, u, v, x, y, *, cull_backfaces: bool = True):
