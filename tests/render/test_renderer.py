@@ -124,37 +124,65 @@ def test_per_view_light_sets_render_as_the_shared_set(tiny_store, per_view_store
 
 
 def test_per_view_dense_path_equals_the_raw_operations(per_view_store, monkeypatch):
-    """Per-view light sets: the dense per-camera weights (a few new lights) render what the raw
-    (surfel, camera, light) operations render; the kernel against its NumPy twin."""
-    from srf._kernels.ulr import light_dense_cams, light_dense_cams_ref
+    """Per-view light sets: the fused dense per-camera weights render what the raw (surfel,
+    camera, light) operations render, for point lights and an environment's samples; the kernel
+    against its NumPy twin, with and without the prior, mapped and not."""
+    from srf._kernels.frame import DIRECTIONAL, POINT, light_dense_views, light_dense_views_ref
+    from srf._kernels.ulr import light_table
     from srf.render import renderer as rmod
+    from srf.render.envmap import EnvironmentMap
 
     cam = Camera.orbit(40, 20, 3.6, 32, 64, 64)
     lights = [PointLight((1.6, -1.2, 1.4), (9.0, 7.0, 5.0)), DirectionalLight((0.3, -0.4, 0.8), (0.5, 0.4, 0.3))]
+    env = EnvironmentMap.builtin("studio")
     for prior in ("cosine", "none"):  # with the cosine prior, the gains of both paths agree too
-        opts = RenderOptions(light_prior=prior)
-        monkeypatch.setattr(rmod, "DENSE_CAMS_MAX_LIGHTS", 16)
-        dense = Renderer(per_view_store, opts).render(cam, lights)
-        monkeypatch.setattr(rmod, "DENSE_CAMS_MAX_LIGHTS", 0)
-        raw = Renderer(per_view_store, opts).render(cam, lights)
-        peak = raw.rgb.max()
-        assert peak > 0 and np.abs(dense.rgb - raw.rgb).max() < 1e-5 * peak
-        assert dense.stats["merged_ops"] == raw.stats["merged_ops"]
+        opts = RenderOptions(light_prior=prior, env_samples=24)
+        for kw in ({"lights": lights}, {"env": env}):
+            monkeypatch.setattr(rmod, "DENSE_CAMS_MAX_LIGHTS", 4096)
+            dense = Renderer(per_view_store, opts).render(cam, **kw)
+            monkeypatch.setattr(rmod, "DENSE_CAMS_MAX_LIGHTS", 0)
+            raw = Renderer(per_view_store, opts).render(cam, **kw)
+            peak = raw.rgb.max()
+            assert peak > 0 and np.abs(dense.rgb - raw.rgb).max() < 1e-5 * peak, (prior, list(kw))
+            assert dense.stats["merged_ops"] == raw.stats["merged_ops"]
 
     rng = np.random.default_rng(5)
-    m, N, V, L, k = 3, 400, 6, 11, 4
-    l = rng.normal(size=(m, N, 3))
-    l[0, :7] = 0.0  # a light at the surfel: skipped
-    e = rng.uniform(0.1, 2.0, size=(m, N, 3)).astype(np.float32)
-    sets = rng.integers(-1, V, size=(N, 3)).astype(np.int32)
-    D = rng.normal(size=(V, L, 3))
+    n, V, T, L, k, kc, nf = 400, 7, 4, 11, 4, 3, 4
+    p = rng.normal(size=(n, 3)).astype(np.float32)
+    p[:5] = [0.4, 0.2, -0.3]  # at the point light: no direction, no intensity (skipped)
+    kind = np.array([POINT, DIRECTIONAL, POINT], np.int32)
+    vec = np.array([[0.4, 0.2, -0.3], [0.0, 0.6, 0.8], [2.0, -1.0, 0.5]])
+    rgb = np.array([[1.0, 2.0, 0.5], [0.3, 0.3, 0.3], [4.0, 1.0, 1.0]])
+    att = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [1.0, 0.2, 0.0]])
+    cams = rng.integers(-1, V, size=(n, kc)).astype(np.int32)
+    set_of = rng.integers(0, T, size=V).astype(np.int32)
+    D = rng.normal(size=(T, L, 3))
     D = np.ascontiguousarray(np.swapaxes(D / np.linalg.norm(D, axis=2, keepdims=True), 1, 2))
-    got = light_dense_cams(l, e, sets, D, k, np.zeros((N, 3, L, 3), np.float32), np.zeros((0, 3)), False)
-    np.testing.assert_allclose(got, light_dense_cams_ref(l, e, sets, D, k), rtol=1e-5, atol=1e-6)
-    assert np.all(got[sets < 0] == 0) and np.any(got > 0)
-    # the cosine prior's gains per (query, slot): the kernel against the twin, and it changes things
-    n0 = rng.normal(size=(N, 3))
+    tabs = [light_table(D[t], nf, k) for t in range(T)]
+    Kc = max(c.shape[1] for c, _ in tabs)
+    cand = np.full((T, 6 * nf * nf, Kc), -1, np.int32)
+    for t, (c, _) in enumerate(tabs):
+        cand[t, :, : c.shape[1]] = c
+    count = np.stack([m for _, m in tabs]).astype(np.int32)
+    n0 = rng.normal(size=(n, 3))
     n0 /= np.linalg.norm(n0, axis=1, keepdims=True)
-    pri = light_dense_cams(l, e, sets, D, k, np.zeros((N, 3, L, 3), np.float32), n0, True)
-    np.testing.assert_allclose(pri, light_dense_cams_ref(l, e, sets, D, k, n0, True), rtol=1e-5, atol=1e-6)
-    assert np.abs(pri - got).max() > 0.1 and np.all(pri[sets < 0] == 0)
+    Lm = rng.normal(size=(n, 3, 3)) * 0.2 + np.eye(3)
+    outs = {}
+    for has_L in (False, True):
+        for prior in (False, True):
+            out = np.full((n, kc, L, 3), np.nan, np.float32)  # every entry is written
+            bad = light_dense_views(p, Lm, has_L, kind, vec, rgb, att, cams, set_of, D, k, nf, cand, count, out,
+                                    n0, prior)
+            ref, bad_ref = light_dense_views_ref(p, Lm, has_L, kind, vec, rgb, att, cams, set_of, D, k, n0, prior)
+            np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-6)
+            assert not bad.any() and not bad_ref.any()
+            assert np.all(out[cams < 0] == 0) and np.any(out > 0)
+            outs[has_L, prior] = out
+    assert np.abs(outs[False, True] - outs[False, False]).max() > 0.1  # the prior changes things
+    assert np.abs(outs[True, False] - outs[False, False]).max() > 0.1  # so does the map
+    # a non-finite light is flagged
+    vec_bad = vec.copy()
+    vec_bad[1] = np.nan
+    bad = light_dense_views(p, Lm, False, kind, vec_bad, rgb, att, cams, set_of, D, k, nf, cand, count,
+                            np.empty((n, kc, L, 3), np.float32), n0, False)
+    assert bad.all() and light_dense_views_ref(p, Lm, False, kind, vec_bad, rgb, att, cams, set_of, D, k)[1].all()

@@ -371,6 +371,48 @@ def light_candidates(D, n_face, k):
     return np.ascontiguousarray(cand, np.int32), np.ascontiguousarray(count, np.int32), cand_dir
 
 
+@numba.njit(cache=True, inline="always")
+def _source_at(kind, vec, rgb, att, q, px, py, pz):
+    """New light q's direction toward it and its intensity at the point (px, py, pz), as
+    ``PointLight.directions_at`` (float32 values) or a directional light's constants; a point
+    at the light itself gets l = 0, e = 0."""
+    if kind[q] == POINT:
+        dx = vec[q, 0] - px
+        dy = vec[q, 1] - py
+        dz = vec[q, 2] - pz
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if d > 0.0:
+            # float32 like directions_at's outputs
+            lx = np.float64(np.float32(dx / d))
+            ly = np.float64(np.float32(dy / d))
+            lz = np.float64(np.float32(dz / d))
+            A = 1.0 / (att[q, 0] + att[q, 1] * d + att[q, 2] * d * d)
+            return (lx, ly, lz, np.float64(np.float32(A * rgb[q, 0])), np.float64(np.float32(A * rgb[q, 1])),
+                    np.float64(np.float32(A * rgb[q, 2])))
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    return vec[q, 0], vec[q, 1], vec[q, 2], rgb[q, 0], rgb[q, 1], rgb[q, 2]
+
+
+# what _mapped_source finds of a source at a surfel
+SOURCE_OK, SOURCE_NONE, SOURCE_BAD = 0, 1, 2
+
+
+@numba.njit(cache=True, inline="always")
+def _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, Ls):
+    """Source q at the surfel (px, py, pz) (:func:`_source_at`), its direction mapped by Ls
+    (3, 3) where has_L. Returns (use, lx, ly, lz, |l|^2, e0, e1, e2): use SOURCE_OK, SOURCE_NONE
+    (a zero direction without intensity: the surfel at the light, skipped) or SOURCE_BAD (zero
+    with an intensity, inf or nan: flagged)."""
+    lx, ly, lz, e0, e1, e2 = _source_at(kind, vec, rgb, att, q, px, py, pz)
+    if has_L:
+        lx, ly, lz = _map_unit(Ls, lx, ly, lz)
+    ll = lx * lx + ly * ly + lz * lz
+    use = SOURCE_OK
+    if not (ll >= ZERO_LL and ll <= 1e300):  # zero, inf or nan
+        use = SOURCE_NONE if ll < ZERO_LL and e0 == 0.0 and e1 == 0.0 and e2 == 0.0 else SOURCE_BAD
+    return use, lx, ly, lz, ll, e0, e1, e2
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count,
                         cand_dir, out, n0, prior, bad):
@@ -396,33 +438,10 @@ def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_
             py = np.float64(p[s, 1])
             pz = np.float64(p[s, 2])
             for q in range(S):
-                if kind[q] == POINT:
-                    dx = vec[q, 0] - px
-                    dy = vec[q, 1] - py
-                    dz = vec[q, 2] - pz
-                    d = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    if d > 0.0:
-                        # float32 like directions_at's outputs
-                        lx = np.float64(np.float32(dx / d))
-                        ly = np.float64(np.float32(dy / d))
-                        lz = np.float64(np.float32(dz / d))
-                        A = 1.0 / (att[q, 0] + att[q, 1] * d + att[q, 2] * d * d)
-                        e0 = np.float64(np.float32(A * rgb[q, 0]))
-                        e1 = np.float64(np.float32(A * rgb[q, 1]))
-                        e2 = np.float64(np.float32(A * rgb[q, 2]))
-                    else:
-                        lx = ly = lz = 0.0
-                        e0 = e1 = e2 = 0.0
-                else:
-                    lx, ly, lz = vec[q, 0], vec[q, 1], vec[q, 2]
-                    e0, e1, e2 = rgb[q, 0], rgb[q, 1], rgb[q, 2]
-                if has_L:
-                    lx, ly, lz = _map_unit(L[s], lx, ly, lz)
-                ll = lx * lx + ly * ly + lz * lz
-                if not (ll >= ZERO_LL and ll <= 1e300):  # zero, inf or nan
-                    if ll < ZERO_LL and e0 == 0.0 and e1 == 0.0 and e2 == 0.0:
-                        continue
-                    bad[s] = True
+                use, lx, ly, lz, ll, e0, e1, e2 = _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, L[s])
+                if use != SOURCE_OK:
+                    if use == SOURCE_BAD:
+                        bad[s] = True
                     continue
                 # the k + 1 best lights and their weights (the routines of light_select); the
                 # candidates: the index's list of the direction's cell, with their directions
@@ -489,6 +508,120 @@ def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, coun
     return bad
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _light_dense_views_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, cams, set_of, D, k, n_face, cand, count,
+                              out, n0, prior, bad):
+    """Blocks b0 <= b < b1 of _BLOCK surfels of :func:`light_dense_views` into out and bad (the
+    arrays borrowed, the scratch buffers shared by the blocks)."""
+    n = p.shape[0]
+    S = kind.shape[0]
+    kc = cams.shape[1]
+    Lr = D.shape[2]
+    kk = k + 1
+    p, L, kind, vec, rgb, att = borrow(p), borrow(L), borrow(kind), borrow(vec), borrow(rgb), borrow(att)
+    cams, set_of, D, cand, count = borrow(cams), borrow(set_of), borrow(D), borrow(cand), borrow(count)
+    n0, bad = borrow(n0), borrow(bad)
+    dense_f = borrow(out).reshape((n, kc * Lr * 3))
+    own = (np.arange(Lr).astype(cand.dtype), np.empty(kc * Lr * 3), np.empty(Lr), np.empty(kk),
+           np.empty(kk, np.int64), np.empty(kk), np.empty(k))
+    all_ids, acc, kb, sk = borrow(own[0]), borrow(own[1]), borrow(own[2]), borrow(own[3])
+    sc, pen, wb = borrow(own[4]), borrow(own[5]), borrow(own[6])
+    for b in range(b0, b1):
+        for s in range(b * _BLOCK, min(n, (b + 1) * _BLOCK)):
+            for e in range(kc * Lr * 3):
+                acc[e] = 0.0
+            px = np.float64(p[s, 0])
+            py = np.float64(p[s, 1])
+            pz = np.float64(p[s, 2])
+            for q in range(S):
+                use, lx, ly, lz, ll, e0, e1, e2 = _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, L[s])
+                if use != SOURCE_OK:
+                    if use == SOURCE_BAD:
+                        bad[s] = True
+                    continue
+                indexed = ll > LL_MIN and ll < LL_MAX
+                g = cube_cell(lx, ly, lz, n_face) if indexed else 0
+                for i in range(kc):
+                    c = cams[s, i]
+                    if c < 0:
+                        continue
+                    t = set_of[c]
+                    Dt = D[t]
+                    # the candidates: the view's set's list for the direction's cell, or all
+                    # of its lights (an extreme |l|, as light_select_fast)
+                    if indexed:
+                        nc = count[t, g]
+                        ig = cand[t, g]
+                    else:
+                        nc = Lr
+                        ig = all_ids
+                    m = _rank_lights(lx, ly, lz, Dt, ig, nc, True, kk, kb, sk, sc)
+                    _weigh_lights(lx, ly, lz, Dt, sc, m, k, pen, wb)
+                    gain = 1.0
+                    if prior:
+                        gain = _prior_gain(n0[s, 0], n0[s, 1], n0[s, 2], lx, ly, lz, Dt, sc, m, k, wb)
+                    o = i * Lr * 3
+                    for r in range(min(m, k)):
+                        j = sc[r]
+                        w = np.float64(np.float32(wb[r])) * gain  # the light weights are float32
+                        acc[o + 3 * j] += w * e0
+                        acc[o + 3 * j + 1] += w * e1
+                        acc[o + 3 * j + 2] += w * e2
+            row = dense_f[s]
+            for e in range(kc * Lr * 3):
+                row[e] = np.float32(acc[e])
+    keep(own)
+
+
+def light_dense_views(p, L, has_L, kind, vec, rgb, att, cams, set_of, D, k, n_face, cand, count, out, n0, prior):
+    """Per (surfel, selected camera) RGB weights over that camera's own acquisition lights, of a
+    set of new lights: :func:`light_dense` for light sets that differ per view.
+
+    p, L, has_L, kind, vec, rgb, att as for :func:`light_dense`; cams (n, kc) i4 each surfel's
+    selected cameras (-1: none); set_of (V,) i4 the distinct light set of each view; D (T, 3, Lr)
+    f8 the distinct sets' light directions; k lights per query; n_face, cand (T, G, Kc) i4 and
+    count (T, G) i4 each set's direction-index candidates (:func:`srf._kernels.ulr.light_table`,
+    G = 6 n_face^2; gathered from D, so no copy of their directions per cell); out (n, kc, Lr, 3)
+    f4 C-contiguous receives the weights (every entry written; zero in a slot of no camera); n0
+    (n, 3) f8 the unit rest normals, read where ``prior``.
+
+    Per surfel and new light: l and e as in :func:`light_dense`, then per selected camera the k
+    best lights of its view's set and their ULR weights w (float32), each times the cosine
+    prior's gain over that camera's blend with ``prior`` (:func:`_prior_gain`: a light outside
+    a camera's set is scaled by the surfel's own cosine to it, so the blend of the set's nearest
+    lights does not shade it from their side), and ``out[s, i, j] += w_j e`` (float64 sums).
+    Returns bad (n,) bool as :func:`light_dense`."""
+    n = p.shape[0]
+    bad = np.zeros(n, np.bool_)
+    run_ranges(_light_dense_views_blocks, 0, (n + _BLOCK - 1) // _BLOCK, p, L, has_L, kind, vec, rgb, att, cams,
+               set_of, D, k, n_face, cand, count, out, n0, prior, bad)
+    return bad
+
+
+def light_dense_views_ref(p, L, has_L, kind, vec, rgb, att, cams, set_of, D, k, n0=None, prior=False):
+    """NumPy twin of :func:`light_dense_views` (the index arguments are not needed; returns
+    (out, bad)): the sources of :func:`light_dense_ref`, the selection of
+    :func:`srf._kernels.ulr.light_select_ref` over each camera's view's set (dense over all its
+    lights) and the gains of :func:`srf._kernels.ulr.prior_gain_cams_ref`."""
+    from srf._kernels.ulr import light_select_ref, prior_gain_cams_ref
+
+    n, kc = cams.shape
+    Lr = D.shape[2]
+    Dv = np.ascontiguousarray(np.asarray(D, np.float64)[set_of])  # (V, 3, Lr) per view
+    acc = np.zeros((n, kc, Lr, 3))
+    bad = np.zeros(n, bool)
+    for l, e, ok, bad_q in _sources_ref(p, L, has_L, kind, vec, rgb, att):
+        bad |= bad_q
+        slots = np.where(ok[:, None], cams, -1)
+        light, w = light_select_ref(l, Dv, slots, k)
+        w = w.astype(np.float64)
+        if prior:
+            w = w * prior_gain_cams_ref(n0, l, Dv, slots, light, w.astype(np.float32))[..., None]
+        nn, ii, qq = np.nonzero(light >= 0)
+        np.add.at(acc, (nn, ii, light[nn, ii, qq]), w[nn, ii, qq, None] * e[nn])
+    return acc.astype(np.float32), bad
+
+
 def prior_gain_ref(n0, l, d_sel, w, sel) -> np.ndarray:
     """NumPy twin of :func:`_prior_gain` for n queries at once: unit rest normals n0 (n, 3),
     light directions l (n, 3), the selected acquisition lights' directions d_sel (n, k, 3), their
@@ -515,6 +648,32 @@ def light_dense_ref(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face=None, c
     acc = np.broadcast_to(np.asarray(base, np.float64), (n, Lr, 3)).copy()
     bad = np.zeros(n, bool)
     Dt = np.asarray(D, np.float64).T  # (Lr, 3)
+    for l, e, ok, bad_q in _sources_ref(p, L, has_L, kind, vec, rgb, att):
+        bad |= bad_q
+        # the kernels' float64 key, term by term
+        key = -(l[:, 0:1] * D[0][None, :] + l[:, 1:2] * D[1][None, :] + l[:, 2:3] * D[2][None, :])
+        order, m = _take_ranked(key, kk)
+        pen = _angle_ref(l[:, None, :], Dt[order])
+        w = blend_weights_ref(pen, m, k).astype(np.float32).astype(np.float64)
+        w = np.where(ok[:, None], w, 0.0)
+        sel = np.arange(k)[None, :] < np.minimum(m, k)[:, None]
+        if prior:
+            w = w * prior_gain_ref(n0, l, Dt[order[:, :k]], w, sel)[:, None]
+        s, r = np.nonzero(sel & ok[:, None])
+        np.add.at(acc, (s, order[s, r]), w[s, r, None] * e[s])
+    if out is None:
+        return acc.astype(np.float32), bad
+    out[...] = acc
+    return out, bad
+
+
+def _sources_ref(p, L, has_L, kind, vec, rgb, att):
+    """Per new light of the packed lights, at the points p (n, 3) f4 (NumPy, as :func:`_source_at`
+    and the map of the kernels): (l (n, 3) f8 the direction toward it, mapped where has_L, 1
+    where not ok; e (n, 3) f8 its intensity; ok (n,) the direction is usable; bad (n,) flagged:
+    zero-length with an intensity, or not finite)."""
+    p = np.asarray(p, np.float32)
+    n = p.shape[0]
     for q in range(len(kind)):
         if kind[q] == POINT:
             dv = np.asarray(vec[q], np.float64)[None, :] - p.astype(np.float64)
@@ -536,23 +695,8 @@ def light_dense_ref(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face=None, c
         ll = np.einsum("ij,ij->i", l, l)
         with np.errstate(invalid="ignore"):
             ok = (ll >= ZERO_LL) & (ll <= 1e300)
-        bad |= ~ok & ~((ll < ZERO_LL) & np.all(e == 0, axis=1))
-        l = np.where(ok[:, None], l, 1.0)
-        # the kernels' float64 key, term by term
-        key = -(l[:, 0:1] * D[0][None, :] + l[:, 1:2] * D[1][None, :] + l[:, 2:3] * D[2][None, :])
-        order, m = _take_ranked(key, kk)
-        pen = _angle_ref(l[:, None, :], Dt[order])
-        w = blend_weights_ref(pen, m, k).astype(np.float32).astype(np.float64)
-        w = np.where(ok[:, None], w, 0.0)
-        sel = np.arange(k)[None, :] < np.minimum(m, k)[:, None]
-        if prior:
-            w = w * prior_gain_ref(n0, l, Dt[order[:, :k]], w, sel)[:, None]
-        s, r = np.nonzero(sel & ok[:, None])
-        np.add.at(acc, (s, order[s, r]), w[s, r, None] * e[s])
-    if out is None:
-        return acc.astype(np.float32), bad
-    out[...] = acc
-    return out, bad
+        bad = ~ok & ~((ll < ZERO_LL) & np.all(e == 0, axis=1))
+        yield np.where(ok[:, None], l, 1.0), e, ok, bad
 
 
 # --------------------------------------------------------------------------------------------

@@ -39,9 +39,10 @@ from srf.render.options import EXTRAPOLATION_DEG, LIGHT_EXTRAPOLATION_DEG, Rende
 #: Per-pixel look-ups with sampling "auto" interpolate bilinearly where a frame magnifies the
 #: captures more than this (pixels per unit length at the object against the acquisition's).
 PIXEL_BILINEAR_MAG = 1.5
-#: Per-view light sets: up to this many new lights take the dense per-camera weights (memory
-#: (n, kc, L, 3) f4); more (an environment's samples) the raw operations.
-DENSE_CAMS_MAX_LIGHTS = 16
+#: Per-view light sets: up to this many new lights (every point-light set and environment
+#: sampling the options allow) take the fused dense per-camera weights, whose memory (n, kc,
+#: L, 3) f4 does not grow with their count; the naive order takes the raw operations.
+DENSE_CAMS_MAX_LIGHTS = 4096
 from srf.render.source import CodeChunkSource
 from srf.rig import Camera
 from srf.settings import AcquireSettings
@@ -116,6 +117,7 @@ class Renderer:
         self._keep_all = None  # (N,) all-True keep mask of the cull, made on first use
         self._rest_normals = None  # (N, 3) f8 unit rest normals, made on first use (_prior_normals)
         self._light_cand = ulr.LightCandidates()  # kept across frames
+        self._light_sets = ulr.LightSetCandidates()  # per-view light sets: their index tables
         self._dense_buf = None  # the buffer of the dense light weights (_dense_out)
         self._own_bits = None  # (N,) bool: surfels of this frame that blend over vis_own (render)
         self._motion_nbr = None  # rest neighbours of the local-motion test, made on first use
@@ -721,31 +723,36 @@ class Renderer:
     def _ops_per_camera(self, a, pa, L, lights, env_dirs, env_rgb, cb, stats):
         """Operations where every view has its own light set. Up to DENSE_CAMS_MAX_LIGHTS new
         lights in the sorted order: merged operations straight from dense weights per (surfel,
-        selected camera) (:func:`srf._kernels.ulr.light_dense_cams`); else (an environment's
-        samples, the naive order) the raw operations of :func:`srf.render.ops.ops_per_camera`.
-        With the cosine prior, each new light's weights over a camera's set are scaled by the
-        prior's gain over that set (an environment's samples too, one by one)."""
-        from srf._kernels import ulr as _ku
-        from srf.render.lookup import map_directions
+        selected camera) (:func:`srf._kernels.frame.light_dense_views`: each view's set through
+        the direction index, as the shared set's); else (the naive order) the raw operations
+        of :func:`srf.render.ops.ops_per_camera`. With the cosine prior, each new light's
+        weights over a camera's set are scaled by the prior's gain over that set (an
+        environment's samples too, one by one)."""
+        from srf._kernels import frame as _kf
 
         t0 = time.perf_counter()
-        sources = self._sources(pa, lights, env_dirs, env_rgb)
         rig, k = self.light_rig, self.options.k_lights
         n0 = self._prior_normals(a)
-        if self.options.order != "sorted" or len(sources) > DENSE_CAMS_MAX_LIGHTS:
+        n_new = len(lights) + (0 if env_dirs is None else len(env_dirs))
+        if self.options.order != "sorted" or n_new > DENSE_CAMS_MAX_LIGHTS:
+            sources = self._sources(pa, lights, env_dirs, env_rgb)
             out = ops.ops_per_camera(sources, L, rig, cb.cam, cb.w, cb.xy, k, light_map=self.light_map, n0=n0)
             stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
             return out
         n, kc = cb.cam.shape
-        l = np.stack([map_directions(L, np.asarray(lo, np.float64)) for lo, _ in sources]) if sources \
-            else np.zeros((0, n, 3))
-        e = np.stack([np.asarray(c, np.float32) for _, c in sources]) if sources else np.zeros((0, n, 3), np.float32)
-        # the frame's buffer of dense weights (as the shared path's), zeroed: the kernel accumulates
+        packed = pack_lights(lights, env_dirs, env_rgb, mapped=True)  # every source per surfel and camera
+        set_of, D, n_face, cand, count = self._light_sets.get(rig, k)
+        # the frame's buffer of dense weights (as the shared path's); the kernel writes every entry
         dense = self._dense_out(n * kc, rig.n_lights).reshape(n, kc, rig.n_lights, 3)
-        dense.fill(0.0)
-        _ku.light_dense_cams(np.ascontiguousarray(l), np.ascontiguousarray(e), np.ascontiguousarray(cb.cam, np.int32),
-                             np.ascontiguousarray(np.swapaxes(rig.light_dir, 1, 2)), k, dense,
-                             np.ascontiguousarray(n0 if n0 is not None else np.zeros((0, 3))), n0 is not None)
+        L3 = np.ascontiguousarray(L, np.float64) if L is not None else np.zeros((1, 3, 3))
+        bad = _kf.light_dense_views(np.ascontiguousarray(pa, np.float32), L3, L is not None, packed.kind, packed.vec,
+                                    packed.rgb, packed.att, np.ascontiguousarray(cb.cam, np.int32), set_of, D, k,
+                                    n_face, cand, count, dense,
+                                    np.ascontiguousarray(n0 if n0 is not None else np.zeros((1, 3)), np.float64),
+                                    n0 is not None)
+        if bad.any():
+            raise InputError(f"light directions l contain zero-length or non-finite directions "
+                             f"(surfel {int(np.argmax(bad))})")
         dense = self._all_lights(dense)
         stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
         # each (surfel, slot) a row of its own: one op per row, entries its lit lights

@@ -65,6 +65,7 @@ __all__ = [
     "CameraBlend",
     "DirectionIndex",
     "LightBlend",
+    "LightSetCandidates",
     "camera_weights",
     "light_weights",
     "projection_matrices",
@@ -220,6 +221,11 @@ class DirectionIndex:
     def set_of(self) -> np.ndarray:
         """(V,) i4: the distinct light set (table) of each view."""
         return self._light_sets()[1]
+
+    @property
+    def set_dirs(self) -> np.ndarray:
+        """(T, 3, L) f8: the light directions of each distinct light set (components along axis 1)."""
+        return np.ascontiguousarray(np.stack(self._light_sets()[0]), np.float64)
 
     @property
     def nbytes(self) -> int:
@@ -471,6 +477,27 @@ class LightCandidates:
         if self._key != key:
             n_face = DirectionIndex.for_rig(rig).light_cells
             self._tables = (D, n_face, *_kf.light_candidates(D, n_face, k))
+            self._key = key
+        return self._tables
+
+
+class LightSetCandidates:
+    """The direction index's candidate tables of every distinct light set of a rig whose views
+    have their own (:func:`srf._kernels.frame.light_dense_views`), for k, kept across frames:
+    rebuilt only when the light directions or k change."""
+
+    def __init__(self) -> None:
+        self._key = None
+        self._tables = None
+
+    def get(self, rig: Rig, k: int) -> tuple:
+        """(set_of (V,) i4, D (T, 3, Lr) f8, n_face, cand (T, G, Kc) i4, count (T, G) i4)."""
+        key = (np.ascontiguousarray(rig.light_dir).tobytes(), int(k))
+        if self._key != key:
+            idx = DirectionIndex.for_rig(rig)
+            cand, count = idx.light_tables(int(k))
+            self._tables = (np.ascontiguousarray(idx.set_of, np.int32), idx.set_dirs, idx.light_cells,
+                            np.ascontiguousarray(cand, np.int32), np.ascontiguousarray(count, np.int32))
             self._key = key
         return self._tables
 
