@@ -73,7 +73,9 @@ class RenderOptions:
     # 0.3 px: +3.5 dB on the captured case and a tighter silhouette than 1 px
     lowpass_px: float = _opt(0.3, "screen-space low-pass radius of the splats (pixels)",
                              ge=0, le=4)
-    env_samples: int = _opt(512, "directional lights an environment map is sampled into "
+    # 128: the sampled map's frames lie >= 50 dB (PSNR) from a 2048-sample render of the
+    # deformed demo doll under both builtin maps, at a third of 512 samples' frame time
+    env_samples: int = _opt(128, "directional lights an environment map is sampled into "
                                  "(the deformed object's path)", ge=1, le=4096)
     env_path: str = _opt("auto", "environment lighting: project onto the acquisition lights "
                                  "(undeformed), sample into directional lights, or auto",
