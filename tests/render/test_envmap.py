@@ -417,3 +417,58 @@ def test_posed_maps_share_their_sampled_lights():
     np.testing.assert_allclose(c1.sum(0), posed.integral(), rtol=1e-5)
     assert posed._lights is base._lights and (48, 3) in base._lights
     assert np.array_equal(posed.data, built.data)
+
+
+# --------------------------------------------------------------------------------------------
+# a deformed object's environment: weights per cluster of direction maps
+# --------------------------------------------------------------------------------------------
+
+
+def test_map_clusters_group_equal_maps_up_to_scale():
+    from srf.errors import InputError
+    from srf.render.ulr import map_clusters
+
+    rng = np.random.default_rng(3)
+    R = np.linalg.qr(rng.normal(size=(5, 3, 3)))[0]  # 5 distinct rotations
+    pick = rng.integers(0, 5, 400)
+    scale = rng.uniform(0.5, 3.0, 400)[:, None, None]
+    L = R[pick] * scale  # a map acts on directions up to scale
+    rep, inv = map_clusters(L, 32)
+    assert len(rep) == 5
+    np.testing.assert_array_equal(pick[rep][inv], pick)  # each surfel with its own rotation's cluster
+    # maps apart by more than a step of the largest entry are apart; nearer ones may share
+    M = np.repeat(np.eye(3)[None], 2, 0)
+    M[1, 0, 1] = 1.5 / 32
+    assert len(map_clusters(M, 32)[0]) == 2
+    M[1, 0, 1] = 0.2 / 32
+    assert len(map_clusters(M, 32)[0]) == 1
+    with pytest.raises(InputError, match="levels"):
+        map_clusters(L, 64)
+
+
+def test_clustered_environment_weights_render_as_the_exact_ones(tiny_store, monkeypatch):
+    """The deformed doll under the sunset map: weights per cluster of direction maps render what
+    weights per surfel render, to well below the sampling's own error, with far fewer
+    selections."""
+    from srf import warps
+    from srf.render import Renderer, RenderOptions
+    from srf.render import renderer as rmod
+    from srf.rig import Camera
+    from srf.store import SrfStore
+
+    store = SrfStore.open(tiny_store)
+    env = EnvironmentMap.builtin("sunset")
+    cam = Camera.orbit(40.0, 20.0, 3.6, 32.0, 96, 96)
+    frames = {}
+    for levels in (0, 32):
+        monkeypatch.setattr(rmod, "ENV_MAP_LEVELS", levels)
+        r = Renderer(store, RenderOptions())
+        d = r.deform(warps.parse_warp("sinusoid:speed=0.5"), 0.5)
+        frames[levels] = r.render(cam, env=env, deformed=d)
+    exact, clus = frames[0].rgb, frames[32].rgb
+    m = frames[0].alpha > 0.5
+    peak = np.percentile(exact[m], 99.5)
+    psnr = 10 * math.log10(peak**2 / np.mean((clus[m] - exact[m]) ** 2))
+    assert psnr > 45.0, psnr
+    assert 0 < frames[32].stats["env_map_clusters"] < frames[32].stats["surfels_shown"]
+    assert "env_map_clusters" not in frames[0].stats

@@ -339,9 +339,12 @@ LIGHTS = [PointLight(position=(1.6, -1.2, 1.4), rgb=(9.0, 7.0, 5.0)),
 
 @pytest.mark.parametrize("prior", ["cosine", "none"])
 @pytest.mark.parametrize("lookup_method", ["rotation", "inverse-jacobian"])
-def test_light_dense_equals_reference_on_a_store(tiny, lookup_method, prior):
+def test_light_dense_equals_reference_on_a_store(tiny, lookup_method, prior, monkeypatch):
     from srf import warps
+    from srf.render import renderer as rmod
 
+    # the environment's weights per surfel (their clusters are tested in test_envmap)
+    monkeypatch.setattr(rmod, "ENV_MAP_LEVELS", 0)
     r = Renderer(tiny, RenderOptions(lookup=lookup_method, light_prior=prior))
     cam = Camera.orbit(40, 20, 3.6, 32, 64, 64)
     env_d, env_c = EnvironmentMap.builtin("studio").to_directional(64)
@@ -360,8 +363,11 @@ def test_light_dense_equals_reference_on_a_store(tiny, lookup_method, prior):
             np.testing.assert_allclose(got, ref, rtol=2e-6, atol=1e-7 * ref.max())
 
 
-def test_fused_frame_equals_reference_frame(tiny):
+def test_fused_frame_equals_reference_frame(tiny, monkeypatch):
     from srf import warps
+    from srf.render import renderer as rmod
+
+    monkeypatch.setattr(rmod, "ENV_MAP_LEVELS", 0)  # the reference weights every surfel
 
     cam = Camera.orbit(70, 25, 3.6, 32, 64, 64)
     env = EnvironmentMap.builtin("studio")

@@ -90,12 +90,17 @@ def per_view_store(tiny_store, tmp_path_factory):
     return SrfStore.open(path, require=("acquire", "codes", "impostor"))
 
 
-def test_per_view_light_sets_render_as_the_shared_set(tiny_store, per_view_store):
+def test_per_view_light_sets_render_as_the_shared_set(tiny_store, per_view_store, monkeypatch):
     """The per-view light path (light weights per selected camera) renders what the shared
     path renders when each view's set is the shared one reordered: undeformed and deformed,
     point and directional lights, and an environment sampled into directional lights."""
     from srf import warps
+    from srf.render import renderer as rmod
     from srf.render.envmap import EnvironmentMap
+
+    # the shared path's environment weights per surfel, as the per-view path's (it weighs
+    # clusters of surfels by default: tested in test_envmap)
+    monkeypatch.setattr(rmod, "ENV_MAP_LEVELS", 0)
 
     shared = SrfStore.open(tiny_store, require=("acquire", "codes", "impostor"))
     assert shared.rig.shared_lights and not per_view_store.rig.shared_lights

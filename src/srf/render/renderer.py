@@ -43,6 +43,9 @@ PIXEL_BILINEAR_MAG = 1.5
 #: sampling the options allow) take the fused dense per-camera weights, whose memory (n, kc,
 #: L, 3) f4 does not grow with their count; the naive order takes the raw operations.
 DENSE_CAMS_MAX_LIGHTS = 4096
+#: A deformed object's environment samples are weighted once per cluster of surfels whose
+#: direction maps agree to 1 / ENV_MAP_LEVELS of their largest entry (0: per surfel).
+ENV_MAP_LEVELS = 32
 from srf.render.source import CodeChunkSource
 from srf.rig import Camera
 from srf.settings import AcquireSettings
@@ -206,20 +209,40 @@ class Renderer:
         n0 = self._prior_normals(a)
         rig, k = self.light_rig, self.options.k_lights
         out = self._dense_out(len(p), rig.n_lights)
-        if n0 is None or env_dirs is None:
+        if env_dirs is None or (n0 is None and L is None):
+            # one pass (an undeformed object's environment is uniform: weighted once)
             packed = pack_lights(lights, env_dirs, env_rgb, mapped=L is not None or n0 is not None)
             dense = ulr.dense_light_weights(p, L, packed, rig, k, self._light_cand, out, n0)
         else:
-            # the lights shaped one by one, the environment as a whole (one gain per surfel and
-            # channel, as a projected environment gets: the two paths agree)
             dense = ulr.dense_light_weights(p, L, pack_lights(lights, mapped=True), rig, k, self._light_cand,
                                             out, n0)
-            w_env = ulr.dense_light_weights(p, L, pack_lights([], env_dirs, env_rgb, mapped=L is not None), rig, k,
-                                            self._light_cand, np.empty_like(out))
-            n_env = n0 if L is None else ulr.unit_rows(np.einsum("nji,nj->ni", L, n0))  # L^T n0
-            dense += w_env * ulr.env_prior_gain(n0, n_env, env_dirs, env_rgb, w_env, rig.light_dir[0])[:, None, :]
+            w_env = self._env_weights(p, L, env_dirs, env_rgb, stats)
+            if n0 is None:
+                dense += w_env
+            else:
+                # the lights shaped one by one, the environment as a whole (one gain per surfel
+                # and channel, as a projected environment gets: the two paths agree)
+                n_env = n0 if L is None else ulr.unit_rows(np.einsum("nji,nj->ni", L, n0))  # L^T n0
+                dense += w_env * ulr.env_prior_gain(n0, n_env, env_dirs, env_rgb, w_env, rig.light_dir[0])[:, None, :]
         stats["ms_light_weights"] = 1e3 * (time.perf_counter() - t0)
         return self._all_lights(dense)
+
+    def _env_weights(self, p, L, env_dirs, env_rgb, stats) -> np.ndarray:
+        """(n, Lr, 3) f4: the dense weights of an environment's sampled lights (env_dirs,
+        env_rgb (M, 3), object frame) at the surfels p (n, 3), mapped by L (n, 3, 3) or None.
+        They depend on the surfel only through its map, so under a map the surfels whose maps
+        agree to ENV_MAP_LEVELS (:func:`srf.render.ulr.map_clusters`) share those of their
+        cluster's first surfel: M selections per cluster instead of per surfel."""
+        rig, k = self.light_rig, self.options.k_lights
+        packed = pack_lights([], env_dirs, env_rgb, mapped=L is not None)
+        if L is None or ENV_MAP_LEVELS <= 0:
+            return ulr.dense_light_weights(p, L, packed, rig, k, self._light_cand,
+                                           np.empty((len(p), rig.n_lights, 3), np.float32))
+        rep, inv = ulr.map_clusters(L, ENV_MAP_LEVELS)
+        stats["env_map_clusters"] = len(rep)
+        w = ulr.dense_light_weights(p[rep], np.ascontiguousarray(L[rep]), packed, rig, k, self._light_cand,
+                                    np.empty((len(rep), rig.n_lights, 3), np.float32))
+        return w[inv]
 
     def _prior_normals(self, a) -> np.ndarray | None:
         """The unit rest normals (n, 3) f8 (acquisition space) of the active surfels a that the

@@ -541,6 +541,24 @@ def dense_light_weights(p, L, packed, rig: Rig, k: int, candidates: LightCandida
     return out
 
 
+def map_clusters(L: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Surfels whose direction maps agree: L (n, 3, 3) each scaled by its largest |entry| (a
+    map acts on directions up to scale) and rounded to ``levels`` (1..63) steps per unit, so
+    that the 9 entries pack into one int64 key. Returns rep (c,) i8 the first surfel of each
+    cluster and inv (n,) i8 each surfel's cluster (``rep[inv[i]]`` agrees with i)."""
+    levels = int(levels)
+    if not 1 <= levels <= 63:
+        raise InputError(f"map cluster levels must be in 1..63, got {levels}")
+    Lf = np.asarray(L, np.float64).reshape(len(L), 9)
+    top = np.abs(Lf).max(axis=1, keepdims=True)
+    q = np.rint(Lf * (levels / np.where(top > 0, top, 1.0))).astype(np.int64) + 64  # 1..127
+    key = np.zeros(len(L), np.int64)
+    for i in range(9):
+        key |= q[:, i] << (7 * i)
+    _, rep, inv = np.unique(key, return_index=True, return_inverse=True)
+    return rep.astype(np.int64), inv.astype(np.int64).ravel()
+
+
 def unit_rows(x: np.ndarray) -> np.ndarray:
     """Rows of x (n, 3) scaled to unit length."""
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-300)
@@ -556,9 +574,11 @@ def env_prior_gain(n0, n_env, dirs, rgb, w_env, D) -> np.ndarray:
 
     e_new = np.maximum(n_env @ np.asarray(dirs, np.float64).T, 0.0) @ np.asarray(rgb, np.float64)
     cos_d = np.maximum(np.asarray(n0, np.float64) @ np.asarray(D, np.float64).T, 0.0)  # (n, Lr)
-    w = np.asarray(w_env, np.float64)
-    e_blend = np.einsum("nj,njc->nc", cos_d, np.broadcast_to(w, (len(n0),) + w.shape[1:]))
-    total = w.sum(axis=1)  # the blend's intensity per channel, (n or 1, 3)
+    w = np.asarray(w_env, np.float32)
+    # sums over the lights as (1, Lr) x (Lr, 3) products (NumPy's reduction over the middle
+    # axis of (n, Lr, 3) is several times slower), in float32 like the weights
+    e_blend = np.matmul(cos_d.astype(np.float32)[:, None, :], w)[:, 0].astype(np.float64)
+    total = np.matmul(np.ones((1, 1, w.shape[1]), np.float32), w)[:, 0]  # the blend's intensity, (n or 1, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
         g = np.where(e_blend < PRIOR_MIN_COS * np.maximum(total, 1e-300), 1.0,
                      np.minimum(e_new / np.maximum(e_blend, 1e-300), PRIOR_MAX_GAIN))
