@@ -559,6 +559,8 @@ def test_decode_and_exec_twins(store, source):
     b = kern.reduce_ops_ref(fstart, num, den, osurf, 30, 1e-3)
     np.testing.assert_allclose(a[0], b[0], rtol=1e-10, atol=1e-12)
     assert a[1] == b[1] and np.array_equal(a[2], b[2]) and a[1] == np.count_nonzero(~a[2])
+    np.testing.assert_allclose(a[3], b[3], rtol=1e-12)  # each op's coverage sum
+    np.testing.assert_array_equal(a[3] > 1e-3, a[2])
 
 
 def test_dense_merged_ops_matches_its_twin_and_the_merge_of_raw_ops():

@@ -381,7 +381,10 @@ def test_fused_frame_equals_reference_frame(tiny, monkeypatch):
             for key in ("surfels_active", "surfels_extrapolated", "surfels_fallback", "shading_ops"):
                 assert f.stats[key] == g.stats[key], key
             assert abs(f.stats["extrapolation_max_deg"] - g.stats["extrapolation_max_deg"]) < 1e-9
-            np.testing.assert_array_equal(f.alpha, g.alpha)
+            # the silhouette's captured coverage is weighted by the operations' light weights,
+            # which the two formulations round apart
+            np.testing.assert_array_equal(f.alpha > 0, g.alpha > 0)
+            np.testing.assert_allclose(f.alpha, g.alpha, rtol=0, atol=1e-5)
             np.testing.assert_allclose(f.rgb, g.rgb, rtol=1e-5, atol=1e-6 * g.rgb.max())
 
 

@@ -177,3 +177,64 @@ def test_pixel_lookups_follow_the_deformation(sparse_store):
     m = (ref.alpha > 0.99) & (rot.alpha > 0.99)
     assert m.sum() > 3000
     assert _psnr(rot.rgb, ref.rgb, m) > 40.0
+
+
+def test_silhouette_coverage_is_the_captured_mask(demo_store, monkeypatch):
+    """In an acquisition view the frame's silhouette pixels take the captured coverage (the
+    view's own mask, antialiased by the stage), where the splats' falloff differs from it; the
+    pixels inside keep full coverage. Composited over black, the frame then reproduces the
+    decoded capture better at its silhouette."""
+    from scipy.ndimage import minimum_filter
+
+    from srf.render import renderer as rmod
+
+    st = SrfStore.open(demo_store)
+    rig = st.rig
+    v, j = 12, 4
+    cam = rig.camera(v)
+    light = DirectionalLight(direction=rig.light_dir[v, j], rgb=rig.light_rgb[v, j])
+    f = Renderer(st, RenderOptions()).render(cam, [light])
+    mask = st.mask(v).astype(np.float32)
+    covered = f.alpha > 0
+    near = covered & (minimum_filter(f.alpha, size=3, mode="constant", cval=0.0) < 0.5)
+    assert f.stats["pixels_silhouette"] >= near.sum() > 200
+    part = near & (mask > 0.05) & (mask < 0.95)
+    assert part.sum() > 50  # antialiased edge pixels of the capture
+    # the acquisition camera itself dominates the blend: its mask at the pixel centre
+    assert np.median(np.abs(f.alpha[part] - mask[part])) < 0.02
+    assert np.all(f.alpha[covered & ~near] == 1.0)
+    # against the splats' own falloff at the silhouette
+    monkeypatch.setattr(rmod, "_silhouette_alpha", lambda alpha, pix, cov, stats: alpha)
+    g = Renderer(st, RenderOptions()).render(cam, [light])
+    want = codec.relight_view(st.code(v), np.eye(rig.n_lights)[j])  # premultiplied by the mask
+    ring = (minimum_filter(mask, size=3) < 0.5) & (mask > 0) | near
+    err_f = np.abs(f.rgb * f.alpha[..., None] - want)[ring].mean()
+    err_g = np.abs(g.rgb * g.alpha[..., None] - want)[ring].mean()
+    assert err_f < 0.8 * err_g, (err_f, err_g)
+
+
+def test_silhouette_alpha_touches_only_the_rim_and_opens_no_pinholes():
+    from srf.render.renderer import _silhouette_alpha
+
+    a = np.zeros((12, 12), np.float32)
+    a[2:10, 2:10] = 1.0
+    a[5, 5] = 0.0  # a gap no splat covers: its neighbours are rim pixels too
+    before = a.copy()
+    pix = np.flatnonzero(a.ravel() > 0)
+    st = {}
+    out = _silhouette_alpha(a, pix, np.full(len(pix), 0.25, np.float32), st)
+    assert np.array_equal(a, before)  # the input is left alone
+    rim = np.zeros_like(a, bool)
+    rim[2:10, 2:10] = True
+    rim[3:9, 3:9] = False
+    rim[4:7, 4:7] = True  # around the gap
+    rim[5, 5] = False
+    assert np.all(out[rim] == 0.25) and np.all(out[~rim & (a > 0)] == 1.0) and out[5, 5] == 0
+    assert st["pixels_silhouette"] == rim.sum()
+    # a rim pixel the captures leave uncovered while 7 of its neighbours stay covered would be a
+    # pinhole: it keeps the splats' coverage; one at the outer edge does not
+    cov = np.ones(len(pix), np.float32)
+    cov[pix == 4 * 12 + 5] = 0.0  # above the gap
+    cov[pix == 2 * 12 + 6] = 0.0  # on the outer edge
+    out = _silhouette_alpha(a, pix, cov, st)
+    assert out[4, 5] == 1.0 and out[2, 6] == 0.0

@@ -996,11 +996,13 @@ def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk,
 def reduce_ops(frag_start, num, den, op_surfel, n_surfels, min_den):
     """Per op: value = sum num / sum den over its fragments frag_start[m] <= f < frag_start[m+1],
     added to radiance[op_surfel[m]] when sum den > min_den (sequential: race-free, float64).
-    Returns radiance (n_surfels, 3) f8, the number of ops that contributed nothing and which
-    did (G,) bool."""
+    Returns radiance (n_surfels, 3) f8, the number of ops that contributed nothing, which did
+    (G,) bool, and each op's sum den (G,) f8 (its camera's coverage at the op's position: the
+    bilinear sample of that camera's mask)."""
     G = op_surfel.shape[0]
     out = np.zeros((n_surfels, 3), np.float64)
     ok = np.zeros(G, np.bool_)
+    dsum = np.zeros(G, np.float64)
     empty = 0
     for m in range(G):
         d = 0.0
@@ -1012,6 +1014,7 @@ def reduce_ops(frag_start, num, den, op_surfel, n_surfels, min_den):
             n0 += num[f, 0]
             n1 += num[f, 1]
             n2 += num[f, 2]
+        dsum[m] = d
         if d > min_den:
             sf = op_surfel[m]
             out[sf, 0] += n0 / d
@@ -1020,7 +1023,7 @@ def reduce_ops(frag_start, num, den, op_surfel, n_surfels, min_den):
             ok[m] = True
         else:
             empty += 1
-    return out, empty, ok
+    return out, empty, ok, dsum
 
 
 def reduce_ops_ref(frag_start, num, den, op_surfel, n_surfels, min_den):
@@ -1032,4 +1035,4 @@ def reduce_ops_ref(frag_start, num, den, op_surfel, n_surfels, min_den):
     ok = d > min_den
     out = np.zeros((n_surfels, 3))
     np.add.at(out, op_surfel[ok], n[ok] / d[ok][:, None])
-    return out, int(G - ok.sum()), ok
+    return out, int(G - ok.sum()), ok, d

@@ -85,6 +85,11 @@ class ExecStats:
     #: surfels whose every operation was empty (no captured pixel under any of their cameras'
     #: samples: they project outside the masks), when ``renormalize``; indices (k,) i8
     unsampled: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+    #: per surfel (n_surfels,) f4, when asked (``coverage``): the captured coverage at its
+    #: operations, their cameras' mask samples weighted by the operations' weights (the
+    #: luminance of their entries' RGB weights: camera ULR weight times light weights); 0 for
+    #: a surfel without operations
+    coverage: np.ndarray | None = field(default=None, repr=False)
     naive_chunk_reads: int = -1
     naive_bytes_read: int = -1
     naive_cache_hits: int = -1
@@ -188,11 +193,25 @@ def renormalize_empty(rad, ok, op_surfel, ent_start, ent_w, op_ent=None) -> np.n
     return hit[(w_all.sum(axis=1) > 0) & (w_ok.sum(axis=1) == 0)].astype(np.int64)
 
 
+def _coverage(op_den, op_surfel, ent_start, ent_w, op_ent, n_surfels: int) -> np.ndarray:
+    """Per surfel (n_surfels,) f4: the mean of its operations' mask samples op_den (G,) (at most
+    1), weighted by the luminance of each operation's entries' RGB weights (ent_w summed over
+    its entry group ``op_ent``, or group g = op g when None)."""
+    lum = np.asarray(ent_w, np.float64) @ np.array([0.2126, 0.7152, 0.0722])
+    csum = np.concatenate([[0.0], np.cumsum(lum)])
+    grp_w = csum[ent_start[1:]] - csum[ent_start[:-1]]  # each entry group's weight
+    w = grp_w if op_ent is None else grp_w[np.asarray(op_ent, np.int64)]
+    num = np.bincount(op_surfel, weights=w * np.minimum(op_den, 1.0), minlength=n_surfels)
+    den = np.bincount(op_surfel, weights=w, minlength=n_surfels)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(den > 0, num / den, 0.0).astype(np.float32)
+
+
 def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
             cache_bytes: int | None = DEFAULT_CACHE_BYTES, order: str = "sorted", *,
             merge: bool = True, cache: ChunkCache | None = None, simulate_naive: bool = True,
             min_coverage: float = MIN_COVERAGE, impl: str = "numba",
-            renormalize: bool = False) -> tuple[np.ndarray, ExecStats]:
+            renormalize: bool = False, coverage: bool = False) -> tuple[np.ndarray, ExecStats]:
     """Execute shading operations; returns per-surfel radiance (n_surfels, 3) f32 and stats.
 
     ops: the frame's operations, ShadingOps or already merged :class:`MergedOps` (indices
@@ -208,7 +227,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     sample that falls outside that camera's mask) is divided by the share of its weight that
     did sample (:func:`renormalize_empty`; ULR's treatment of invalid samples), and a surfel
     whose operations are all empty is listed in ``stats.unsampled`` (the renderer does not
-    splat it: black otherwise).
+    splat it: black otherwise). coverage: also give each surfel's captured coverage
+    (``stats.coverage``).
     """
     t_start = time.perf_counter()
     if not isinstance(ops, (ShadingOps, MergedOps)):
@@ -329,9 +349,12 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
 
     # 5. divide and accumulate into surfels
     t0 = time.perf_counter()
-    rad, st.empty_ops, op_ok = kern.reduce_ops(frag_start, num, den, op_surfel, int(n_surfels), float(min_coverage))
+    rad, st.empty_ops, op_ok, op_den = kern.reduce_ops(frag_start, num, den, op_surfel, int(n_surfels),
+                                                       float(min_coverage))
     if renormalize and st.empty_ops:
         st.unsampled = renormalize_empty(rad, op_ok, op_surfel, ent_start, ent_w, op_ent)
+    if coverage:
+        st.coverage = _coverage(op_den, op_surfel, ent_start, ent_w, op_ent, int(n_surfels))
     t1 = time.perf_counter()
     st.seconds_reduce = t1 - t0
     st.source_calls = getattr(getattr(source, "stats", None), "calls", 0) - calls0

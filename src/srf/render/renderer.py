@@ -86,6 +86,43 @@ class Frame:
         return self.rgb * self.alpha[..., None]
 
 
+def _silhouette_alpha(alpha: np.ndarray, pix: np.ndarray, coverage: np.ndarray, stats: dict) -> np.ndarray:
+    """The frame's coverage (H, W) f4 with the captures' own at its silhouette: the covered
+    pixels pix (Q,) i8 within one pixel of an uncovered one (alpha < 0.5 in the 3 x 3
+    neighbourhood, outside the frame uncovered) take their look-ups' captured coverage
+    (coverage (Q,), :attr:`srf.render.execute.ExecStats.coverage`: the cameras' mask samples),
+    as opacity hulls do, instead of the splats' falloff; the rest keep the splats'. Inside the
+    silhouette the hull projects into every mask, so the captures would say 1 there (and at an
+    occlusion boundary inside the frame the surface behind covers the pixel). A pixel that this
+    would leave uncovered inside covered ones keeps the splats' coverage (no new pinholes)."""
+    from scipy.ndimage import convolve, minimum_filter
+
+    out = alpha.copy()
+    stats["pixels_silhouette"] = 0
+    if not len(pix):
+        return out
+    H, W = alpha.shape
+    # the covered pixels' box and a pixel around it (outside it nothing changes)
+    rows, cols = np.divmod(pix, W)
+    r0, r1 = max(int(rows.min()) - 1, 0), min(int(rows.max()) + 2, H)
+    c0, c1 = max(int(cols.min()) - 1, 0), min(int(cols.max()) + 2, W)
+    box = alpha[r0:r1, c0:c1]
+    lin = (rows - r0) * (c1 - c0) + (cols - c0)  # pix in the box
+    near = minimum_filter(box, size=3, mode="constant", cval=0.0).ravel()[lin] < 0.5
+    q = lin[near]
+    new = box.copy().ravel()
+    new[q] = np.clip(coverage[near], 0.0, 1.0)
+    # a pixel the captures leave uncovered but the new coverage encloses (6 of its 8
+    # neighbours covered) would be a pinhole again (a thin part, minified): it keeps the splats'
+    cov = (new > 0.5).reshape(box.shape)
+    nbr = convolve(cov.astype(np.int8), np.ones((3, 3), np.int8), mode="constant") - cov
+    back = q[~cov.reshape(-1)[q] & (nbr.reshape(-1)[q] >= 6) & (box.reshape(-1)[q] > 0.5)]
+    new[back] = box.reshape(-1)[back]
+    out[r0:r1, c0:c1] = new.reshape(box.shape)
+    stats["pixels_silhouette"] = int(len(q) - len(back))
+    return out
+
+
 def _uniform(J, keep) -> bool:
     """True when every kept surfel's Jacobian J (N, 3, 3) is the same matrix (to 1e-6
     relative): the warp moves the object as a whole (identity, rigid or affine), keeping what
@@ -493,11 +530,12 @@ class Renderer:
         stats["ms_gbuffer"] += 1e3 * (time.perf_counter() - t0)
         t0 = time.perf_counter()
         radiance, es = execute(pops, self.source, len(pts), order=opt.order, cache=self.cache,
-                               simulate_naive=opt.naive_stats, renormalize=True)
+                               simulate_naive=opt.naive_stats, renormalize=True, coverage=True)
         self._exec_stats(es, stats)
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
         _checked_radiance(radiance, "pixels")
         H, W = img.id.shape
+        alpha = _silhouette_alpha(img.alpha, pts.pix, es.coverage, stats)
         rgb = np.zeros((H * W, 3), np.float32)
         rgb[pts.pix] = radiance
         stats["pixels_shaded"] = len(pts)
@@ -505,7 +543,7 @@ class Renderer:
         if len(es.unsampled):
             gbuffer.fill_unsampled(rgb, pts.pix[es.unsampled], pts.pix, W)
         stats["ms_total"] = 1e3 * (time.perf_counter() - t_all)
-        return Frame(rgb=rgb.reshape(H, W, 3), alpha=img.alpha, depth=img.depth, stats=stats)
+        return Frame(rgb=rgb.reshape(H, W, 3), alpha=alpha, depth=img.depth, stats=stats)
 
     def _pixel_sampling(self, camera: Camera, pa) -> str:
         """The per-pixel look-ups' sampling: the options', or with "auto" bilinear where the
