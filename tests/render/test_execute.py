@@ -561,6 +561,17 @@ def test_decode_and_exec_twins(store, source):
     assert a[1] == b[1] and np.array_equal(a[2], b[2]) and a[1] == np.count_nonzero(~a[2])
     np.testing.assert_allclose(a[3], b[3], rtol=1e-12)  # each op's coverage sum
     np.testing.assert_array_equal(a[3] > 1e-3, a[2])
+    # the surfels' coverage: ops weighted by their entry groups' luminance (some groups empty)
+    H = 40
+    cnt = rng.integers(0, 5, H)
+    ent_start = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+    ent_w = rng.random((int(ent_start[-1]), 3)).astype(np.float32)
+    op_ent = rng.integers(0, H, n).astype(np.int64)
+    op_den = rng.uniform(0.0, 1.3, n)  # above 1 counts as 1
+    ca = kern.op_coverage(op_den, osurf, ent_start, ent_w, op_ent, 35)
+    cb = kern.op_coverage_ref(op_den, osurf, ent_start, ent_w, op_ent, 35)
+    np.testing.assert_allclose(ca, cb, rtol=1e-6, atol=1e-7)
+    assert np.all(ca[30:] == 0) and np.all((ca >= 0) & (ca <= 1)) and np.ptp(ca[:30]) > 0.1
 
 
 def test_dense_merged_ops_matches_its_twin_and_the_merge_of_raw_ops():

@@ -1026,6 +1026,56 @@ def reduce_ops(frag_start, num, den, op_surfel, n_surfels, min_den):
     return out, empty, ok, dsum
 
 
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+
+
+@numba.njit(cache=True, nogil=True)
+def _group_weights_range(h0, h1, ent_start, ent_w, luma, out):
+    """Groups h0 <= h < h1 of :func:`op_coverage`: the luminance of their entries' weights."""
+    for h in range(h0, h1):
+        acc = 0.0
+        for e in range(ent_start[h], ent_start[h + 1]):
+            acc += luma[0] * ent_w[e, 0] + luma[1] * ent_w[e, 1] + luma[2] * ent_w[e, 2]
+        out[h] = acc
+
+
+@numba.njit(cache=True)
+def _coverage_reduce(op_den, op_surfel, op_ent, grp_w, n_surfels):
+    num = np.zeros(n_surfels, np.float64)
+    den = np.zeros(n_surfels, np.float64)
+    for m in range(op_den.shape[0]):
+        w = grp_w[op_ent[m]]
+        s = op_surfel[m]
+        num[s] += w * min(op_den[m], 1.0)
+        den[s] += w
+    out = np.zeros(n_surfels, np.float32)
+    for s in range(n_surfels):
+        if den[s] > 0.0:
+            out[s] = np.float32(num[s] / den[s])
+    return out
+
+
+def op_coverage(op_den, op_surfel, ent_start, ent_w, op_ent, n_surfels):
+    """Per surfel (n_surfels,) f4: the mean of its operations' coverage sums op_den (G,) f8
+    (:func:`reduce_ops`; at most 1 counts), weighted by each operation's weight, the luminance
+    (Rec. 709) of its entry group's RGB weights (ent_start (H + 1,) i8, ent_w (E, 3) f4; op_ent
+    (G,) i8 each op's group); 0 for a surfel without operations or weight."""
+    grp_w = np.empty(len(ent_start) - 1, np.float64)
+    run_ranges(_group_weights_range, 0, len(grp_w), ent_start, ent_w, _LUMA, grp_w)
+    return _coverage_reduce(op_den, op_surfel, op_ent, grp_w, int(n_surfels))
+
+
+def op_coverage_ref(op_den, op_surfel, ent_start, ent_w, op_ent, n_surfels):
+    """NumPy twin of :func:`op_coverage`."""
+    lum = np.asarray(ent_w, np.float64) @ _LUMA
+    csum = np.concatenate([[0.0], np.cumsum(lum)])
+    w = (csum[ent_start[1:]] - csum[ent_start[:-1]])[np.asarray(op_ent, np.int64)]
+    num = np.bincount(op_surfel, weights=w * np.minimum(op_den, 1.0), minlength=n_surfels)
+    den = np.bincount(op_surfel, weights=w, minlength=n_surfels)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(den > 0, num / den, 0.0).astype(np.float32)
+
+
 def reduce_ops_ref(frag_start, num, den, op_surfel, n_surfels, min_den):
     """NumPy twin of :func:`reduce_ops`."""
     G = len(op_surfel)

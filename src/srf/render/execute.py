@@ -117,7 +117,7 @@ class _Impl:
     def __init__(self, ref: bool):
         suf = "_ref" if ref else ""
         for name in ("op_fragments", "compact_fragments", "counting_sort", "merge_ops", "arena_access",
-                     "decode_chunks", "exec_fragments", "reduce_ops"):
+                     "decode_chunks", "exec_fragments", "reduce_ops", "op_coverage"):
             setattr(self, name, getattr(_k, name + suf))
         # one-thread variants (the same per-item code) for batches too small for a parallel launch
         self.decode_chunks_serial = _k.decode_chunks_ref if ref else _k.decode_chunks_serial
@@ -191,20 +191,6 @@ def renormalize_empty(rad, ok, op_surfel, ent_start, ent_w, op_ent=None) -> np.n
         scale = np.where(w_ok > 0, w_all / w_ok, 1.0)
     rad[hit] *= scale
     return hit[(w_all.sum(axis=1) > 0) & (w_ok.sum(axis=1) == 0)].astype(np.int64)
-
-
-def _coverage(op_den, op_surfel, ent_start, ent_w, op_ent, n_surfels: int) -> np.ndarray:
-    """Per surfel (n_surfels,) f4: the mean of its operations' mask samples op_den (G,) (at most
-    1), weighted by the luminance of each operation's entries' RGB weights (ent_w summed over
-    its entry group ``op_ent``, or group g = op g when None)."""
-    lum = np.asarray(ent_w, np.float64) @ np.array([0.2126, 0.7152, 0.0722])
-    csum = np.concatenate([[0.0], np.cumsum(lum)])
-    grp_w = csum[ent_start[1:]] - csum[ent_start[:-1]]  # each entry group's weight
-    w = grp_w if op_ent is None else grp_w[np.asarray(op_ent, np.int64)]
-    num = np.bincount(op_surfel, weights=w * np.minimum(op_den, 1.0), minlength=n_surfels)
-    den = np.bincount(op_surfel, weights=w, minlength=n_surfels)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(den > 0, num / den, 0.0).astype(np.float32)
 
 
 def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
@@ -354,7 +340,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     if renormalize and st.empty_ops:
         st.unsampled = renormalize_empty(rad, op_ok, op_surfel, ent_start, ent_w, op_ent)
     if coverage:
-        st.coverage = _coverage(op_den, op_surfel, ent_start, ent_w, op_ent, int(n_surfels))
+        st.coverage = kern.op_coverage(op_den, op_surfel, ent_start, np.ascontiguousarray(ent_w, np.float32),
+                                       np.ascontiguousarray(op_ent, np.int64), int(n_surfels))
     t1 = time.perf_counter()
     st.seconds_reduce = t1 - t0
     st.source_calls = getattr(getattr(source, "stats", None), "calls", 0) - calls0
