@@ -51,7 +51,9 @@ from srf._kernels.ulr import (  # noqa: F401 (the prior's names are re-exported)
     blend_weights_ref,
     cube_cell,
     cube_cells,
+    light_select_ref,
     light_table,
+    prior_gain_cams_ref,
 )
 
 # surfels per parallel task of the kernels that need scratch buffers (allocated once per task)
@@ -603,8 +605,6 @@ def light_dense_views_ref(p, L, has_L, kind, vec, rgb, att, cams, set_of, D, k, 
     (out, bad)): the sources of :func:`light_dense_ref`, the selection of
     :func:`srf._kernels.ulr.light_select_ref` over each camera's view's set (dense over all its
     lights) and the gains of :func:`srf._kernels.ulr.prior_gain_cams_ref`."""
-    from srf._kernels.ulr import light_select_ref, prior_gain_cams_ref
-
     n, kc = cams.shape
     Lr = D.shape[2]
     Dv = np.ascontiguousarray(np.asarray(D, np.float64)[set_of])  # (V, 3, Lr) per view

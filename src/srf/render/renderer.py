@@ -251,8 +251,12 @@ class Renderer:
             packed = pack_lights(lights, env_dirs, env_rgb, mapped=L is not None or n0 is not None)
             dense = ulr.dense_light_weights(p, L, packed, rig, k, self._light_cand, out, n0)
         else:
-            dense = ulr.dense_light_weights(p, L, pack_lights(lights, mapped=True), rig, k, self._light_cand,
-                                            out, n0)
+            if lights:
+                dense = ulr.dense_light_weights(p, L, pack_lights(lights, mapped=True), rig, k, self._light_cand,
+                                                out, n0)
+            else:  # the environment alone
+                dense = out
+                dense.fill(0.0)
             w_env = self._env_weights(p, L, env_dirs, env_rgb, stats)
             if n0 is None:
                 dense += w_env
@@ -789,8 +793,6 @@ class Renderer:
         of :func:`srf.render.ops.ops_per_camera`. With the cosine prior, each new light's
         weights over a camera's set are scaled by the prior's gain over that set (an
         environment's samples too, one by one)."""
-        from srf._kernels import frame as _kf
-
         t0 = time.perf_counter()
         rig, k = self.light_rig, self.options.k_lights
         n0 = self._prior_normals(a)
