@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from srf._kernels.pool import borrow, keep, run_ranges
+from srf._kernels.prefetch import prefetch
 
 
 @numba.njit(nogil=True)
@@ -83,3 +84,31 @@ def test_borrowed_arrays_read_the_same_data():
     out = np.zeros(1)
     _borrowed_sum(x, out)
     assert out[0] == pytest.approx(float(np.dot(x, np.arange(1000.0))), rel=1e-12)
+
+
+@numba.njit
+def _prefetched_sum(x, ahead):
+    s = 0.0
+    for i in range(x.shape[0]):
+        if i + ahead < x.shape[0]:
+            prefetch(x, np.uint64(i + ahead))
+        s += x[i]
+    return s
+
+
+@numba.njit
+def _plain_sum(x):
+    s = 0.0
+    for i in range(x.shape[0]):
+        s += x[i]
+    return s
+
+
+def test_prefetch_is_a_hint_that_changes_no_value():
+    x = np.random.default_rng(3).random(10_000)
+    assert _prefetched_sum(x, 16) == _plain_sum(x)  # the same sum, in the same order
+
+
+def test_prefetch_takes_only_contiguous_arrays():
+    with pytest.raises(numba.core.errors.TypingError):
+        _prefetched_sum(np.zeros((100, 2))[:, 0], 4)

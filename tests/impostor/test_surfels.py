@@ -31,8 +31,10 @@ from srf.impostor.surfels import (
     rodrigues_from_matrix,
     sample_surfels,
     spacing_from_rig,
+    spatial_order,
     unpack_bits,
 )
+from srf.impostor.surfels import _spread_bits
 from srf.raycast import RayCaster
 from srf.rig import PRESETS
 
@@ -126,6 +128,34 @@ def test_surfel_spacing_is_near_uniform(sphere_impostor):
     # a near-uniform density: about one surfel per (0.9 h)^2 of area
     area = 4 * np.pi * 0.7**2
     assert 0.6 < len(s) * h * h / area < 1.2
+
+
+def test_spread_bits_moves_bit_i_to_bit_3i():
+    x = np.random.default_rng(1).integers(0, 2**21, 500)
+    naive = np.array([sum(((int(v) >> i) & 1) << (3 * i) for i in range(21)) for v in x], np.uint64)
+    np.testing.assert_array_equal(_spread_bits(x), naive)
+
+
+def test_spatial_order_is_a_z_curve_of_the_points():
+    g = np.arange(8, dtype=np.float64)
+    p = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    rng = np.random.default_rng(2)
+    p = p[rng.permutation(len(p))]
+    o = spatial_order(p)
+    np.testing.assert_array_equal(np.sort(o), np.arange(len(p)))
+    q = p[o].astype(int)
+    # on a 2^k grid the Morton curve visits each octant, recursively, before the next: the first
+    # 8 points are the unit cube at the origin, the first 64 the cube of side 4
+    assert {tuple(r) for r in q[:8]} == {(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)}
+    assert (q[:64] < 4).all() and (q[64:] >= 0).all() and not (q[64:128] < 4).all()
+    assert len(spatial_order(np.zeros((0, 3)))) == 0
+
+
+def test_sample_surfels_are_stored_along_the_surface(sphere_impostor):
+    _, _, s, _, _ = sphere_impostor
+    # consecutive surfels are neighbours in space (a random order puts them ~ the radius apart)
+    step = np.linalg.norm(np.diff(s.p0.astype(np.float64), axis=0), axis=1)
+    assert np.median(step) < 2.0 * s.spacing
 
 
 def test_frames(sphere_impostor):

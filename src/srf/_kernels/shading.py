@@ -49,6 +49,7 @@ import numpy as np
 
 from srf._kernels.codec import _row_coefs, unpack_slots
 from srf._kernels.pool import run_ranges
+from srf._kernels.prefetch import prefetch
 
 # --------------------------------------------------------------------------------------------
 # bilinear corners and fragments
@@ -790,6 +791,12 @@ def decode_chunks_ref(coef, basis, scale, color, rank, wide, mask, chunks, offs,
 # --------------------------------------------------------------------------------------------
 
 
+#: How many fragments ahead the execution prefetches an entry group's offsets and its entries
+#: (far enough to cover a memory latency, near enough to stay in the L1 cache).
+PF_ENTRIES = 4
+PF_START = 12
+
+
 @numba.njit(cache=True, fastmath=True, inline="always")
 def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x, op_y, op_ent,
                 ent_start, ent_light, ent_w, widths, A8, Af, Ai, T, nc, L, nty, ntx, num, den, P, G):
@@ -801,7 +808,23 @@ def _exec_range(a0, a1, pos_frag, pos_off, frag_op, frag_chunk, frag_mask, op_x,
     k_me = -1
     k_o = -1
     k_tl = -1
+    ew = ent_w.reshape(ent_w.shape[0] * 3)
     for p in range(a0, a1):
+        # the entry groups of later fragments lie anywhere in memory (chunk order is not their
+        # order): fetch a group's offsets PF_START ahead and its entries PF_ENTRIES ahead
+        if p + PF_START < a1:
+            prefetch(ent_start, np.uint64(op_ent[frag_op[pos_frag[p + PF_START]]]))
+        if p + PF_ENTRIES < a1:
+            mq = op_ent[frag_op[pos_frag[p + PF_ENTRIES]]]
+            e0 = ent_start[mq]
+            e1 = ent_start[mq + 1]
+            if e1 > e0:
+                for e in range(e0, e1, 16):  # 16 entries: 3 lines of weights, 1 of lights
+                    prefetch(ew, np.uint64(3 * e))
+                    prefetch(ew, np.uint64(3 * e + 16))
+                    prefetch(ew, np.uint64(3 * e + 32))
+                    prefetch(ent_light, np.uint64(e))
+                prefetch(ew, np.uint64(3 * e1 - 1))
         f = pos_frag[p]
         o = pos_off[p]
         m = frag_op[f]

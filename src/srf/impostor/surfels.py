@@ -220,6 +220,37 @@ def dense_samples(vertices, faces, count: int, rng: np.random.Generator):
     return p, n
 
 
+#: Bits per axis of the Morton code that orders surfels (:func:`spatial_order`): 2^21 cells per
+#: side, below any surfel spacing a store can hold.
+MORTON_BITS = 21
+
+
+def _spread_bits(x: np.ndarray) -> np.ndarray:
+    """The integers x (N,) below 2^21 with two zero bits inserted after each bit (bit i moves to
+    bit 3 i): (N,) uint64."""
+    x = x.astype(np.uint64) & np.uint64(0x1FFFFF)
+    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
+        x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+    return x
+
+
+def spatial_order(p: np.ndarray) -> np.ndarray:
+    """(N,) i8 the order of the points p (N, 3) along a Morton (Z-order) curve of their
+    bounding box (ties by index). Surfels stored in it are near in memory where they are near
+    in space, so the per-surfel reads of a frame (the surfels of a patch that one acquisition
+    tile or one output tile sees) fall into a few contiguous ranges instead of all over the
+    arrays."""
+    p = np.asarray(p, np.float64)
+    if len(p) == 0:
+        return np.zeros(0, np.int64)
+    lo = p.min(axis=0)
+    ext = max(float((p.max(axis=0) - lo).max()), 1e-300)
+    q = np.clip(np.floor((p - lo) / ext * (2**MORTON_BITS - 1)), 0, 2**MORTON_BITS - 1).astype(np.uint64)
+    key = _spread_bits(q[:, 0]) | (_spread_bits(q[:, 1]) << np.uint64(1)) | (_spread_bits(q[:, 2]) << np.uint64(2))
+    return np.argsort(key, kind="stable")
+
+
 def sample_surfels(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -252,6 +283,8 @@ def sample_surfels(
     r = POISSON_FACTOR * spacing
     cell, nbr = _grid_cells(p, r)
     keep = poisson_eliminate(p, n, r, -0.5, cell, nbr)
+    keep = np.flatnonzero(keep)
+    keep = keep[spatial_order(p[keep])]  # stored in space-filling-curve order
     p, n = p[keep], n[keep]
     u, vv, n, r0 = frames_from_normals(n)
     rad = radius_factor * spacing

@@ -253,6 +253,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
         op_surfel, op_cam, op_x, op_y = ops.surfel, ops.cam, ops.x, ops.y
         ent_start, ent_light, ent_w = np.arange(len(ops) + 1, dtype=np.int64), ops.light, ops.rgb
     st.merged_ops = len(op_surfel)
+    # the execution kernel prefetches entries by flat index: C order
+    ent_start, ent_light, ent_w = (np.ascontiguousarray(a) for a in (ent_start, ent_light, ent_w))
     if op_ent is None:
         op_ent = np.arange(len(op_surfel), dtype=np.int64)
 
