@@ -733,6 +733,12 @@ def test_merged_ops_check_and_its_scan():
         same(m)
         with pytest.raises(InputError, match=msg.replace("(", r"\(").replace(")", r"\)").replace(".", r"\.")):
             m.check(50, 7, 9)
+        # the renderer's own entries skip the entries' scan; what indexes memory is still tested
+        if name in ("light", "w"):
+            m.check(50, 7, 9, entries=False)
+        else:
+            with pytest.raises(InputError):
+                m.check(50, 7, 9, entries=False)
     empty = MergedOps(*(np.zeros(0, t) for t in (np.int32, np.int32, np.float32, np.float32)),
                       ent_start=np.zeros(1, np.int64), ent_light=np.zeros(0, np.int32),
                       ent_w=np.zeros((0, 3), np.float32))

@@ -6,6 +6,7 @@ their NumPy twins, an end-to-end check on the tiny virtual light stage, and the 
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -961,3 +962,31 @@ def test_direction_index_api():
     for other in lb[1:]:
         np.testing.assert_array_equal(other.light, lb[0].light)
         np.testing.assert_array_equal(other.w, lb[0].w)
+
+
+@numba.njit
+def _atan2_many(s, c, out):
+    for i in range(s.shape[0]):
+        out[i] = kern._atan2_pos(s[i], c[i])
+
+
+def test_angle_arctangent_is_atan2_to_a_few_ulps_and_its_twin_bit_for_bit():
+    """The penalties' arctangent (a polynomial after an octant reduction) against NumPy's
+    atan2 over the whole half turn, at tiny angles (where the penalties need relative accuracy)
+    and at the octant edges; the NumPy twin computes the same bits."""
+    rng = np.random.default_rng(31)
+    t = np.concatenate([rng.uniform(0, np.pi, 200_000), np.geomspace(1e-300, 1e-2, 500),
+                        np.pi - np.geomspace(1e-15, 1e-2, 500),
+                        np.pi / 8 * np.arange(9) + rng.uniform(-1e-9, 1e-9, 9)])
+    t = np.clip(t, 0.0, np.pi)
+    r = rng.uniform(1e-3, 1e3, len(t))
+    s, c = r * np.sin(t), r * np.cos(t)
+    s, c = np.append(s, 0.0), np.append(c, 0.0)
+    got = np.empty_like(s)
+    _atan2_many(s, c, got)
+    ref = np.arctan2(s, c)
+    assert np.abs(got - ref).max() < 2e-15
+    small = ref < 1e-2
+    assert (np.abs(got - ref)[small] / np.maximum(ref[small], 1e-300)).max() < 4e-15
+    assert got[-1] == 0.0
+    np.testing.assert_array_equal(kern._atan2_pos_ref(s, c), got)

@@ -25,8 +25,8 @@ decides a discrete outcome (culling, light selection); elsewhere they agree to f
 The light selection is the one routine of :func:`srf._kernels.ulr.light_select` and
 ``light_select_fast`` (``srf._kernels.ulr._rank_lights``: the k + 1 smallest float64 keys
 ``-l . d_j`` by (key, index), ties keeping the lower index, here among the direction index's
-candidates of the cell), and so is the finish (``_weigh_lights``: exact atan2 penalties and
-:func:`srf._kernels.ulr.blend_weights`); the weights are rounded to float32 before the scatter,
+candidates of the cell), and so is the finish (``_light_penalties``: exact angle penalties,
+then :func:`srf._kernels.ulr.blend_weights`); the weights are rounded to float32 before the scatter,
 as the old path stored them, so the dense weights come out the same bits.
 """
 
@@ -47,7 +47,9 @@ from srf._kernels.ulr import (  # noqa: F401 (the prior's names are re-exported)
     _angle_ref,
     _rank_lights,
     _take_ranked,
+    _light_penalties,
     _weigh_lights,
+    blend_weights,
     blend_weights_ref,
     cube_cell,
     cube_cells,
@@ -419,7 +421,11 @@ def _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, Ls):
 def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count,
                         cand_dir, out, n0, prior, bad):
     """Blocks b0 <= b < b1 of _BLOCK surfels of :func:`light_dense` into out and bad (the
-    arrays borrowed, the scratch buffers shared by the blocks: srf._kernels.pool.borrow)."""
+    arrays borrowed, the scratch buffers shared by the blocks: srf._kernels.pool.borrow).
+
+    A surfel's sources go through each step together (directions, selections, penalties,
+    weights): the steps of one source form a chain of square roots and divisions, those of
+    different sources are independent, so the processor overlaps them."""
     n = p.shape[0]
     S = kind.shape[0]
     Lr = D.shape[1]
@@ -427,11 +433,12 @@ def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_
     p, L, kind, vec, rgb, att, D = borrow(p), borrow(L), borrow(kind), borrow(vec), borrow(rgb), borrow(att), borrow(D)
     cand, count, cand_dir, n0, bad = borrow(cand), borrow(count), borrow(cand_dir), borrow(n0), borrow(bad)
     dense_f = borrow(out).reshape((n, Lr * 3))
-    own = (np.arange(Lr).astype(cand.dtype), np.empty(Lr * 3), np.empty(Lr), np.empty(kk), np.empty(kk, np.int64),
-           np.empty(kk), np.empty(k), np.ascontiguousarray(base))
+    own = (np.arange(Lr).astype(cand.dtype), np.empty(Lr * 3), np.empty(Lr), np.empty(kk),
+           np.empty((S, kk), np.int64), np.empty((S, kk)), np.empty(k), np.ascontiguousarray(base),
+           np.empty((S, 8)), np.empty(S, np.int64))
     base_f = borrow(own[7]).reshape(Lr * 3)
     all_ids, acc, kb, sk = borrow(own[0]), borrow(own[1]), borrow(own[2]), borrow(own[3])
-    sc, pen, wb = borrow(own[4]), borrow(own[5]), borrow(own[6])
+    scs, pens, wb, src, ms = borrow(own[4]), borrow(own[5]), borrow(own[6]), borrow(own[8]), borrow(own[9])
     for b in range(b0, b1):
         for s in range(b * _BLOCK, min(n, (b + 1) * _BLOCK)):
             for e in range(Lr * 3):
@@ -439,15 +446,29 @@ def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_
             px = np.float64(p[s, 0])
             py = np.float64(p[s, 1])
             pz = np.float64(p[s, 2])
+            Ls = L[s]
+            # 1. each source's direction at the surfel (mapped) and its intensity there
             for q in range(S):
-                use, lx, ly, lz, ll, e0, e1, e2 = _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, L[s])
+                use, lx, ly, lz, ll, e0, e1, e2 = _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, Ls)
+                src[q, 0] = use
+                src[q, 1] = lx
+                src[q, 2] = ly
+                src[q, 3] = lz
+                src[q, 4] = ll
+                src[q, 5] = e0
+                src[q, 6] = e1
+                src[q, 7] = e2
+            # 2. its k + 1 best lights (the routines of light_select); the candidates: the
+            # index's list of the direction's cell, with their directions as contiguous rows,
+            # or all lights (an extreme |l|, as light_select_fast)
+            for q in range(S):
+                ms[q] = 0
+                use = int(src[q, 0])
                 if use != SOURCE_OK:
                     if use == SOURCE_BAD:
                         bad[s] = True
                     continue
-                # the k + 1 best lights and their weights (the routines of light_select); the
-                # candidates: the index's list of the direction's cell, with their directions
-                # as contiguous rows, or all lights (an extreme |l|, as light_select_fast)
+                lx, ly, lz, ll = src[q, 1], src[q, 2], src[q, 3], src[q, 4]
                 if ll > LL_MIN and ll < LL_MAX:
                     g = cube_cell(lx, ly, lz, n_face)
                     nc = count[g]
@@ -457,11 +478,20 @@ def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_
                     nc = Lr
                     Dg = D
                     ig = all_ids
-                m = _rank_lights(lx, ly, lz, Dg, ig, nc, False, kk, kb, sk, sc)
-                _weigh_lights(lx, ly, lz, D, sc, m, k, pen, wb)
+                ms[q] = _rank_lights(lx, ly, lz, Dg, ig, nc, False, kk, kb, sk, scs[q])
+            # 3. their exact penalties, 4. their weights (with the prior's gain), accumulated
+            for q in range(S):
+                _light_penalties(src[q, 1], src[q, 2], src[q, 3], D, scs[q], ms[q], pens[q])
+            for q in range(S):
+                m = ms[q]
+                if m == 0:
+                    continue
+                sc = scs[q]
+                blend_weights(pens[q], m, k, wb)
                 g = 1.0
                 if prior:
-                    g = _prior_gain(n0[s, 0], n0[s, 1], n0[s, 2], lx, ly, lz, D, sc, m, k, wb)
+                    g = _prior_gain(n0[s, 0], n0[s, 1], n0[s, 2], src[q, 1], src[q, 2], src[q, 3], D, sc, m, k, wb)
+                e0, e1, e2 = src[q, 5], src[q, 6], src[q, 7]
                 for r in range(min(m, k)):
                     j = sc[r]
                     w = np.float64(np.float32(wb[r])) * g  # the light weights are float32

@@ -197,7 +197,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
             cache_bytes: int | None = DEFAULT_CACHE_BYTES, order: str = "sorted", *,
             merge: bool = True, cache: ChunkCache | None = None, simulate_naive: bool = True,
             min_coverage: float = MIN_COVERAGE, impl: str = "numba",
-            renormalize: bool = False, coverage: bool = False) -> tuple[np.ndarray, ExecStats]:
+            renormalize: bool = False, coverage: bool = False,
+            check_entries: bool = True) -> tuple[np.ndarray, ExecStats]:
     """Execute shading operations; returns per-surfel radiance (n_surfels, 3) f32 and stats.
 
     ops: the frame's operations, ShadingOps or already merged :class:`MergedOps` (indices
@@ -214,7 +215,8 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     did sample (:func:`renormalize_empty`; ULR's treatment of invalid samples), and a surfel
     whose operations are all empty is listed in ``stats.unsampled`` (the renderer does not
     splat it: black otherwise). coverage: also give each surfel's captured coverage
-    (``stats.coverage``).
+    (``stats.coverage``). check_entries=False: merged ops whose light entries the renderer
+    built skip their scan (:meth:`MergedOps.check`; a pass over all entries each frame).
     """
     t_start = time.perf_counter()
     if not isinstance(ops, (ShadingOps, MergedOps)):
@@ -230,7 +232,10 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
         raise InputError(f"execute: min_coverage must be finite and >= 0, got {min_coverage!r}")
     kern = _IMPLS[impl]
     geom = source.geometry
-    ops.check(int(n_surfels), geom.n_views, geom.n_lights)  # before len(): it indexes by ent_of
+    if premerged:  # before len(): it indexes by ent_of
+        ops.check(int(n_surfels), geom.n_views, geom.n_lights, entries=check_entries)
+    else:
+        ops.check(int(n_surfels), geom.n_views, geom.n_lights)
     st = ExecStats(ops=len(ops), slot_bytes=geom.slot_bytes)
     if cache is None:
         widths = source.row_widths() if hasattr(source, "row_widths") else None

@@ -121,15 +121,20 @@ class MergedOps:
     def n_ops(self) -> int:
         return int(self.surfel.shape[0])
 
-    def check(self, n_surfels: int, n_views: int, n_lights: int) -> None:
+    def check(self, n_surfels: int, n_views: int, n_lights: int, entries: bool = True) -> None:
         """Raise :class:`InputError` unless indices are in range, values finite and the entry
-        ranges consistent (one pass over each array: :func:`srf._kernels.shading.scan_merged`)."""
+        ranges consistent (one pass over each array: :func:`srf._kernels.shading.scan_merged`).
+        ``entries=False`` leaves out the scan of the light entries' lights and weights (for
+        entries the renderer built from the store's own light set: their lights are its
+        indices by construction, and a non-finite weight gives a non-finite radiance, which
+        the renderer refuses); the ops' own arrays, which index memory, are still tested."""
         G = self.n_ops
         Hg = G if self.ent_of is None else len(self.ent_start) - 1
+        skip = not entries
         arrs = [np.ascontiguousarray(a).reshape(-1) for a in
-                (self.surfel, self.cam, self.ent_light,
+                (self.surfel, self.cam, self.ent_light[:0] if skip else self.ent_light,
                  np.zeros(0, np.int64) if self.ent_of is None else self.ent_of,
-                 self.ent_start, self.x, self.y, self.ent_w)]
+                 self.ent_start, self.x, self.y, self.ent_w[:0] if skip else self.ent_w)]
         for a in arrs[:5]:
             if a.dtype.kind not in "iu":
                 raise InputError("merged ops: indices and entry offsets must be integer arrays")

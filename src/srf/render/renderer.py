@@ -534,7 +534,8 @@ class Renderer:
         stats["ms_gbuffer"] += 1e3 * (time.perf_counter() - t0)
         t0 = time.perf_counter()
         radiance, es = execute(pops, self.source, len(pts), order=opt.order, cache=self.cache,
-                               simulate_naive=opt.naive_stats, renormalize=True, coverage=True)
+                               simulate_naive=opt.naive_stats, renormalize=True, coverage=True,
+                               check_entries=False)
         self._exec_stats(es, stats)
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
         _checked_radiance(radiance, "pixels")
@@ -644,7 +645,7 @@ class Renderer:
 
         t0 = time.perf_counter()
         radiance, es = execute(frame_ops, self.source, len(a), order=opt.order, cache=self.cache,
-                               simulate_naive=opt.naive_stats, renormalize=True)
+                               simulate_naive=opt.naive_stats, renormalize=True, check_entries=False)
         self._exec_stats(es, stats)
         stats["surfels_unsampled"] = len(es.unsampled)
         stats["ms_execute"] = 1e3 * (time.perf_counter() - t0)
