@@ -555,9 +555,12 @@ def test_decode_and_exec_twins(store, source):
     # reduce
     osurf = rng.integers(0, 30, n).astype(np.int32)
     num, den = outs[0]
-    a = kern.reduce_ops(fstart, num, den, osurf, 30, 1e-3)
-    b = kern.reduce_ops_ref(fstart, num, den, osurf, 30, 1e-3)
+    ow = rng.uniform(0.2, 1.0, n).astype(np.float32)  # the ops' weights (their cameras')
+    a = kern.reduce_ops(fstart, num, den, osurf, ow, 30, 1e-3)
+    b = kern.reduce_ops_ref(fstart, num, den, osurf, ow, 30, 1e-3)
     np.testing.assert_allclose(a[0], b[0], rtol=1e-10, atol=1e-12)
+    one = kern.reduce_ops(fstart, num, den, osurf, np.ones(n, np.float32), 30, 1e-3)
+    assert np.abs(one[0] - a[0]).max() > 1e-3 * np.abs(a[0]).max()  # the weights count
     assert a[1] == b[1] and np.array_equal(a[2], b[2]) and a[1] == np.count_nonzero(~a[2])
     np.testing.assert_allclose(a[3], b[3], rtol=1e-12)  # each op's coverage sum
     np.testing.assert_array_equal(a[3] > 1e-3, a[2])
@@ -568,8 +571,8 @@ def test_decode_and_exec_twins(store, source):
     ent_w = rng.random((int(ent_start[-1]), 3)).astype(np.float32)
     op_ent = rng.integers(0, H, n).astype(np.int64)
     op_den = rng.uniform(0.0, 1.3, n)  # above 1 counts as 1
-    ca = kern.op_coverage(op_den, osurf, ent_start, ent_w, op_ent, 35)
-    cb = kern.op_coverage_ref(op_den, osurf, ent_start, ent_w, op_ent, 35)
+    ca = kern.op_coverage(op_den, osurf, ent_start, ent_w, op_ent, ow, 35)
+    cb = kern.op_coverage_ref(op_den, osurf, ent_start, ent_w, op_ent, ow, 35)
     np.testing.assert_allclose(ca, cb, rtol=1e-6, atol=1e-7)
     assert np.all(ca[30:] == 0) and np.all((ca >= 0) & (ca <= 1)) and np.ptp(ca[:30]) > 0.1
 
@@ -593,19 +596,24 @@ def test_dense_merged_ops_matches_its_twin_and_the_merge_of_raw_ops():
     b = K.dense_merged_ops_ref(dense, cam, w, xy)
     for x, y in zip(a, b):
         assert np.array_equal(x, y)
+    surfel, opc, ox, oy, es_a, el_a, ew_a, op_ent, op_w = a
+    # one entry group per surfel with ops, shared by them; each op weighs it by its camera's weight
+    assert len(es_a) - 1 == len(np.unique(surfel)) and np.all(np.diff(op_ent) >= 0)
+    assert np.array_equal(surfel[np.r_[0, np.flatnonzero(np.diff(op_ent)) + 1]], np.unique(surfel))
     # the same as merging raw operations (one per surfel, selected camera, lit light)
     s, q, j = np.nonzero((cam[:, :, None] >= 0) & (w[:, :, None] > 0) & np.any(dense != 0, axis=2)[:, None, :])
     rgb = dense[s, j] * w[s, q][:, None]
     first, es, el, ew = K.merge_ops_ref(s.astype(np.int32), cam[s, q], xy[s, q, 0], xy[s, q, 1],
                                         j.astype(np.int32), rgb.astype(np.float32), n, 20, L)
     # merge_ops lists a surfel's ops by camera, dense_merged_ops by camera slot
-    o = np.lexsort((a[1], a[0]))
-    assert np.array_equal(s[first], a[0][o]) and np.array_equal(cam[s, q][first], a[1][o])
-    cnt = np.diff(a[4])[o]
+    o = np.lexsort((opc, surfel))
+    assert np.array_equal(s[first], surfel[o]) and np.array_equal(cam[s, q][first], opc[o])
+    cnt = np.diff(es_a)[op_ent[o]]
     assert np.array_equal(np.diff(es), cnt)
-    ent = np.concatenate([np.arange(a[4][g], a[4][g + 1]) for g in o])
-    assert np.array_equal(el, a[5][ent])
-    assert np.allclose(ew, a[6][ent], rtol=1e-6, atol=0)
+    ent = np.concatenate([np.arange(es_a[g], es_a[g + 1]) for g in op_ent[o]])
+    assert np.array_equal(el, el_a[ent])
+    wt = ew_a[ent] * np.repeat(op_w[o], cnt)[:, None]
+    assert np.allclose(ew, wt, rtol=1e-6, atol=0)
 
 
 def test_scatter_light_weights_matches_its_twin():
@@ -646,6 +654,14 @@ def test_renormalize_empty_divides_by_the_sampled_share():
     # surfel 0: sampled mass (0.75, 0.75, 1.0) of (1.0, 1.0, 1.0) per channel
     np.testing.assert_allclose(rad[0], before[0] / np.array([0.75, 0.75, 1.0]))
     np.testing.assert_array_equal(rad[1:], before[1:])
+    # the same ops as one shared group per surfel, their weights factored out into op_w
+    rad2 = before.copy()
+    grp_start = np.array([0, 1, 2, 3], np.int64)  # groups: (0.5, 0.5, 0.5), (0.25, 0.25, 0.25), (1, 1, 1)
+    grp_w = np.array([[0.5, 0.5, 0.5], [0.25, 0.25, 0.25], [1.0, 1.0, 1.0]], np.float32)
+    op_ent = np.array([0, 0, 1, 2], np.int64)
+    op_w = np.array([1.5, 0.5, 1.0, 1.0], np.float32)  # surfel 0: sampled 0.75, empty 0.25
+    assert ex.renormalize_empty(rad2, ok, op_surfel, grp_start, grp_w, op_ent, op_w).tolist() == [1]
+    np.testing.assert_allclose(rad2[0], before[0] / 0.75)
 
 
 def test_execute_renormalizes_ops_outside_the_image(store, source):

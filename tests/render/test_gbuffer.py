@@ -82,18 +82,20 @@ def test_pixel_ops_match_their_twin():
     ent_start = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
     m = MergedOps(surfel=surfel, cam=rng.integers(0, V, G).astype(np.int32), x=np.zeros(G, np.float32),
                   y=np.zeros(G, np.float32), ent_start=ent_start,
-                  ent_light=np.zeros(ent_start[-1], np.int32), ent_w=np.ones((ent_start[-1], 3), np.float32))
+                  ent_light=np.zeros(ent_start[-1], np.int32), ent_w=np.ones((ent_start[-1], 3), np.float32),
+                  op_w=rng.uniform(0.1, 1.0, G).astype(np.float32))
     pts = gbuffer.PixelPoints(pix=np.arange(Q), dom=rng.integers(0, n, Q), P0=rng.uniform(-0.5, 0.5, (Q, 3)))
     for nearest in (False, True):
         a = gbuffer.pixel_ops(m, pts, rig, nearest)
         b = gbuffer.pixel_ops(m, pts, rig, nearest, impl="ref")
-        for name in ("surfel", "cam", "x", "y", "ent_of"):
+        for name in ("surfel", "cam", "x", "y", "ent_of", "op_w"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
         a.check(Q, V, 1)
         # each pixel carries exactly its surfel's operations, at its own projection
         assert a.n_ops == int(np.bincount(surfel, minlength=n)[pts.dom].sum())
         q = a.surfel
         np.testing.assert_array_equal(m.surfel[a.ent_of], pts.dom[q])
+        np.testing.assert_array_equal(a.op_w, m.op_w[a.ent_of])  # (here ops and groups are one to one)
         if not nearest:
             for k in rng.integers(0, a.n_ops, 20):
                 xy, _ = cams[a.cam[k]].project(pts.P0[q[k]][None])

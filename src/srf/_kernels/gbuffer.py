@@ -106,8 +106,8 @@ def _pixel_op_offsets(dom, first):
 
 
 @numba.njit(cache=True, nogil=True)
-def _pixel_ops_range(q0, q1, dom, P0, first, order, op_cam, op_ent, Pm, nearest, off, o_q, o_cam, o_x, o_y,
-                     o_ent):
+def _pixel_ops_range(q0, q1, dom, P0, first, order, op_cam, op_ent, op_w, Pm, nearest, off, o_q, o_cam, o_x,
+                     o_y, o_ent, o_w):
     """Pixels q0 <= q < q1 of :func:`pixel_ops` into its outputs at off[q]."""
     for q in range(q0, q1):
         k = off[q]
@@ -131,14 +131,16 @@ def _pixel_ops_range(q0, q1, dom, P0, first, order, op_cam, op_ent, Pm, nearest,
             o_x[k] = x
             o_y[k] = y
             o_ent[k] = op_ent[g]
+            o_w[k] = op_w[g]
             k += 1
 
 
-def pixel_ops(dom, P0, first, order, op_cam, op_ent, Pm, nearest):
+def pixel_ops(dom, P0, first, order, op_cam, op_ent, op_w, Pm, nearest):
     """dom (Q,) i8 each pixel's surfel; P0 (Q, 3) f8 its point; the surfels' operations
     ``order[first[s]:first[s + 1]]`` (first (n + 1,) i8, order (G,) i8), op_cam (G,) i4,
-    op_ent (G,) i8; Pm (V, 3, 4) f8 the cameras' projections; nearest snaps to pixel centres.
-    Returns the pixel ops: surfel (pixel) (G',) i4, cam (G',) i4, x, y (G',) f4, ent_of (G',) i8."""
+    op_ent (G,) i8, op_w (G,) f4; Pm (V, 3, 4) f8 the cameras' projections; nearest snaps to
+    pixel centres. Returns the pixel ops: surfel (pixel) (G',) i4, cam (G',) i4, x, y (G',) f4,
+    ent_of (G',) i8, op_w (G',) f4."""
     off = _pixel_op_offsets(dom, first)
     total = int(off[-1])
     o_q = np.empty(total, np.int32)
@@ -146,12 +148,13 @@ def pixel_ops(dom, P0, first, order, op_cam, op_ent, Pm, nearest):
     o_x = np.empty(total, np.float32)
     o_y = np.empty(total, np.float32)
     o_ent = np.empty(total, np.int64)
-    run_ranges(_pixel_ops_range, 0, dom.shape[0], dom, P0, first, order, op_cam, op_ent, Pm, bool(nearest), off,
-               o_q, o_cam, o_x, o_y, o_ent)
-    return o_q, o_cam, o_x, o_y, o_ent
+    o_w = np.empty(total, np.float32)
+    run_ranges(_pixel_ops_range, 0, dom.shape[0], dom, P0, first, order, op_cam, op_ent, op_w, Pm, bool(nearest),
+               off, o_q, o_cam, o_x, o_y, o_ent, o_w)
+    return o_q, o_cam, o_x, o_y, o_ent, o_w
 
 
-def pixel_ops_ref(dom, P0, first, order, op_cam, op_ent, Pm, nearest):
+def pixel_ops_ref(dom, P0, first, order, op_cam, op_ent, op_w, Pm, nearest):
     """NumPy twin of :func:`pixel_ops`."""
     k = first[dom + 1] - first[dom]
     q = np.repeat(np.arange(len(dom), dtype=np.int64), k)
@@ -164,4 +167,4 @@ def pixel_ops_ref(dom, P0, first, order, op_cam, op_ent, Pm, nearest):
     if nearest:
         x, y = np.floor(x) + 0.5, np.floor(y) + 0.5
     return (q.astype(np.int32), cam.astype(np.int32), x.astype(np.float32), y.astype(np.float32),
-            np.asarray(op_ent, np.int64)[g])
+            np.asarray(op_ent, np.int64)[g], np.asarray(op_w, np.float32)[g])

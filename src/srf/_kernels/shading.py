@@ -415,51 +415,52 @@ def _dense_count_range(s0, s1, dense, cam, w, nnz, nop):
 
 
 @numba.njit(cache=True, nogil=True)
-def _dense_fill_range(s0, s1, dense, cam, w, xy, nnz, op0, e0, op_surfel, op_cam, op_x, op_y, ent_start,
-                      ent_light, ent_w):
-    """Surfels s0 <= s < s1 of :func:`dense_merged_ops`: their ops and entries at op0[s], e0[s]."""
+def _dense_fill_range(s0, s1, dense, cam, w, xy, nnz, op0, e0, grp, op_surfel, op_cam, op_x, op_y, op_ent, op_w,
+                      ent_start, ent_light, ent_w):
+    """Surfels s0 <= s < s1 of :func:`dense_merged_ops`: their ops at op0[s], their entry group
+    grp[s] with its entries at e0[s]."""
     L = dense.shape[1]
     kc = cam.shape[1]
-    lit = np.empty(L, np.int64)  # the surfel's lit lights, found once for its kc ops
     for s in range(s0, s1):
-        if nnz[s] == 0:
+        if nnz[s] == 0 or op0[s + 1] == op0[s]:
             continue
-        m = 0
+        h = grp[s]
+        e = e0[s]
+        ent_start[h] = e
         for j in range(L):
             if dense[s, j, 0] != 0 or dense[s, j, 1] != 0 or dense[s, j, 2] != 0:
-                lit[m] = j
-                m += 1
+                ent_light[e] = j
+                ent_w[e, 0] = dense[s, j, 0]
+                ent_w[e, 1] = dense[s, j, 1]
+                ent_w[e, 2] = dense[s, j, 2]
+                e += 1
         g = op0[s]
-        e = e0[s]
         for q in range(kc):
             if cam[s, q] < 0 or not w[s, q] > 0:
                 continue
-            wq = w[s, q]
             op_surfel[g] = s
             op_cam[g] = cam[s, q]
             op_x[g] = xy[s, q, 0]
             op_y[g] = xy[s, q, 1]
-            ent_start[g] = e
-            for i in range(m):
-                j = lit[i]
-                ent_light[e] = j
-                ent_w[e, 0] = dense[s, j, 0] * wq
-                ent_w[e, 1] = dense[s, j, 1] * wq
-                ent_w[e, 2] = dense[s, j, 2] * wq
-                e += 1
+            op_ent[g] = h
+            op_w[g] = w[s, q]
             g += 1
 
 
 @numba.njit(cache=True)
 def _dense_offsets(nop, nnz):
-    """Each surfel's first op and first entry (n + 1,) i8 (the last: the totals)."""
+    """Each surfel's first op, first entry and entry group (n + 1,) i8 each (the last: the
+    totals); a surfel has a group when it has ops."""
     n = nop.shape[0]
     op0 = np.zeros(n + 1, np.int64)
     e0 = np.zeros(n + 1, np.int64)
+    grp = np.zeros(n + 1, np.int64)
     for s in range(n):
         op0[s + 1] = op0[s] + nop[s]
-        e0[s + 1] = e0[s] + nop[s] * nnz[s]
-    return op0, e0
+        has = 1 if nop[s] > 0 else 0
+        e0[s + 1] = e0[s] + has * nnz[s]
+        grp[s + 1] = grp[s] + has
+    return op0, e0, grp
 
 
 def dense_merged_ops(dense, cam, w, xy):
@@ -467,29 +468,35 @@ def dense_merged_ops(dense, cam, w, xy):
 
     dense (n, L, 3) f4 per-surfel RGB weights over the shared acquisition lights; cam (n, kc) i4
     selected cameras (-1 padding), w (n, kc) f4 their weights, xy (n, kc, 2) f4 positions. One
-    op per (surfel, slot) with cam >= 0 and w > 0, surfel-major then slot order, whose entries
-    are the surfel's lights with a nonzero weight, increasing, ``ent_w = dense[s, j] * w[s,
-    slot]``. Returns op_surfel (G,) i4, op_cam (G,) i4, op_x, op_y (G,) f4, ent_start (G + 1,)
-    i8, ent_light (E,) i4, ent_w (E, 3) f4.
+    op per (surfel, slot) with cam >= 0 and w > 0, surfel-major then slot order; one entry group
+    per surfel with ops, shared by them: the surfel's lights with a nonzero weight, increasing,
+    ``ent_w = dense[s, j]``, and each op's weight ``op_w = w[s, slot]`` (an op's light weights
+    are op_w times its group's: the camera's ULR weight is factored out, so a surfel's entries
+    are stored once, not once per camera). Returns op_surfel (G,) i4, op_cam (G,) i4, op_x, op_y
+    (G,) f4, ent_start (H + 1,) i8, ent_light (E,) i4, ent_w (E, 3) f4, op_ent (G,) i8, op_w
+    (G,) f4.
     """
     n = dense.shape[0]
     nnz = np.zeros(n, np.int64)
     nop = np.zeros(n, np.int64)
     run_ranges(_dense_count_range, 0, n, dense, cam, w, nnz, nop)
-    op0, e0 = _dense_offsets(nop, nnz)
+    op0, e0, grp = _dense_offsets(nop, nnz)
     G = int(op0[n])
     E = int(e0[n])
+    H = int(grp[n])
     op_surfel = np.empty(G, np.int32)
     op_cam = np.empty(G, np.int32)
     op_x = np.empty(G, np.float32)
     op_y = np.empty(G, np.float32)
-    ent_start = np.empty(G + 1, np.int64)
+    op_ent = np.empty(G, np.int64)
+    op_w = np.empty(G, np.float32)
+    ent_start = np.empty(H + 1, np.int64)
     ent_light = np.empty(E, np.int32)
     ent_w = np.empty((E, 3), np.float32)
-    ent_start[G] = E
-    run_ranges(_dense_fill_range, 0, n, dense, cam, w, xy, nnz, op0, e0, op_surfel, op_cam, op_x, op_y,
-               ent_start, ent_light, ent_w)
-    return op_surfel, op_cam, op_x, op_y, ent_start, ent_light, ent_w
+    ent_start[H] = E
+    run_ranges(_dense_fill_range, 0, n, dense, cam, w, xy, nnz, op0, e0, grp, op_surfel, op_cam, op_x, op_y,
+               op_ent, op_w, ent_start, ent_light, ent_w)
+    return op_surfel, op_cam, op_x, op_y, ent_start, ent_light, ent_w, op_ent, op_w
 
 
 def dense_merged_ops_ref(dense, cam, w, xy):
@@ -498,14 +505,17 @@ def dense_merged_ops_ref(dense, cam, w, xy):
     lit = np.any(dense != 0, axis=2)                     # (n, L)
     ok = (cam >= 0) & (w > 0) & lit.any(axis=1)[:, None]  # (n, kc)
     s, q = np.nonzero(ok)                                 # surfel-major, then slot
-    per = lit.sum(axis=1)[s]
+    has = ok.any(axis=1)
+    su = np.flatnonzero(has)                              # the surfels with a group, in order
+    grp_of = np.cumsum(has) - 1
+    per = lit.sum(axis=1)[su]
     ent_start = np.concatenate([[0], np.cumsum(per)]).astype(np.int64)
-    js = [np.flatnonzero(lit[i]) for i in range(n)]
-    ent_light = np.concatenate([js[i] for i in s]).astype(np.int32) if len(s) else np.zeros(0, np.int32)
-    rep = np.repeat(np.arange(len(s)), per)
-    ent_w = (dense[s[rep], ent_light] * w[s[rep], q[rep]][:, None]).astype(np.float32)
+    sj, jj = np.nonzero(lit[su])                          # group-major, lights increasing
+    ent_light = jj.astype(np.int32)
+    ent_w = dense[su[sj], jj].astype(np.float32).reshape(-1, 3)
     return (s.astype(np.int32), cam[s, q].astype(np.int32), xy[s, q, 0].astype(np.float32),
-            xy[s, q, 1].astype(np.float32), ent_start, ent_light, ent_w.reshape(-1, 3))
+            xy[s, q, 1].astype(np.float32), ent_start, ent_light, ent_w,
+            grp_of[s].astype(np.int64), w[s, q].astype(np.float32))
 
 
 # --------------------------------------------------------------------------------------------
@@ -1016,9 +1026,10 @@ def exec_fragments_ref(p0, p1, n_blocks, pos_frag, pos_off, frag_op, frag_chunk,
 
 
 @numba.njit(cache=True)
-def reduce_ops(frag_start, num, den, op_surfel, n_surfels, min_den):
-    """Per op: value = sum num / sum den over its fragments frag_start[m] <= f < frag_start[m+1],
-    added to radiance[op_surfel[m]] when sum den > min_den (sequential: race-free, float64).
+def reduce_ops(frag_start, num, den, op_surfel, op_w, n_surfels, min_den):
+    """Per op: value = op_w[m] sum num / sum den over its fragments frag_start[m] <= f <
+    frag_start[m+1] (op_w (G,) f4 the op's weight, its entries' common factor), added to
+    radiance[op_surfel[m]] when sum den > min_den (sequential: race-free, float64).
     Returns radiance (n_surfels, 3) f8, the number of ops that contributed nothing, which did
     (G,) bool, and each op's sum den (G,) f8 (its camera's coverage at the op's position: the
     bilinear sample of that camera's mask)."""
@@ -1040,9 +1051,10 @@ def reduce_ops(frag_start, num, den, op_surfel, n_surfels, min_den):
         dsum[m] = d
         if d > min_den:
             sf = op_surfel[m]
-            out[sf, 0] += n0 / d
-            out[sf, 1] += n1 / d
-            out[sf, 2] += n2 / d
+            ww = np.float64(op_w[m])
+            out[sf, 0] += n0 / d * ww
+            out[sf, 1] += n1 / d * ww
+            out[sf, 2] += n2 / d * ww
             ok[m] = True
         else:
             empty += 1
@@ -1063,11 +1075,11 @@ def _group_weights_range(h0, h1, ent_start, ent_w, luma, out):
 
 
 @numba.njit(cache=True)
-def _coverage_reduce(op_den, op_surfel, op_ent, grp_w, n_surfels):
+def _coverage_reduce(op_den, op_surfel, op_ent, op_w, grp_w, n_surfels):
     num = np.zeros(n_surfels, np.float64)
     den = np.zeros(n_surfels, np.float64)
     for m in range(op_den.shape[0]):
-        w = grp_w[op_ent[m]]
+        w = grp_w[op_ent[m]] * op_w[m]
         s = op_surfel[m]
         num[s] += w * min(op_den[m], 1.0)
         den[s] += w
@@ -1078,28 +1090,29 @@ def _coverage_reduce(op_den, op_surfel, op_ent, grp_w, n_surfels):
     return out
 
 
-def op_coverage(op_den, op_surfel, ent_start, ent_w, op_ent, n_surfels):
+def op_coverage(op_den, op_surfel, ent_start, ent_w, op_ent, op_w, n_surfels):
     """Per surfel (n_surfels,) f4: the mean of its operations' coverage sums op_den (G,) f8
     (:func:`reduce_ops`; at most 1 counts), weighted by each operation's weight, the luminance
     (Rec. 709) of its entry group's RGB weights (ent_start (H + 1,) i8, ent_w (E, 3) f4; op_ent
-    (G,) i8 each op's group); 0 for a surfel without operations or weight."""
+    (G,) i8 each op's group) times its op_w (G,) f4; 0 for a surfel without operations or
+    weight."""
     grp_w = np.empty(len(ent_start) - 1, np.float64)
     run_ranges(_group_weights_range, 0, len(grp_w), ent_start, ent_w, _LUMA, grp_w)
-    return _coverage_reduce(op_den, op_surfel, op_ent, grp_w, int(n_surfels))
+    return _coverage_reduce(op_den, op_surfel, op_ent, op_w, grp_w, int(n_surfels))
 
 
-def op_coverage_ref(op_den, op_surfel, ent_start, ent_w, op_ent, n_surfels):
+def op_coverage_ref(op_den, op_surfel, ent_start, ent_w, op_ent, op_w, n_surfels):
     """NumPy twin of :func:`op_coverage`."""
     lum = np.asarray(ent_w, np.float64) @ _LUMA
     csum = np.concatenate([[0.0], np.cumsum(lum)])
-    w = (csum[ent_start[1:]] - csum[ent_start[:-1]])[np.asarray(op_ent, np.int64)]
+    w = (csum[ent_start[1:]] - csum[ent_start[:-1]])[np.asarray(op_ent, np.int64)] * np.asarray(op_w, np.float64)
     num = np.bincount(op_surfel, weights=w * np.minimum(op_den, 1.0), minlength=n_surfels)
     den = np.bincount(op_surfel, weights=w, minlength=n_surfels)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(den > 0, num / den, 0.0).astype(np.float32)
 
 
-def reduce_ops_ref(frag_start, num, den, op_surfel, n_surfels, min_den):
+def reduce_ops_ref(frag_start, num, den, op_surfel, op_w, n_surfels, min_den):
     """NumPy twin of :func:`reduce_ops`."""
     G = len(op_surfel)
     op_of = np.repeat(np.arange(G), np.diff(frag_start))
@@ -1107,5 +1120,5 @@ def reduce_ops_ref(frag_start, num, den, op_surfel, n_surfels, min_den):
     n = np.stack([np.bincount(op_of, weights=num[:, c], minlength=G) for c in range(3)], axis=1)
     ok = d > min_den
     out = np.zeros((n_surfels, 3))
-    np.add.at(out, op_surfel[ok], n[ok] / d[ok][:, None])
+    np.add.at(out, op_surfel[ok], n[ok] / d[ok][:, None] * np.asarray(op_w, np.float64)[ok][:, None])
     return out, int(G - ok.sum()), ok, d

@@ -163,13 +163,14 @@ def _runs(seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(seq[starts[:-1]]), starts
 
 
-def renormalize_empty(rad, ok, op_surfel, ent_start, ent_w, op_ent=None) -> np.ndarray:
+def renormalize_empty(rad, ok, op_surfel, ent_start, ent_w, op_ent=None, op_w=None) -> np.ndarray:
     """Divide each surfel's radiance ``rad`` (n, 3) f8, in place, by the share of its weight
     carried by operations that sampled something (``ok`` (G,) bool, from the reduction): an
-    operation's weight is the sum of its entries' RGB weights ``ent_w`` (its camera's ULR weight
-    times the light weights), so with one light set for all cameras the share is exactly the
-    sampled cameras' weight. Only surfels with an empty operation are touched. Returns the
-    surfels (k,) i8 whose operations were all empty (their radiance stays 0)."""
+    operation's weight is the sum of its entries' RGB weights ``ent_w`` times its ``op_w``
+    (together its camera's ULR weight times the light weights), so with one light set for all
+    cameras the share is exactly the sampled cameras' weight. Only surfels with an empty
+    operation are touched. Returns the surfels (k,) i8 whose operations were all empty (their
+    radiance stays 0)."""
     hit = np.unique(op_surfel[np.flatnonzero(~ok)])
     if not len(hit):
         return np.zeros(0, np.int64)
@@ -182,6 +183,8 @@ def renormalize_empty(rad, ok, op_surfel, ent_start, ent_w, op_ent=None) -> np.n
     ent = np.repeat(ent_start[grp] - np.cumsum(n_ent) + n_ent, n_ent) + np.arange(int(n_ent.sum()))
     mass = np.zeros((len(sel), 3))
     np.add.at(mass, np.repeat(np.arange(len(sel)), n_ent), ent_w[ent].astype(np.float64))
+    if op_w is not None:
+        mass *= np.asarray(op_w, np.float64)[sel][:, None]
     where = np.searchsorted(hit, op_surfel[sel])
     w_all = np.zeros((len(hit), 3))
     w_ok = np.zeros((len(hit), 3))
@@ -245,11 +248,11 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     calls0 = getattr(getattr(source, "stats", None), "calls", 0)
 
     # 1. operations to execute: merged in code space, or as given
-    op_ent = None
+    op_ent = op_w = None
     if premerged:
         op_surfel, op_cam, op_x, op_y = ops.surfel, ops.cam, ops.x, ops.y
         ent_start, ent_light, ent_w = ops.ent_start, ops.ent_light, ops.ent_w
-        op_ent = ops.op_ent
+        op_ent, op_w = ops.op_ent, ops.op_w
     elif order == "sorted" and merge and len(ops):
         first, ent_start, ent_light, ent_w = kern.merge_ops(
             ops.surfel, ops.cam, ops.x, ops.y, ops.light, ops.rgb, int(n_surfels), geom.n_views, geom.n_lights)
@@ -262,6 +265,7 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
     ent_start, ent_light, ent_w = (np.ascontiguousarray(a) for a in (ent_start, ent_light, ent_w))
     if op_ent is None:
         op_ent = np.arange(len(op_surfel), dtype=np.int64)
+    op_w_or_1 = np.ones(len(op_surfel), np.float32) if op_w is None else np.ascontiguousarray(op_w, np.float32)
 
     # 2. fragments and their order
     frag_chunk, frag_mask, frag_op, frag_start = _fragments(kern, geom, op_cam, op_x, op_y)
@@ -342,13 +346,13 @@ def execute(ops: ShadingOps, source: ChunkSource, n_surfels: int,
 
     # 5. divide and accumulate into surfels
     t0 = time.perf_counter()
-    rad, st.empty_ops, op_ok, op_den = kern.reduce_ops(frag_start, num, den, op_surfel, int(n_surfels),
+    rad, st.empty_ops, op_ok, op_den = kern.reduce_ops(frag_start, num, den, op_surfel, op_w_or_1, int(n_surfels),
                                                        float(min_coverage))
     if renormalize and st.empty_ops:
-        st.unsampled = renormalize_empty(rad, op_ok, op_surfel, ent_start, ent_w, op_ent)
+        st.unsampled = renormalize_empty(rad, op_ok, op_surfel, ent_start, ent_w, op_ent, op_w)
     if coverage:
         st.coverage = kern.op_coverage(op_den, op_surfel, ent_start, np.ascontiguousarray(ent_w, np.float32),
-                                       np.ascontiguousarray(op_ent, np.int64), int(n_surfels))
+                                       np.ascontiguousarray(op_ent, np.int64), op_w_or_1, int(n_surfels))
     t1 = time.perf_counter()
     st.seconds_reduce = t1 - t0
     st.source_calls = getattr(getattr(source, "stats", None), "calls", 0) - calls0

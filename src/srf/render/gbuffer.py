@@ -72,17 +72,18 @@ def pixel_ops(m: MergedOps, pts: PixelPoints, rig: Rig, nearest: bool, impl: str
     surfel ``pts.dom[q]`` (``m.surfel`` indexes the same surfels) at the projection of its
     ``pts.P0[q]`` into each operation's camera (snapped to the pixel centre when ``nearest``).
     The result's ``surfel`` is the pixel's position in ``pts``; its entry groups are ``m``'s
-    (shared, ``ent_of``). :func:`srf._kernels.gbuffer.pixel_ops` (impl="ref": its twin)."""
+    (shared, ``ent_of``), its weights ``op_w`` its surfel's operations'. :func:`srf._kernels.gbuffer.pixel_ops` (impl="ref": its twin)."""
     n_surf = max(int(pts.dom.max()) + 1 if len(pts) else 0, int(m.surfel.max()) + 1 if m.n_ops else 0)
     order = np.argsort(m.surfel, kind="stable").astype(np.int64)
     first = np.zeros(n_surf + 1, np.int64)
     np.cumsum(np.bincount(m.surfel, minlength=n_surf), out=first[1:])
     k = _k.pixel_ops_ref if impl == "ref" else _k.pixel_ops
-    q, cam, x, y, ent_of = k(np.ascontiguousarray(pts.dom, np.int64), np.ascontiguousarray(pts.P0, np.float64),
-                             first, order, np.ascontiguousarray(m.cam, np.int32),
-                             np.ascontiguousarray(m.op_ent, np.int64), projection_matrices(rig), bool(nearest))
+    op_w = np.ones(m.n_ops, np.float32) if m.op_w is None else np.ascontiguousarray(m.op_w, np.float32)
+    q, cam, x, y, ent_of, w = k(np.ascontiguousarray(pts.dom, np.int64), np.ascontiguousarray(pts.P0, np.float64),
+                                first, order, np.ascontiguousarray(m.cam, np.int32),
+                                np.ascontiguousarray(m.op_ent, np.int64), op_w, projection_matrices(rig), bool(nearest))
     return MergedOps(surfel=q, cam=cam, x=x, y=y, ent_start=m.ent_start, ent_light=m.ent_light,
-                     ent_w=m.ent_w, ent_of=ent_of)
+                     ent_w=m.ent_w, ent_of=ent_of, op_w=None if m.op_w is None else w)
 
 
 def fill_unsampled(rgb: np.ndarray, holes: np.ndarray, covered: np.ndarray, W: int,

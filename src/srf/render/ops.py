@@ -92,9 +92,12 @@ class MergedOps:
     G ops with surfel, cam (G,) i4 and x, y (G,) f4, and light entries ``ent_start[h] <= e <
     ent_start[h + 1]`` of their entry group h (ent_start (H + 1,) i8): light ent_light (E,) i4,
     RGB weight ent_w (E, 3) f4. ``ent_of`` (G,) i8 names each op's group; None: op g has group
-    g (H = G). Shared groups are per-pixel look-ups (:mod:`srf.render.gbuffer`): every pixel of
-    a surfel looks up its own position with that surfel's light entries. ``len()`` is the
-    number of (op, light) look-ups they stand for."""
+    g (H = G). ``op_w`` (G,) f4 multiplies the weights of each op's entries (None: 1). Shared
+    groups are a surfel's light entries: its ops in its several cameras share them, each
+    with its camera's ULR weight as op_w (:func:`merged_from_dense`), and so do per-pixel
+    look-ups (:mod:`srf.render.gbuffer`): every pixel of a surfel looks up its own position with
+    that surfel's light entries. ``len()`` is the number of (op, light) look-ups they stand
+    for."""
 
     surfel: np.ndarray
     cam: np.ndarray
@@ -104,6 +107,7 @@ class MergedOps:
     ent_light: np.ndarray
     ent_w: np.ndarray
     ent_of: np.ndarray | None = None
+    op_w: np.ndarray | None = None
 
     def __len__(self) -> int:
         if self.ent_of is None:
@@ -153,18 +157,26 @@ class MergedOps:
         for name, ok in (("x", fin_x), ("y", fin_y), ("ent_w", fin_w)):
             if not ok:
                 raise InputError(f"merged ops: {name} contains non-finite values")
+        if self.op_w is not None:
+            w = np.asarray(self.op_w)
+            if w.shape != (G,) or w.dtype.kind != "f":
+                raise InputError(f"merged ops: op_w must be ({G},) floats, got {w.shape} {w.dtype}")
+            if not np.all(np.isfinite(w)):
+                raise InputError("merged ops: op_w contains non-finite values")
 
 
 def merged_from_dense(dense, cam, w, xy, impl: str = "numba") -> MergedOps:
     """Merged operations of n surfels from their dense light weights (n, L, 3) (one light set
     shared by all views) and camera blends cam, w (n, kc), xy (n, kc, 2): one op per surfel and
-    selected camera, its entries the surfel's lit lights (``ent_w = dense * w_camera``). The
-    same operations :func:`execute` would merge from the (surfel, camera, light) ShadingOps,
+    selected camera, the surfel's lit lights its entry group (``ent_w = dense``), shared by its
+    ops, each with its camera's weight as ``op_w``. The same operations :func:`execute` would
+    merge from the (surfel, camera, light) ShadingOps (whose weights are ``dense * w_camera``),
     without making and sorting those."""
     k = _k.dense_merged_ops_ref if impl == "ref" else _k.dense_merged_ops
     args = (np.ascontiguousarray(dense, np.float32), np.ascontiguousarray(cam, np.int32),
             np.ascontiguousarray(w, np.float32), np.ascontiguousarray(xy, np.float32))
-    return MergedOps(*k(*args))
+    surfel, cam_, x, y, ent_start, ent_light, ent_w, op_ent, op_w = k(*args)
+    return MergedOps(surfel, cam_, x, y, ent_start, ent_light, ent_w, ent_of=op_ent, op_w=op_w)
 
 
 def merge(o: ShadingOps, n_surfels: int, n_views: int, n_lights: int) -> MergedOps:
