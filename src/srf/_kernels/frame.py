@@ -48,7 +48,6 @@ from srf._kernels.ulr import (  # noqa: F401 (the prior's names are re-exported)
     _rank_lights,
     _take_ranked,
     _light_penalties,
-    _weigh_lights,
     blend_weights,
     blend_weights_ref,
     cube_cell,
@@ -544,7 +543,9 @@ def light_dense(p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, coun
 def _light_dense_views_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, cams, set_of, D, k, n_face, cand, count,
                               out, n0, prior, bad):
     """Blocks b0 <= b < b1 of _BLOCK surfels of :func:`light_dense_views` into out and bad (the
-    arrays borrowed, the scratch buffers shared by the blocks)."""
+    arrays borrowed, the scratch buffers shared by the blocks). As in :func:`light_dense`, a
+    surfel's (source, camera) selections go through each step together, so that their chains of
+    square roots and divisions overlap."""
     n = p.shape[0]
     S = kind.shape[0]
     kc = cams.shape[1]
@@ -554,10 +555,11 @@ def _light_dense_views_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, cams, se
     cams, set_of, D, cand, count = borrow(cams), borrow(set_of), borrow(D), borrow(cand), borrow(count)
     n0, bad = borrow(n0), borrow(bad)
     dense_f = borrow(out).reshape((n, kc * Lr * 3))
+    Q = S * kc  # the (source, camera slot) selections of a surfel, source-major
     own = (np.arange(Lr).astype(cand.dtype), np.empty(kc * Lr * 3), np.empty(Lr), np.empty(kk),
-           np.empty(kk, np.int64), np.empty(kk), np.empty(k))
+           np.empty((Q, kk), np.int64), np.empty((Q, kk)), np.empty(k), np.empty((S, 8)), np.empty(Q, np.int64))
     all_ids, acc, kb, sk = borrow(own[0]), borrow(own[1]), borrow(own[2]), borrow(own[3])
-    sc, pen, wb = borrow(own[4]), borrow(own[5]), borrow(own[6])
+    scs, pens, wb, src, ms = borrow(own[4]), borrow(own[5]), borrow(own[6]), borrow(own[7]), borrow(own[8])
     for b in range(b0, b1):
         for s in range(b * _BLOCK, min(n, (b + 1) * _BLOCK)):
             for e in range(kc * Lr * 3):
@@ -565,30 +567,60 @@ def _light_dense_views_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, cams, se
             px = np.float64(p[s, 0])
             py = np.float64(p[s, 1])
             pz = np.float64(p[s, 2])
+            Ls = L[s]
+            # 1. each source's direction at the surfel (mapped) and its intensity there
             for q in range(S):
-                use, lx, ly, lz, ll, e0, e1, e2 = _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, L[s])
-                if use != SOURCE_OK:
-                    if use == SOURCE_BAD:
-                        bad[s] = True
-                    continue
+                use, lx, ly, lz, ll, e0, e1, e2 = _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, Ls)
+                src[q, 0] = use
+                src[q, 1] = lx
+                src[q, 2] = ly
+                src[q, 3] = lz
+                src[q, 4] = ll
+                src[q, 5] = e0
+                src[q, 6] = e1
+                src[q, 7] = e2
+            # 2. per source and selected camera the k + 1 best lights of the view's set; the
+            # candidates: the set's list for the direction's cell, or all of its lights (an
+            # extreme |l|, as light_select_fast)
+            for q in range(S):
+                use = int(src[q, 0])
+                if use == SOURCE_BAD:
+                    bad[s] = True
+                lx, ly, lz, ll = src[q, 1], src[q, 2], src[q, 3], src[q, 4]
                 indexed = ll > LL_MIN and ll < LL_MAX
-                g = cube_cell(lx, ly, lz, n_face) if indexed else 0
+                g = cube_cell(lx, ly, lz, n_face) if use == SOURCE_OK and indexed else 0
                 for i in range(kc):
+                    h = q * kc + i
+                    ms[h] = 0
                     c = cams[s, i]
-                    if c < 0:
+                    if use != SOURCE_OK or c < 0:
                         continue
                     t = set_of[c]
-                    Dt = D[t]
-                    # the candidates: the view's set's list for the direction's cell, or all
-                    # of its lights (an extreme |l|, as light_select_fast)
                     if indexed:
                         nc = count[t, g]
                         ig = cand[t, g]
                     else:
                         nc = Lr
                         ig = all_ids
-                    m = _rank_lights(lx, ly, lz, Dt, ig, nc, True, kk, kb, sk, sc)
-                    _weigh_lights(lx, ly, lz, Dt, sc, m, k, pen, wb)
+                    ms[h] = _rank_lights(lx, ly, lz, D[t], ig, nc, True, kk, kb, sk, scs[h])
+            # 3. their exact penalties, 4. their weights (with the prior's gain), accumulated
+            for q in range(S):
+                for i in range(kc):
+                    h = q * kc + i
+                    if ms[h] > 0:
+                        _light_penalties(src[q, 1], src[q, 2], src[q, 3], D[set_of[cams[s, i]]], scs[h], ms[h],
+                                         pens[h])
+            for q in range(S):
+                lx, ly, lz = src[q, 1], src[q, 2], src[q, 3]
+                e0, e1, e2 = src[q, 5], src[q, 6], src[q, 7]
+                for i in range(kc):
+                    h = q * kc + i
+                    m = ms[h]
+                    if m == 0:
+                        continue
+                    Dt = D[set_of[cams[s, i]]]
+                    sc = scs[h]
+                    blend_weights(pens[h], m, k, wb)
                     gain = 1.0
                     if prior:
                         gain = _prior_gain(n0[s, 0], n0[s, 1], n0[s, 2], lx, ly, lz, Dt, sc, m, k, wb)
