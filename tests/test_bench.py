@@ -132,3 +132,35 @@ def test_bench_on_a_fresh_machine_acquires_its_store(monkeypatch, tmp_path):
                                    "--no-cold"])
     assert res.exit_code == 0, res.output
     assert "also acquired" not in res.output
+
+
+def test_a_cached_store_in_the_former_surfel_order_gets_its_impostor_rebuilt(monkeypatch, tmp_path, tiny_store):
+    # a store built before surfels were stored in Morton order (here: shuffled) has its impostor
+    # rebuilt, in that order, the codes kept
+    import shutil
+
+    import zarr
+
+    from srf.bench import ensure_store
+    from srf.impostor.surfels import in_spatial_order
+    from srf.store import SrfStore
+
+    monkeypatch.setenv("SRF_CACHE_DIR", str(tmp_path))
+    path = tmp_path / store_name("doll", "tiny")
+    shutil.copytree(tiny_store, path)
+    s = SrfStore.open(path)
+    p0 = s.read("impostor/p0")
+    spacing = float(s.group["impostor"].attrs["spacing"])
+    assert in_spatial_order(p0, spacing)
+    g = zarr.open_group(str(path), mode="r+")
+    perm = np.random.default_rng(0).permutation(len(p0))
+    for name in ("p0", "u0", "v0", "r0", "vis"):
+        g[f"impostor/{name}"][:] = g[f"impostor/{name}"][:][perm]
+    assert not in_spatial_order(SrfStore.open(path).read("impostor/p0"), spacing)
+    codes_before = SrfStore.open(path).stage("codes")
+    ensure_store("doll", "tiny")
+    s = SrfStore.open(path, require=("acquire", "codes", "impostor"))
+    q0 = s.read("impostor/p0")
+    assert in_spatial_order(q0, spacing) and len(q0) == len(p0)
+    np.testing.assert_array_equal(np.sort(q0, axis=0), np.sort(p0, axis=0))  # the same surfels
+    assert s.stage("codes") == codes_before

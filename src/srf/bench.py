@@ -91,6 +91,14 @@ def ensure_store(scene: str = "doll", preset: str = "doll", progress=None) -> Pa
         step = None if progress is None else (lambda d, t: progress(f"acquire {scene}/{preset}", d, t))
         acquire(path, scene=scene, preset=preset, progress=step)
     s = SrfStore.open(path, require=("acquire",))
+    if (s.stage("impostor") or {}).get("complete"):
+        from srf.impostor.surfels import in_spatial_order
+
+        if not in_spatial_order(s.read("impostor/p0"), float(s.group["impostor"].attrs["spacing"])):
+            # an impostor from before surfels were stored along a space-filling curve renders
+            # slower than a new one: rebuilt, the same surfels in that order
+            SrfStore.open(path, mode="r+").clear_stage("impostor")
+            s = SrfStore.open(path, require=("acquire",))
     if not all((s.stage(n) or {}).get("complete") for n in ("codes", "impostor")):
         build(str(path), progress=progress)
     return path

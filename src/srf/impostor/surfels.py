@@ -251,6 +251,22 @@ def spatial_order(p: np.ndarray) -> np.ndarray:
     return np.argsort(key, kind="stable")
 
 
+#: :func:`in_spatial_order`: surfels in curve order lie about one spacing apart, in random order
+#: about the object's size.
+SPATIAL_ORDER_STEP = 4.0
+
+
+def in_spatial_order(p: np.ndarray, spacing: float) -> bool:
+    """Whether the surfels p (N, 3) are stored in an order that follows the surface (as
+    :func:`sample_surfels` stores them): the median distance between consecutive ones is below
+    SPATIAL_ORDER_STEP spacings. Impostors built before that order fail it."""
+    p = np.asarray(p, np.float64)
+    if len(p) < 3:
+        return True
+    step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    return bool(np.median(step) < SPATIAL_ORDER_STEP * float(spacing))
+
+
 def sample_surfels(
     vertices: np.ndarray,
     faces: np.ndarray,
