@@ -416,6 +416,26 @@ def _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, Ls):
     return use, lx, ly, lz, ll, e0, e1, e2
 
 
+@numba.njit(cache=True, inline="always")
+def _mapped_sources(kind, vec, rgb, att, p, s, has_L, L, src):
+    """:func:`_mapped_source` of every source at surfel s (positions p (n, 3), maps L) into the
+    rows of src (S, 8): (use, lx, ly, lz, |l|^2, e0, e1, e2)."""
+    px = np.float64(p[s, 0])
+    py = np.float64(p[s, 1])
+    pz = np.float64(p[s, 2])
+    Ls = L[s]
+    for q in range(kind.shape[0]):
+        use, lx, ly, lz, ll, e0, e1, e2 = _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, Ls)
+        src[q, 0] = use
+        src[q, 1] = lx
+        src[q, 2] = ly
+        src[q, 3] = lz
+        src[q, 4] = ll
+        src[q, 5] = e0
+        src[q, 6] = e1
+        src[q, 7] = e2
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_face, cand, count,
                         cand_dir, out, n0, prior, bad):
@@ -442,21 +462,8 @@ def _light_dense_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, base, D, k, n_
         for s in range(b * _BLOCK, min(n, (b + 1) * _BLOCK)):
             for e in range(Lr * 3):
                 acc[e] = base_f[e]
-            px = np.float64(p[s, 0])
-            py = np.float64(p[s, 1])
-            pz = np.float64(p[s, 2])
-            Ls = L[s]
             # 1. each source's direction at the surfel (mapped) and its intensity there
-            for q in range(S):
-                use, lx, ly, lz, ll, e0, e1, e2 = _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, Ls)
-                src[q, 0] = use
-                src[q, 1] = lx
-                src[q, 2] = ly
-                src[q, 3] = lz
-                src[q, 4] = ll
-                src[q, 5] = e0
-                src[q, 6] = e1
-                src[q, 7] = e2
+            _mapped_sources(kind, vec, rgb, att, p, s, has_L, L, src)
             # 2. its k + 1 best lights (the routines of light_select); the candidates: the
             # index's list of the direction's cell, with their directions as contiguous rows,
             # or all lights (an extreme |l|, as light_select_fast)
@@ -564,21 +571,8 @@ def _light_dense_views_blocks(b0, b1, p, L, has_L, kind, vec, rgb, att, cams, se
         for s in range(b * _BLOCK, min(n, (b + 1) * _BLOCK)):
             for e in range(kc * Lr * 3):
                 acc[e] = 0.0
-            px = np.float64(p[s, 0])
-            py = np.float64(p[s, 1])
-            pz = np.float64(p[s, 2])
-            Ls = L[s]
             # 1. each source's direction at the surfel (mapped) and its intensity there
-            for q in range(S):
-                use, lx, ly, lz, ll, e0, e1, e2 = _mapped_source(kind, vec, rgb, att, q, px, py, pz, has_L, Ls)
-                src[q, 0] = use
-                src[q, 1] = lx
-                src[q, 2] = ly
-                src[q, 3] = lz
-                src[q, 4] = ll
-                src[q, 5] = e0
-                src[q, 6] = e1
-                src[q, 7] = e2
+            _mapped_sources(kind, vec, rgb, att, p, s, has_L, L, src)
             # 2. per source and selected camera the k + 1 best lights of the view's set; the
             # candidates: the set's list for the direction's cell, or all of its lights (an
             # extreme |l|, as light_select_fast)
