@@ -72,7 +72,8 @@ def pixel_ops(m: MergedOps, pts: PixelPoints, rig: Rig, nearest: bool, impl: str
     surfel ``pts.dom[q]`` (``m.surfel`` indexes the same surfels) at the projection of its
     ``pts.P0[q]`` into each operation's camera (snapped to the pixel centre when ``nearest``).
     The result's ``surfel`` is the pixel's position in ``pts``; its entry groups are ``m``'s
-    (shared, ``ent_of``), its weights ``op_w`` its surfel's operations'. :func:`srf._kernels.gbuffer.pixel_ops` (impl="ref": its twin)."""
+    (shared, ``ent_of``), its weights ``op_w`` its surfel's operations'.
+    :func:`srf._kernels.gbuffer.pixel_ops` (impl="ref": its twin)."""
     n_surf = max(int(pts.dom.max()) + 1 if len(pts) else 0, int(m.surfel.max()) + 1 if m.n_ops else 0)
     order = np.argsort(m.surfel, kind="stable").astype(np.int64)
     first = np.zeros(n_surf + 1, np.int64)
